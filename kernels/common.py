@@ -1,0 +1,54 @@
+"""Warp functions shared by several kernel modules: joint motions, random rotations, pinhole projection."""
+
+import warp as wp
+
+# Joint type codes; must match wbp.types.JointType.
+JOINT_FIXED = wp.constant(0)
+JOINT_REVOLUTE = wp.constant(1)
+JOINT_CONTINUOUS = wp.constant(2)
+JOINT_PRISMATIC = wp.constant(3)
+
+
+@wp.func
+def joint_motion(joint_type: int, axis: wp.vec3, q: float) -> wp.transform:
+    """Motion transform of a joint at value q: rotation about axis (revolute, continuous), translation along it
+    (prismatic), identity (fixed)."""
+    if joint_type == JOINT_REVOLUTE or joint_type == JOINT_CONTINUOUS:
+        return wp.transform(wp.vec3(0.0), wp.quat_from_axis_angle(axis, q))
+    if joint_type == JOINT_PRISMATIC:
+        return wp.transform(axis * q, wp.quat_identity())
+    return wp.transform_identity()
+
+
+# Warp passes function arguments by value: a function that draws random numbers takes the RNG state and
+# returns the advanced state with its result, so the caller's next draw is fresh.
+
+
+@wp.func
+def random_unit_quat(state: wp.uint32):
+    """A rotation drawn uniformly from SO(3) (Shoemake's method). Returns (quat, advanced state)."""
+    u1 = wp.randf(state)
+    u2 = wp.randf(state) * 2.0 * wp.pi
+    u3 = wp.randf(state) * 2.0 * wp.pi
+    a = wp.sqrt(1.0 - u1)
+    b = wp.sqrt(u1)
+    return wp.quat(a * wp.sin(u2), a * wp.cos(u2), b * wp.sin(u3), b * wp.cos(u3)), state
+
+
+@wp.func
+def perturb_quat(q: wp.quat, sigma: float, state: wp.uint32):
+    """q composed with a rotation whose axis-angle vector is Gaussian with std sigma [rad] per component.
+
+    Returns (unit quat, advanced state)."""
+    w = wp.vec3(wp.randn(state), wp.randn(state), wp.randn(state)) * sigma
+    angle = wp.length(w)
+    dq = wp.quat_identity()
+    if angle > 1.0e-12:
+        dq = wp.quat_from_axis_angle(w / angle, angle)
+    return wp.normalize(q * dq), state
+
+
+@wp.func
+def project_point(p: wp.vec3, fx: float, fy: float, cx: float, cy: float) -> wp.vec2:
+    """Pixel coordinates (u, v) of a camera-frame point (OpenCV pinhole: x right, y down, z forward)."""
+    return wp.vec2(fx * p[0] / p[2] + cx, fy * p[1] / p[2] + cy)

@@ -1,0 +1,130 @@
+"""Shared types of wbp: joint types, the solver configuration and the errors raised on bad input."""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+
+
+class JointType(enum.IntEnum):
+    """Joint types of the MRF edges (URDF joint types wbp supports).
+
+    The integer values are the ones the Warp kernels read from ``joint_type`` arrays.
+    """
+
+    FIXED = 0
+    REVOLUTE = 1
+    CONTINUOUS = 2
+    PRISMATIC = 3
+
+
+class WbpError(Exception):
+    """Base class of the errors wbp raises on bad input; the CLI prints them on one line."""
+
+
+class ModelError(WbpError):
+    """An object model (URDF or mesh) could not be loaded; the message names the file."""
+
+
+class SceneError(WbpError):
+    """A scene folder is malformed; the message names the file and what is wrong."""
+
+
+@dataclasses.dataclass
+class Config:
+    """Every number of the method. Defaults are the paper's settings (MP+RGB-D, 300 particles, 100 iterations)."""
+
+    # Particles and iterations.
+    n_particles: int = 300
+    """Particles per part N (before augmentation)."""
+    n_iterations: int = 100
+    """NBP iterations run by ``Solver.run()`` when no count is given."""
+    seed: int = 0
+    """Seed of every random number the solver draws."""
+
+    # Ablation switches.
+    use_messages: bool = True
+    """Multiply in the pairwise messages; False gives the Parts-PF baseline (independent particle filters)."""
+    use_depth: bool = True
+    """Include the depth term of the unary; False gives the MP+RGB variant."""
+    use_augmentation: bool = False
+    """Grow each particle set to alpha * N with proposals before reweighting (MP+RGB-D+Aug)."""
+
+    # Unary.
+    rgb_weight: float = 1.0
+    """Weight of log phi_rgb (log soft IoU) in the log unary."""
+    depth_weight: float = 1.0
+    """Weight of log phi_depth in the log unary (ignored when use_depth is False)."""
+    depth_sigma: float = 0.01
+    """Depth error scale [m]: log phi_depth = -mean|rendered - observed| / depth_sigma."""
+    depth_max_error: float = 0.05
+    """Mean depth error [m] assigned when the rendered mask and the masked depth do not overlap."""
+    heat_threshold: float = 0.5
+    """Heatmap value above which a pixel's depth belongs to the part's masked depth observation."""
+    iou_floor: float = 1e-4
+    """IoU below this is clamped to it before the log, so empty overlaps stay finite."""
+    max_rays: int = 32
+    """S: at most S x S rays are cast per particle (a per-particle pixel stride); 0 casts every pixel."""
+
+    # Pairwise.
+    sigma_t: float = 0.01
+    """Translation scale [m] of the pairwise error: log psi = -(d_t / sigma_t + d_r / sigma_r)."""
+    sigma_r: float = 0.1
+    """Rotation scale [rad] of the pairwise error."""
+    message_particles: int = 0
+    """M: sender particles per message, drawn by weight; 0 uses every sender particle (M = N)."""
+
+    # Diffusion.
+    diffuse_pos: float = 0.01
+    """Standard deviation [m] of the position noise added after resampling."""
+    diffuse_rot: float = 0.1
+    """Standard deviation [rad] of the axis-angle rotation noise added after resampling."""
+    anneal: float = 0.97
+    """Per-iteration factor on the diffusion noise (1.0 keeps it constant)."""
+    diffuse_min_scale: float = 0.1
+    """Lower bound of the annealed noise scale, as a fraction of the initial noise."""
+
+    # Augmentation (paper: alpha = 1.5, 5% unary, pairwise share +10% every 5 iterations up to 90%).
+    alpha: float = 1.5
+    """Augmented particle set size as a multiple of N."""
+    aug_unary: float = 0.05
+    """Fraction of augmented particles drawn from the unary proposal."""
+    aug_pair_step: float = 0.10
+    """Increase of the pairwise fraction every aug_pair_every iterations."""
+    aug_pair_every: int = 5
+    """Iterations between increases of the pairwise fraction."""
+    aug_pair_max: float = 0.90
+    """Upper bound of the pairwise fraction."""
+    aug_rand_pos: float = 0.02
+    """Standard deviation [m] of the random proposal's position noise."""
+    aug_rand_rot: float = 0.3
+    """Standard deviation [rad] of the random proposal's rotation noise."""
+
+    # Initialisation.
+    init_heat_threshold: float = 0.5
+    """Pixels above this heat (with valid depth) seed the initial particle positions."""
+
+    def __post_init__(self) -> None:
+        if self.n_particles < 1:
+            raise ValueError(f"n_particles must be >= 1, got {self.n_particles}")
+        if self.n_iterations < 0:
+            raise ValueError(f"n_iterations must be >= 0, got {self.n_iterations}")
+        if self.alpha < 1.0:
+            raise ValueError(f"alpha must be >= 1, got {self.alpha}")
+        if self.max_rays < 0:
+            raise ValueError(f"max_rays must be >= 0, got {self.max_rays}")
+        if self.sigma_t <= 0 or self.sigma_r <= 0 or self.depth_sigma <= 0:
+            raise ValueError("sigma_t, sigma_r and depth_sigma must be positive")
+
+    @property
+    def n_capacity(self) -> int:
+        """Particles per part held in the buffers: alpha * N with augmentation, else N."""
+        if not self.use_augmentation:
+            return self.n_particles
+        return max(self.n_particles, int(round(self.alpha * self.n_particles)))
+
+    def aug_fractions(self, iteration: int) -> tuple[float, float, float]:
+        """Fractions (unary, pairwise, random) of the augmented particles at an iteration (paper schedule)."""
+        pair = min(self.aug_pair_max, self.aug_pair_step * (iteration // max(1, self.aug_pair_every)))
+        pair = min(pair, 1.0 - self.aug_unary)
+        return self.aug_unary, pair, max(0.0, 1.0 - self.aug_unary - pair)
