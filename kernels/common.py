@@ -52,3 +52,19 @@ def perturb_quat(q: wp.quat, sigma: float, state: wp.uint32):
 def project_point(p: wp.vec3, fx: float, fy: float, cx: float, cy: float) -> wp.vec2:
     """Pixel coordinates (u, v) of a camera-frame point (OpenCV pinhole: x right, y down, z forward)."""
     return wp.vec2(fx * p[0] / p[2] + cx, fy * p[1] / p[2] + cy)
+
+
+@wp.func
+def stage_rng(seed: int, stage: int, tid: int) -> wp.uint32:
+    """RNG state for thread ``tid`` of a random stage: distinct streams per (device seed, stage, thread).
+
+    ``seed`` is read from a device array that ``advance_seed`` bumps once per iteration, so a captured CUDA
+    graph draws fresh numbers on every replay.
+    """
+    return wp.rand_init(seed * 7919 + stage * 104729, tid)
+
+
+@wp.kernel
+def advance_seed(seed: wp.array(dtype=int)):
+    """One-thread kernel: move the device-side seed to the next iteration's value."""
+    seed[0] = seed[0] + 1

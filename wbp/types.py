@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 import enum
 
+import numpy as np
+
 
 class JointType(enum.IntEnum):
     """Joint types of the MRF edges (URDF joint types wbp supports).
@@ -128,3 +130,51 @@ class Config:
         pair = min(self.aug_pair_max, self.aug_pair_step * (iteration // max(1, self.aug_pair_every)))
         pair = min(pair, 1.0 - self.aug_unary)
         return self.aug_unary, pair, max(0.0, 1.0 - self.aug_unary - pair)
+
+
+@dataclasses.dataclass
+class Frame:
+    """One RGB-D observation with the per-part heatmaps of every object to localise."""
+
+    rgb: np.ndarray
+    """Colour image, shape (H, W, 3), uint8."""
+    depth: np.ndarray
+    """Depth image, shape (H, W), float32, metres; 0 marks a missing measurement."""
+    K: np.ndarray
+    """Pinhole intrinsics, shape (3, 3), float64 (OpenCV convention)."""
+    heatmaps: dict[str, dict[str, np.ndarray]] = dataclasses.field(default_factory=dict)
+    """Heatmap by object name and part name, each shape (H, W), float32 in [0, 1]."""
+
+    @property
+    def height(self) -> int:
+        """Image height H in pixels."""
+        return int(self.depth.shape[0])
+
+    @property
+    def width(self) -> int:
+        """Image width W in pixels."""
+        return int(self.depth.shape[1])
+
+
+@dataclasses.dataclass
+class SceneObject:
+    """An object to localise in a scene: its name and the URDF it is an instance of."""
+
+    name: str
+    """Object instance name (key of heatmaps, gt and estimates)."""
+    urdf: str
+    """Path of the object's URDF (absolute, or as written relative to the scene folder)."""
+
+
+@dataclasses.dataclass
+class Scene:
+    """A scene folder in memory (DESIGN.md, "Scene directory")."""
+
+    frame: Frame
+    """The observation."""
+    objects: list[SceneObject]
+    """Objects to localise."""
+    gt: dict[str, dict[str, np.ndarray]] | None = None
+    """Ground truth: camera-from-part 4x4 by object and part name, when known."""
+    depth_scale: float = 0.001
+    """Metres per unit of the uint16 depth.png."""

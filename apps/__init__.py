@@ -1,0 +1,1 @@
+"""Command-line programs behind the ``wbp`` console script (installed as ``wbp.apps``)."""
