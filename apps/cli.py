@@ -1,15 +1,87 @@
-"""The ``wbp`` console script."""
+"""The ``wbp`` console script: ``wbp demo``, ``wbp localize``, ``wbp synth``, ``wbp bench``.
+
+Bad input (a malformed scene folder, URDF or mesh) raises ``wbp.WbpError``; the CLI prints it on one line
+and exits with code 2, without a traceback.
+"""
+
+from __future__ import annotations
 
 import argparse
 import sys
 
+from wbp.types import WbpError
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="wbp", description=__doc__)
-    parser.add_subparsers(dest="command")
-    parser.parse_args(argv)
-    parser.print_help()
-    return 0
+
+def _add_run_options(p: argparse.ArgumentParser, *, device_default: str | None = None) -> None:
+    p.add_argument("--device", default=device_default, help="Warp device, e.g. cuda:0 or cpu (default: cuda when present)")
+    p.add_argument("--particles", type=int, default=None, help="particles per part (default: 300, fewer on cpu)")
+    p.add_argument("--iterations", type=int, default=None, help="NBP iterations (default: 100, fewer on cpu)")
+    p.add_argument("--seed", type=int, default=0, help="random seed")
+    p.add_argument(
+        "--method",
+        default="MP+RGB-D",
+        choices=["MP+RGB-D", "MP+RGB", "MP+RGB-D+Aug", "Parts-PF"],
+        help="solver variant (ablation switches)",
+    )
+    p.add_argument("--profile", action="store_true", help="print the per-stage time breakdown of an iteration")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="wbp",
+        description="GPU nonparametric belief propagation for articulated tools in RGB-D (NVIDIA Warp).",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser("demo", help="synthesise a cluttered eight-tool scene, localise every tool, write demo.rrd")
+    _add_run_options(p)
+    p.add_argument("--out", default="demo.rrd", help="Rerun trace to write (default: demo.rrd)")
+    p.add_argument("--no-trace", action="store_true", help="do not write a Rerun trace")
+
+    p = sub.add_parser("localize", help="localise the objects of a scene folder, write OUT/estimate.json")
+    p.add_argument("scene", help="scene folder (DESIGN.md format)")
+    p.add_argument("--out", required=True, help="output folder")
+    _add_run_options(p)
+    p.add_argument("--trace", action="store_true", help="write OUT/trace.rrd (Rerun)")
+
+    try:
+        from wbp.apps.synth_cmd import add_synth_parser
+    except ImportError:  # pragma: no cover - only while the synth command is absent
+        add_synth_parser = None
+    if add_synth_parser is not None:
+        add_synth_parser(sub)
+
+    try:
+        from wbp.apps.bench_cmd import add_bench_parser
+    except ImportError:  # pragma: no cover
+        add_bench_parser = None
+    if add_bench_parser is not None:
+        add_bench_parser(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 0
+    try:
+        if args.command == "demo":
+            from wbp.apps.localize_cmd import run_demo
+
+            return run_demo(args)
+        if args.command == "localize":
+            from wbp.apps.localize_cmd import run_localize
+
+            return run_localize(args)
+        return args.func(args)
+    except WbpError as e:
+        print(f"wbp {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"wbp {args.command}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":
