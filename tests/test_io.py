@@ -1,0 +1,591 @@
+"""Tests of wbp.io: URDF loading (structure, geometry, FK vs yourdfpy, errors) and scene folders."""
+
+import json
+import re
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+import yourdfpy
+
+from wbp.io import (
+    load_object,
+    load_scene_models,
+    quantize_depth,
+    quantize_heatmap,
+    read_scene,
+    validate_scene,
+    write_scene,
+)
+from wbp.model import axis_angle_matrix
+from wbp.types import Frame, JointType, ModelError, Scene, SceneError, SceneObject
+
+DATA = Path(__file__).parent / "data"
+ARTICULATED = DATA / "articulated.urdf"
+TWO_BRANCHES = DATA / "two_branches.urdf"
+
+
+def _rpy(xyz, rpy):
+    """URDF <origin> as a 4x4 (fixed-axis roll, pitch, yaw), written independently of yourdfpy."""
+    r, p, y = rpy
+    T = np.eye(4)
+    T[:3, :3] = (
+        axis_angle_matrix([0, 0, 1], y) @ axis_angle_matrix([0, 1, 0], p) @ axis_angle_matrix([1, 0, 0], r)
+    )
+    T[:3, 3] = xyz
+    return T
+
+
+def _random_pose(rng):
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    T = np.eye(4)
+    T[:3, :3] = q * np.sign(np.linalg.det(q))
+    T[:3, 3] = rng.uniform(-1, 1, 3)
+    return T
+
+
+def _write_urdf(tmp_path, body, name="robot.urdf"):
+    path = tmp_path / name
+    path.write_text(f'<?xml version="1.0"?>\n<robot name="t">\n{body}\n</robot>\n')
+    return path
+
+
+BOX_LINK = '<link name="{}"><visual><geometry><box size="0.01 0.02 0.03"/></geometry></visual></link>'
+
+
+# ---------------------------------------------------------------------------------------------------------
+# load_object: structure and geometry
+# ---------------------------------------------------------------------------------------------------------
+
+
+def test_structure_of_folded_model():
+    """Parts are the links with geometry (root first), folded joints keep the moving joint's name and type."""
+    m = load_object(ARTICULATED, n_points=50)
+    assert m.name == "fixture_tool"
+    assert m.part_names == ["base", "arm", "slider", "wheel", "cap"]
+    joints = {j.name: j for j in m.joints}
+    assert set(joints) == {"hinge", "slide", "spin", "cap_joint"}
+    idx = m.part_index
+    expected = {
+        "hinge": (JointType.REVOLUTE, "base", "arm"),
+        "slide": (JointType.PRISMATIC, "arm", "slider"),
+        "spin": (JointType.CONTINUOUS, "base", "wheel"),
+        "cap_joint": (JointType.FIXED, "base", "cap"),
+    }
+    for name, (jtype, parent, child) in expected.items():
+        assert (joints[name].type, joints[name].parent, joints[name].child) == (
+            jtype,
+            idx(parent),
+            idx(child),
+        )
+    placed = {m.root}
+    for j in m.joints:
+        assert j.parent in placed, "a joint's parent part must come before its child"
+        placed.add(j.child)
+    np.testing.assert_allclose(m.root_offset, _rpy([0.1, -0.2, 0.3], [0.3, -0.2, 0.5]), atol=1e-12)
+    # Folding: the fixed joint before 'slide' enters its origin, the one after 'spin' its child_offset.
+    np.testing.assert_allclose(
+        joints["slide"].origin,
+        _rpy([0.06, 0, 0.01], [-0.4, 0.1, 0.7]) @ _rpy([0.01, 0.02, 0], [0.5, 0, -0.2]),
+        atol=1e-12,
+    )
+    np.testing.assert_allclose(joints["slide"].child_offset, np.eye(4), atol=0)
+    np.testing.assert_allclose(
+        joints["spin"].origin, _rpy([-0.03, 0.02, 0.01], [1.0, -0.5, 0.25]), atol=1e-12
+    )
+    np.testing.assert_allclose(
+        joints["spin"].child_offset, _rpy([0.02, 0, -0.01], [0.3, 0.6, -0.9]), atol=1e-12
+    )
+
+
+def test_joint_axes_and_limits():
+    """Axes are normalised; limits come from <limit>, continuous takes [-pi, pi] and fixed [0, 0]."""
+    joints = {j.name: j for j in load_object(ARTICULATED, n_points=10).joints}
+    np.testing.assert_allclose(joints["hinge"].axis, np.array([0.3, -1, 2]) / np.linalg.norm([0.3, -1, 2]))
+    np.testing.assert_allclose(joints["spin"].axis, [0, 1, 0])
+    np.testing.assert_allclose(joints["slide"].axis, [0.6, 0, 0.8])
+    assert (joints["hinge"].lower, joints["hinge"].upper) == (-0.8, 1.2)
+    assert (joints["slide"].lower, joints["slide"].upper) == (-0.01, 0.05)
+    assert (joints["spin"].lower, joints["spin"].upper) == (-np.pi, np.pi)
+    assert (joints["cap_joint"].lower, joints["cap_joint"].upper) == (0.0, 0.0)
+
+
+def test_prismatic_non_unit_axis_moves_by_joint_value(tmp_path):
+    """A prismatic joint with axis (0, 0, 2) moves its child by q metres along z (the axis is normalised)."""
+    path = _write_urdf(
+        tmp_path,
+        BOX_LINK.format("a")
+        + BOX_LINK.format("b")
+        + '<joint name="p" type="prismatic"><parent link="a"/><child link="b"/><axis xyz="0 0 2"/>'
+        '<limit lower="0" upper="1"/></joint>',
+    )
+    poses = load_object(path, n_points=10).part_poses(np.eye(4), {"p": 0.25})
+    np.testing.assert_allclose(poses["b"][:3, 3], [0, 0, 0.25], atol=1e-15)
+
+
+@pytest.mark.parametrize("urdf", [ARTICULATED, TWO_BRANCHES], ids=lambda p: p.stem)
+def test_forward_kinematics_matches_yourdfpy(urdf, rng):
+    """part_poses equals yourdfpy's forward kinematics on random joint values and random base poses."""
+    model = load_object(urdf, n_points=10)
+    ref = yourdfpy.URDF.load(str(urdf), build_scene_graph=True, load_meshes=False)
+    for _ in range(20):
+        q = model.random_joint_values(rng)
+        base = _random_pose(rng)
+        ref.update_cfg(q)
+        ours = model.part_poses(base, q)
+        for name, pose in ours.items():
+            expected = base @ ref.get_transform(frame_to=name, frame_from=ref.base_link)
+            np.testing.assert_allclose(pose, expected, atol=1e-12, err_msg=f"part {name}, q={q}")
+
+
+def test_mesh_scale_origin_and_primitives():
+    """Mesh files get <mesh scale> then the visual <origin>; primitives take their URDF sizes."""
+    m = load_object(ARTICULATED, n_points=10)
+    arm = m.parts[m.part_index("arm")]
+    tetra = np.array([[0, 0, 0], [0.02, 0, 0], [0, 0.02, 0], [0, 0, 0.02]]) * [0.5, 1, 2]
+    T = _rpy([0.08, 0, 0], [0.1, 0.2, 0.3])
+    expected = tetra @ T[:3, :3].T + T[:3, 3]
+    # Every transformed tetrahedron corner is a vertex of the merged arm mesh.
+    d = np.linalg.norm(arm.mesh.vertices[None] - expected[:, None], axis=2).min(axis=1)
+    np.testing.assert_allclose(d, 0, atol=1e-12)
+    # The cylinder along x (rotated z axis), radius 0.01, length 0.08 starting at x = 0.
+    assert arm.bbox[0, 0] == pytest.approx(0.0, abs=1e-9)
+    np.testing.assert_allclose(arm.bbox[0, 1:], [-0.01, -0.01], atol=1e-9)
+    slider = m.parts[m.part_index("slider")]
+    np.testing.assert_allclose(slider.center, [0, 0, 0.005], atol=1e-12)
+    assert slider.radius == pytest.approx(0.008, rel=1e-9)
+
+
+def test_collision_fallback_package_path_and_collada_units():
+    """A link without visuals uses its collision mesh (package://); COLLADA <unit meter> scales the mesh."""
+    m = load_object(ARTICULATED, n_points=10)
+    wheel = m.parts[m.part_index("wheel")]
+    stl = trimesh.load(DATA / "meshes" / "wedge.stl", force="mesh")
+    T = _rpy([0.001, 0.002, 0.003], [0, 0, 0.5])
+    expected = np.asarray(stl.vertices) @ T[:3, :3].T + T[:3, 3]
+    np.testing.assert_allclose(np.sort(wheel.mesh.vertices, axis=0), np.sort(expected, axis=0), atol=1e-12)
+    cap = m.parts[m.part_index("cap")]
+    np.testing.assert_allclose(cap.bbox, [[-0.01, -0.02, -0.03], [0.01, 0.02, 0.03]], atol=1e-12)
+
+
+def test_samples_bounding_sphere_and_bbox():
+    """Sample points lie on the surface, are seeded, and the sphere and AABB contain every vertex tightly."""
+    a = load_object(ARTICULATED, n_points=200, seed=3)
+    b = load_object(ARTICULATED, n_points=200, seed=3)
+    c = load_object(ARTICULATED, n_points=200, seed=4)
+    for pa, pb, pc in zip(a.parts, b.parts, c.parts, strict=True):
+        assert pa.points.shape == (200, 3)
+        np.testing.assert_array_equal(pa.points, pb.points)
+        assert not np.allclose(pa.points, pc.points)
+        _, dist, _ = trimesh.proximity.closest_point(pa.mesh, pa.points)
+        np.testing.assert_allclose(dist, 0, atol=1e-9)
+        v = pa.mesh.vertices
+        np.testing.assert_allclose(pa.bbox, [v.min(axis=0), v.max(axis=0)], atol=0)
+        r = np.linalg.norm(v - pa.center, axis=1)
+        assert r.max() <= pa.radius + 1e-15
+        assert r.max() == pytest.approx(pa.radius, rel=1e-12)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# load_object: errors
+# ---------------------------------------------------------------------------------------------------------
+
+
+def test_missing_urdf(tmp_path):
+    """A missing URDF raises ModelError naming the file."""
+    path = tmp_path / "nope.urdf"
+    with pytest.raises(ModelError, match=re.escape(str(path)) + ".*not found"):
+        load_object(path)
+
+
+@pytest.mark.parametrize(
+    ("text", "what"),
+    [
+        ('<robot name="t"><link name="a"></robot>', "malformed XML"),
+        ('<robot name="t"><link/></robot>', "malformed URDF"),
+        ('<model name="t"><link name="a"/></model>', "not <robot>"),
+    ],
+)
+def test_malformed_urdf(tmp_path, text, what):
+    """Malformed XML, a link without a name and a wrong root element raise ModelError naming the file."""
+    path = tmp_path / "bad.urdf"
+    path.write_text(text)
+    with pytest.raises(ModelError, match=re.escape(str(path)) + ".*" + what):
+        load_object(path)
+
+
+def test_missing_mesh_names_mesh_and_link(tmp_path):
+    """A missing mesh file raises ModelError naming the URDF, the mesh filename and the link."""
+    path = _write_urdf(
+        tmp_path,
+        '<link name="handle"><visual><geometry><mesh filename="meshes/gone.stl"/></geometry></visual></link>',
+    )
+    with pytest.raises(ModelError, match=re.escape(str(path)) + ".*meshes/gone.stl.*'handle'"):
+        load_object(path)
+
+
+@pytest.mark.parametrize("jtype", ["floating", "planar", "ball"])
+def test_unsupported_joint_type(tmp_path, jtype):
+    """floating, planar and unknown joint types raise ModelError naming the joint."""
+    path = _write_urdf(
+        tmp_path,
+        BOX_LINK.format("a") + BOX_LINK.format("b") + f'<joint name="odd_joint" type="{jtype}">'
+        '<parent link="a"/><child link="b"/></joint>',
+    )
+    with pytest.raises(ModelError, match=re.escape(str(path)) + f".*'odd_joint'.*{jtype}"):
+        load_object(path)
+
+
+def test_mesh_without_triangles(tmp_path):
+    """A mesh file with vertices but no faces raises ModelError naming the mesh and the link."""
+    (tmp_path / "points.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n")
+    path = _write_urdf(
+        tmp_path,
+        '<link name="cloud"><visual><geometry><mesh filename="points.obj"/></geometry></visual></link>',
+    )
+    with pytest.raises(ModelError, match=re.escape(str(path)) + ".*points.obj.*'cloud'.*no triangles"):
+        load_object(path)
+
+
+def test_no_link_with_geometry(tmp_path):
+    """A URDF whose links all lack geometry raises ModelError naming the file."""
+    path = _write_urdf(
+        tmp_path,
+        '<link name="a"/><link name="b"/>'
+        '<joint name="j" type="fixed"><parent link="a"/><child link="b"/></joint>',
+    )
+    with pytest.raises(ModelError, match=re.escape(str(path)) + ".*no link has geometry"):
+        load_object(path)
+
+
+@pytest.mark.parametrize("role", ["parent", "child"])
+def test_joint_with_missing_link(tmp_path, role):
+    """A joint naming a link that does not exist raises ModelError naming the joint and the link."""
+    links = {"parent": "a", "child": "b"}
+    links[role] = "ghost"
+    path = _write_urdf(
+        tmp_path,
+        BOX_LINK.format("a")
+        + BOX_LINK.format("b")
+        + f'<joint name="j1" type="fixed"><parent link="{links["parent"]}"/>'
+        f'<child link="{links["child"]}"/></joint>',
+    )
+    with pytest.raises(ModelError, match=re.escape(str(path)) + f".*'j1'.*{role}.*'ghost'"):
+        load_object(path)
+
+
+def test_two_moving_joints_through_geometryless_link(tmp_path):
+    """Two non-fixed joints between two parts (via a link without geometry) raise ModelError naming both."""
+    path = _write_urdf(
+        tmp_path,
+        BOX_LINK.format("a")
+        + '<link name="mid"/>'
+        + BOX_LINK.format("b")
+        + '<joint name="r1" type="continuous"><parent link="a"/><child link="mid"/></joint>'
+        '<joint name="r2" type="continuous"><parent link="mid"/><child link="b"/></joint>',
+    )
+    with pytest.raises(ModelError, match=re.escape(str(path)) + ".*'r1', 'r2'"):
+        load_object(path)
+
+
+@pytest.mark.parametrize(
+    ("body", "pattern"),
+    [
+        (BOX_LINK.format("a") + BOX_LINK.format("b"), "several root links"),
+        (
+            BOX_LINK.format("a")
+            + BOX_LINK.format("b")
+            + BOX_LINK.format("c")
+            + '<joint name="j1" type="fixed"><parent link="a"/><child link="c"/></joint>'
+            '<joint name="j2" type="fixed"><parent link="b"/><child link="c"/></joint>',
+            "'c' is the child of two joints",
+        ),
+        (
+            '<link name="world"/>'
+            + BOX_LINK.format("a")
+            + '<joint name="slider" type="continuous"><parent link="world"/><child link="a"/></joint>',
+            "fixed joints only.*'slider'",
+        ),
+        (
+            BOX_LINK.format("a")
+            + BOX_LINK.format("b")
+            + '<joint name="hinge" type="revolute"><parent link="a"/><child link="b"/></joint>',
+            "'hinge' .*no <limit>",
+        ),
+    ],
+    ids=["two-roots", "two-parents", "moving-root", "no-limit"],
+)
+def test_bad_link_tree(tmp_path, body, pattern):
+    """A URDF that is not one tree, has a moving root or a revolute joint without limits raises ModelError."""
+    path = _write_urdf(tmp_path, body)
+    with pytest.raises(ModelError, match=re.escape(str(path)) + ".*" + pattern):
+        load_object(path)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Scene folders
+# ---------------------------------------------------------------------------------------------------------
+
+
+def _random_scene(rng, folder, W=64, H=48):
+    """A random scene with two objects: one URDF copied inside the scene folder, one outside (absolute)."""
+    (folder / "models").mkdir(parents=True)
+    inside = folder / "models" / "two_branches.urdf"
+    shutil.copy(TWO_BRANCHES, inside)
+    K = np.array(
+        [[rng.uniform(50, 80), 0.0, W / 2 + rng.normal()], [0.0, rng.uniform(50, 80), H / 2], [0, 0, 1]]
+    )
+    depth = rng.uniform(0.2, 2.0, (H, W)).astype(np.float32)
+    depth[rng.random((H, W)) < 0.1] = 0.0
+    heat = {
+        "tool": {p: rng.random((H, W)).astype(np.float32) for p in ("base", "arm", "slider")},
+        "clamp": {"body": rng.random((H, W)).astype(np.float32)},
+    }
+    heat["tool"]["base"][0, :2] = [0.0, 1.0]  # both ends of the range
+    frame = Frame(rgb=rng.integers(0, 256, (H, W, 3), dtype=np.uint8), depth=depth, K=K, heatmaps=heat)
+    gt = {"tool": {"base": _random_pose(rng), "arm": _random_pose(rng)}, "clamp": {"jaw": _random_pose(rng)}}
+    objects = [SceneObject("tool", str(ARTICULATED)), SceneObject("clamp", str(inside))]
+    return Scene(frame=frame, objects=objects, gt=gt, depth_scale=0.0005)
+
+
+def test_scene_round_trip(tmp_path, rng):
+    """write then read gives identical rgb, K and gt, quantised depth and heatmaps, and stable PNG bytes."""
+    scene = _random_scene(rng, tmp_path / "a")
+    write_scene(tmp_path / "a", scene)
+    back = read_scene(tmp_path / "a")
+    f, g = scene.frame, back.frame
+    np.testing.assert_array_equal(g.rgb, f.rgb)
+    assert g.rgb.dtype == np.uint8 and g.depth.dtype == np.float32
+    np.testing.assert_array_equal(g.K, f.K)
+    np.testing.assert_array_equal(g.depth, quantize_depth(f.depth, scene.depth_scale))
+    np.testing.assert_allclose(g.depth, f.depth, atol=scene.depth_scale / 2 + 1e-6)
+    assert set(g.heatmaps) == set(f.heatmaps)
+    for obj, parts in f.heatmaps.items():
+        assert set(g.heatmaps[obj]) == set(parts)
+        for part, h in parts.items():
+            np.testing.assert_array_equal(g.heatmaps[obj][part], quantize_heatmap(h))
+            np.testing.assert_allclose(g.heatmaps[obj][part], h, atol=0.5 / 255 + 1e-7)
+    assert back.depth_scale == scene.depth_scale
+    assert [(o.name, Path(o.urdf)) for o in back.objects] == [
+        ("tool", ARTICULATED.absolute()),
+        ("clamp", (tmp_path / "a" / "models" / "two_branches.urdf").absolute()),
+    ]
+    for obj, parts in scene.gt.items():
+        for part, T in parts.items():
+            np.testing.assert_array_equal(back.gt[obj][part], T)
+    entries = json.loads((tmp_path / "a" / "objects.json").read_text())
+    assert entries[1]["urdf"] == "models/two_branches.urdf"
+    assert Path(entries[0]["urdf"]).is_absolute()
+    # write(read(write(x))) == write(x), byte for byte in the images.
+    write_scene(tmp_path / "b", back)
+    files = [p.relative_to(tmp_path / "a") for p in (tmp_path / "a").rglob("*.png")]
+    assert len(files) == 6
+    for rel in files:
+        assert (tmp_path / "a" / rel).read_bytes() == (tmp_path / "b" / rel).read_bytes(), rel
+
+
+def test_rewrite_removes_stale_scene_files(tmp_path, rng):
+    """Writing a scene over an older one removes heatmaps and gt.json the new scene does not have."""
+    scene = _random_scene(rng, tmp_path)
+    write_scene(tmp_path, scene)
+    del scene.frame.heatmaps["clamp"]
+    scene.gt = None
+    write_scene(tmp_path, scene)
+    back = read_scene(tmp_path)
+    assert set(back.frame.heatmaps) == {"tool"} and back.gt is None
+
+
+def test_quantize_known_values():
+    """quantize_depth rounds to multiples of depth_scale, quantize_heatmap to multiples of 1/255."""
+    d = np.array([[0.0, 0.0012, 0.0016, 1.2344]], dtype=np.float32)
+    np.testing.assert_allclose(quantize_depth(d, 0.001), [[0.0, 0.001, 0.002, 1.234]], rtol=1e-7)
+    h = np.array([0.0, 0.3 / 255, 0.7 / 255, 1.0])
+    np.testing.assert_allclose(quantize_heatmap(h), [0.0, 0.0, 1 / 255, 1.0], rtol=1e-7)
+
+
+def test_load_scene_models_and_validate(tmp_path, rng):
+    """Scene models load by object name; a heatmap or gt part the URDF lacks raises SceneError naming it."""
+    scene = _random_scene(rng, tmp_path)
+    write_scene(tmp_path, scene)
+    scene = read_scene(tmp_path)
+    models = load_scene_models(scene, n_points=10)
+    assert models["tool"].part_names[0] == "base" and models["clamp"].part_names == ["body", "jaw"]
+    validate_scene(scene, models, tmp_path)
+    scene.frame.heatmaps["clamp"]["handle"] = np.zeros((48, 64), np.float32)
+    file = tmp_path / "heatmaps" / "clamp" / "handle.png"
+    with pytest.raises(SceneError, match=re.escape(str(file)) + ".*'handle'.*body, jaw"):
+        validate_scene(scene, models, tmp_path)
+    del scene.frame.heatmaps["clamp"]["handle"]
+    scene.gt["tool"]["blade"] = np.eye(4)
+    with pytest.raises(SceneError, match=re.escape(str(tmp_path / "gt.json")) + ".*'blade'"):
+        validate_scene(scene, models, tmp_path)
+
+
+@pytest.fixture
+def scene_dir(tmp_path, rng):
+    """A valid scene folder on disk."""
+    folder = tmp_path / "scene"
+    write_scene(folder, _random_scene(rng, folder))
+    return folder
+
+
+def _edit_json(file, edit):
+    data = json.loads(file.read_text())
+    data = edit(data) or data
+    file.write_text(json.dumps(data))
+
+
+def test_read_missing_folder(tmp_path):
+    """A missing scene folder raises SceneError naming it."""
+    with pytest.raises(SceneError, match=re.escape(str(tmp_path / "nope")) + ".*not found"):
+        read_scene(tmp_path / "nope")
+
+
+@pytest.mark.parametrize("name", ["camera.json", "rgb.png", "depth.png", "objects.json"])
+def test_read_missing_required_file(scene_dir, name):
+    """A missing required file raises SceneError naming it."""
+    (scene_dir / name).unlink()
+    with pytest.raises(SceneError, match=re.escape(str(scene_dir / name)) + ".*missing"):
+        read_scene(scene_dir)
+
+
+@pytest.mark.parametrize("name", ["rgb.png", "depth.png", "heatmaps/tool/arm.png"])
+def test_read_unreadable_image(scene_dir, name):
+    """An image file that is not an image raises SceneError naming it."""
+    (scene_dir / name).write_bytes(b"not a png")
+    with pytest.raises(SceneError, match=re.escape(str(scene_dir / name)) + ".*unreadable"):
+        read_scene(scene_dir)
+
+
+@pytest.mark.parametrize("name", ["rgb.png", "depth.png", "heatmaps/clamp/body.png"])
+def test_read_wrong_image_size(scene_dir, name):
+    """An image whose size differs from camera.json raises SceneError naming it."""
+    import cv2
+
+    image = cv2.imread(str(scene_dir / name), cv2.IMREAD_UNCHANGED)
+    cv2.imwrite(str(scene_dir / name), image[:, :-1])
+    with pytest.raises(SceneError, match=re.escape(str(scene_dir / name)) + ".*63x48.*64x48"):
+        read_scene(scene_dir)
+
+
+def test_read_depth_wrong_type(scene_dir):
+    """An 8-bit depth.png raises SceneError naming it."""
+    import cv2
+
+    cv2.imwrite(str(scene_dir / "depth.png"), np.zeros((48, 64), np.uint8))
+    with pytest.raises(SceneError, match=re.escape(str(scene_dir / "depth.png")) + ".*16-bit"):
+        read_scene(scene_dir)
+
+
+@pytest.mark.parametrize(
+    "K",
+    [
+        [[60, 0, 32], [0, 60, 24]],
+        [[60, 0, 32, 0], [0, 60, 24, 0], [0, 0, 1, 0]],
+        [[-60, 0, 32], [0, 60, 24], [0, 0, 1]],
+        [[60, 0, 32], [0, 0, 24], [0, 0, 1]],
+        [[60, 0, 32], [0, 60, 24], [0, 0, 2]],
+        [[60, 0, 32], [0, 60, 24], [0.1, 0, 1]],
+        "K",
+    ],
+)
+def test_read_bad_K(scene_dir, K):
+    """A K that is not a 3x3 pinhole matrix raises SceneError naming camera.json."""
+    _edit_json(scene_dir / "camera.json", lambda c: c.update(K=K))
+    with pytest.raises(SceneError, match=re.escape(str(scene_dir / "camera.json")) + ".*K"):
+        read_scene(scene_dir)
+
+
+@pytest.mark.parametrize("scale", [0, -0.001, "1mm"])
+def test_read_bad_depth_scale(scene_dir, scale):
+    """A depth_scale that is not a positive number raises SceneError naming camera.json."""
+    _edit_json(scene_dir / "camera.json", lambda c: c.update(depth_scale=scale))
+    with pytest.raises(SceneError, match=re.escape(str(scene_dir / "camera.json")) + ".*depth_scale"):
+        read_scene(scene_dir)
+
+
+@pytest.mark.parametrize(
+    "objects",
+    [{"name": "tool"}, [{"name": "tool"}], [{"urdf": "x.urdf"}], [{"name": "a/b", "urdf": "x.urdf"}], "{"],
+    ids=["not-list", "no-urdf", "no-name", "bad-name", "bad-json"],
+)
+def test_read_malformed_objects(scene_dir, objects):
+    """A malformed objects.json raises SceneError naming it."""
+    file = scene_dir / "objects.json"
+    file.write_text(objects if isinstance(objects, str) else json.dumps(objects))
+    with pytest.raises(SceneError, match=re.escape(str(file))):
+        read_scene(scene_dir)
+
+
+def test_read_missing_object_urdf(scene_dir):
+    """An object whose URDF does not exist raises SceneError naming objects.json, the object and the path."""
+    _edit_json(scene_dir / "objects.json", lambda o: o[1].update(urdf="models/lost.urdf"))
+    pattern = (
+        re.escape(str(scene_dir / "objects.json"))
+        + ".*'clamp'.*"
+        + re.escape(str(scene_dir / "models/lost.urdf"))
+    )
+    with pytest.raises(SceneError, match=pattern):
+        read_scene(scene_dir)
+
+
+@pytest.mark.parametrize(
+    "T", [np.eye(3).tolist(), np.eye(4)[:3].tolist(), np.eye(4).T.tolist() + [[0] * 4], "x"]
+)
+def test_read_gt_not_4x4(scene_dir, T):
+    """A gt.json pose that is not a 4x4 matrix raises SceneError naming gt.json and the part."""
+    _edit_json(scene_dir / "gt.json", lambda g: g["tool"].update(arm=T))
+    with pytest.raises(SceneError, match=re.escape(str(scene_dir / "gt.json")) + ".*tool/arm"):
+        read_scene(scene_dir)
+
+
+def test_read_heatmaps_of_unknown_object(scene_dir):
+    """A heatmap folder of an object objects.json does not list raises SceneError naming the folder."""
+    shutil.copytree(scene_dir / "heatmaps" / "clamp", scene_dir / "heatmaps" / "stranger")
+    with pytest.raises(SceneError, match=re.escape(str(scene_dir / "heatmaps" / "stranger"))):
+        read_scene(scene_dir)
+
+
+def _bad_depth(value):
+    def edit(scene):
+        scene.frame.depth[3, 4] = value
+
+    return edit
+
+
+def _edit_heat(value):
+    def edit(scene):
+        scene.frame.heatmaps["tool"]["arm"][5, 6] = value
+
+    return edit
+
+
+@pytest.mark.parametrize(
+    ("edit", "file", "pattern"),
+    [
+        (_bad_depth(np.nan), "depth.png", "NaN"),
+        (_bad_depth(-0.1), "depth.png", "negative"),
+        (_bad_depth(100.0), "depth.png", "uint16 range"),
+        (_edit_heat(1.5), "heatmaps/tool/arm.png", r"\[0, 1\]"),
+        (_edit_heat(-0.01), "heatmaps/tool/arm.png", r"\[0, 1\]"),
+        (_edit_heat(np.nan), "heatmaps/tool/arm.png", r"\[0, 1\]"),
+        (lambda s: setattr(s, "depth_scale", 0.0), "camera.json", "depth_scale"),
+        (lambda s: setattr(s.frame, "K", np.eye(4)), "camera.json", "K"),
+        (lambda s: setattr(s.frame, "rgb", s.frame.rgb[:, :-1]), "depth.png", "shape"),
+        (lambda s: setattr(s.frame, "rgb", s.frame.rgb.astype(np.float32)), "rgb.png", "uint8"),
+        (lambda s: s.frame.heatmaps["tool"].update(arm=np.zeros((4, 4))), "heatmaps/tool/arm.png", "shape"),
+        (lambda s: s.gt["tool"].update(arm=np.eye(3)), "gt.json", "4x4"),
+        (lambda s: s.objects.append(SceneObject("tool", "x.urdf")), "objects.json", "unique"),
+        (lambda s: s.frame.heatmaps.update(ghost={}), "heatmaps/ghost", "not in the scene"),
+    ],
+)
+def test_write_rejects_invalid_scene(tmp_path, rng, edit, file, pattern):
+    """write_scene raises SceneError naming the file an invalid value would go to, and writes nothing."""
+    folder = tmp_path / "out"
+    scene = _random_scene(rng, tmp_path / "src")
+    edit(scene)
+    with pytest.raises(SceneError, match=re.escape(str(folder / file)) + ".*" + pattern):
+        write_scene(folder, scene)
+    assert not folder.exists()
