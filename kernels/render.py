@@ -54,7 +54,7 @@ def cast_ray_mesh(mesh: wp.uint64, pose: wp.transform, d: wp.vec3, t_max: float)
     q = wp.mesh_query_ray(mesh, origin, wp.transform_vector(inv, d), t_max)
     t = t_max
     n = wp.vec3(0.0)
-    face = int(-1)
+    face = wp.int32(-1)
     if q.result and q.t < t_max:
         t = q.t
         n = wp.transform_vector(pose, q.normal)
@@ -71,6 +71,7 @@ def make_render_kernel(cull: bool):
     camera (0 = none).
     """
 
+    @wp.kernel(enable_backward=False, module="unique")
     def render_rgbd(
         # Data in:
         mesh_ids: wp.array(dtype=wp.uint64),
@@ -89,13 +90,14 @@ def make_render_kernel(cull: bool):
         row, col = wp.tid()
         d = pixel_ray(float(col) + 0.5, float(row) + 0.5, fx, fy, cx, cy)
         t_best = NO_HIT_T
-        label = int(-1)
+        label = wp.int32(-1)
         n_best = wp.vec3(0.0)
         for k in range(mesh_ids.shape[0]):
             pose = poses[k]
             skip = False
             if wp.static(cull):
-                skip = ray_misses_sphere(wp.transform_point(pose, sphere_centres[k]), sphere_radii[k], d, t_best)
+                centre = wp.transform_point(pose, sphere_centres[k])
+                skip = ray_misses_sphere(centre, sphere_radii[k], d, t_best)
             if not skip:
                 t, n, face = cast_ray_mesh(mesh_ids[k], pose, d, t_best)
                 if face >= 0:
@@ -111,5 +113,4 @@ def make_render_kernel(cull: bool):
         label_out[row, col] = label
         normal_out[row, col] = n_best
 
-    render_rgbd.__name__ = f"render_rgbd_{'cull' if cull else 'nocull'}"
-    return wp.kernel(render_rgbd, key=render_rgbd.__name__, module="unique")
+    return render_rgbd
