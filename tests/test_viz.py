@@ -1,0 +1,293 @@
+"""Tests of the Rerun trace observer: record a fake solver run, read the .rrd back and check what it holds."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+from collections import defaultdict
+
+import numpy as np
+import pytest
+import rerun as rr
+import trimesh
+from matplotlib import colormaps
+
+from wbp.model import Joint, ObjectModel, Part
+from wbp.types import Config, Frame, JointType
+from wbp.viz import RerunObserver, select_particles, weight_colors
+
+W, H = 32, 24
+K = np.array([[30.0, 0.0, 16.0], [0.0, 30.0, 12.0], [0.0, 0.0, 1.0]])
+CENTRES = np.array([[-0.15, 0.0, 0.5], [0.0, 0.0, 0.5], [0.15, 0.0, 0.5]])
+"""Camera-frame centre of each global part's estimate: 9 px apart in the 32 x 24 image."""
+
+
+def _part(name: str, extents: tuple[float, float, float], rng: np.random.Generator) -> Part:
+    mesh = trimesh.creation.box(extents=extents)
+    points = np.asarray(mesh.sample(50, seed=int(rng.integers(1 << 30))), dtype=np.float64)
+    return Part(
+        name=name,
+        mesh=mesh,
+        points=points,
+        center=np.zeros(3),
+        radius=float(np.linalg.norm(extents) / 2),
+        bbox=np.asarray(mesh.bounds, dtype=np.float64),
+    )
+
+
+def _random_rotations(n: int, rng: np.random.Generator) -> np.ndarray:
+    q, r = np.linalg.qr(rng.normal(size=(n, 3, 3)))
+    q = q * np.sign(np.diagonal(r, axis1=1, axis2=2))[:, None, :]
+    q[np.linalg.det(q) < 0, :, 0] *= -1.0
+    return q
+
+
+@dataclasses.dataclass
+class FakeSnapshot:
+    """The fields of wbp.solver.Snapshot."""
+
+    iteration: int
+    poses: np.ndarray
+    log_w: np.ndarray
+    best: np.ndarray
+    best_log_w: np.ndarray
+    ess: np.ndarray
+
+
+class FakeSolver:
+    """The attributes of wbp.solver.Solver that observers read, with random particles around fixed centres."""
+
+    def __init__(self, n_particles: int, rng: np.random.Generator) -> None:
+        self.rng = rng
+        clamp = ObjectModel(
+            name="clamp",
+            parts=[_part("bar", (0.06, 0.04, 0.04), rng), _part("jaw", (0.05, 0.05, 0.03), rng)],
+            joints=[
+                Joint(
+                    name="hinge",
+                    type=JointType.REVOLUTE,
+                    parent=0,
+                    child=1,
+                    origin=np.eye(4),
+                    axis=np.array([0.0, 0.0, 1.0]),
+                    lower=-1.0,
+                    upper=1.0,
+                )
+            ],
+        )
+        hammer = ObjectModel(name="hammer", parts=[_part("head", (0.05, 0.05, 0.05), rng)], joints=[])
+        self.models = [clamp, hammer]
+        self.object_names = ["clamp_1", "hammer_1"]
+        self.part_names = ["bar", "jaw", "head"]
+        self.part_object = np.array([0, 0, 1])
+        self.part_meshes = [p.mesh for m in self.models for p in m.parts]
+        self.config = Config(n_particles=n_particles)
+        self.device = "cpu"
+        heat = {n: rng.uniform(0.0, 1.0, size=(H, W)).astype(np.float32) for n in self.part_names}
+        self.frame = Frame(
+            rgb=rng.integers(0, 256, size=(H, W, 3), dtype=np.uint8),
+            depth=rng.uniform(0.4, 0.6, size=(H, W)).astype(np.float32),
+            K=K.copy(),
+            heatmaps={
+                "clamp_1": {"bar": heat["bar"], "jaw": heat["jaw"]},
+                "hammer_1": {"head": heat["head"]},
+            },
+        )
+        self.iteration = 0
+        self.history: dict[int, FakeSnapshot] = {}
+        self._snap = self._random_snapshot()
+
+    def _random_snapshot(self) -> FakeSnapshot:
+        p, n = len(self.part_names), self.config.n_particles
+        poses = np.tile(np.eye(4), (p, n, 1, 1))
+        poses[:, :, :3, :3] = _random_rotations(p * n, self.rng).reshape(p, n, 3, 3)
+        poses[:, :, :3, 3] = CENTRES[:, None, :] + self.rng.normal(scale=0.005, size=(p, n, 3))
+        log_w = self.rng.normal(scale=5.0, size=(p, n))
+        arg = log_w.argmax(axis=1)
+        return FakeSnapshot(
+            iteration=self.iteration,
+            poses=poses,
+            log_w=log_w,
+            best=poses[np.arange(p), arg].copy(),
+            best_log_w=log_w[np.arange(p), arg].copy(),
+            ess=self.rng.uniform(1.0, n, size=p),
+        )
+
+    def snapshot(self) -> FakeSnapshot:
+        return self._snap
+
+    def step(self) -> None:
+        self.iteration += 1
+        self._snap = self._random_snapshot()
+
+    def run(self, iterations: int, callback=None) -> None:
+        for it in range(iterations):
+            t0 = time.perf_counter()
+            self.step()
+            self.history[it] = self._snap
+            if callback is not None:
+                callback(self, it, 1e3 * (time.perf_counter() - t0) + it)
+
+
+def _gt(solver: FakeSolver, rng: np.random.Generator) -> dict[str, dict[str, np.ndarray]]:
+    gt: dict[str, dict[str, np.ndarray]] = {}
+    rot = _random_rotations(len(solver.part_names), rng)
+    for g, name in enumerate(solver.part_names):
+        pose = np.eye(4)
+        pose[:3, :3] = rot[g]
+        pose[:3, 3] = CENTRES[g] + rng.normal(scale=0.01, size=3)
+        gt.setdefault(solver.object_names[solver.part_object[g]], {})[name] = pose
+    return gt
+
+
+def _read(path) -> dict[str, list]:
+    """Chunks of the recording store of an .rrd, by entity path (no leading slash)."""
+    out: dict[str, list] = defaultdict(list)
+    for chunk in rr.chunk.RrdReader(path).store().stream():
+        out[chunk.entity_path.lstrip("/")].append(chunk)
+    return out
+
+
+def _rows(chunks: list, column: str) -> dict[int, object]:
+    """Value of ``column`` by iteration over the temporal chunks of one entity."""
+    rows: dict[int, object] = {}
+    for c in chunks:
+        rb = c.to_record_batch()
+        if column not in rb.schema.names:
+            continue
+        for it, value in zip(rb.column("iteration").to_pylist(), rb.column(column).to_pylist(), strict=True):
+            assert it not in rows, f"iteration {it} of {column} logged twice"
+            rows[it] = value
+    return rows
+
+
+def _record(tmp_path, rng, n_particles=300, iterations=7, every=2, max_points=50, with_gt=True, finish=True):
+    solver = FakeSolver(n_particles, rng)
+    gt = _gt(solver, rng) if with_gt else None
+    path = tmp_path / "trace.rrd"
+    obs = RerunObserver(path, solver, every=every, max_points=max_points, gt=gt)
+    solver.run(iterations, callback=obs)
+    if finish:
+        obs.finish(solver)
+    obs.close()
+    return solver, gt, obs, path
+
+
+PARTS = ["clamp_1/bar", "clamp_1/jaw", "hammer_1/head"]
+STATIC = ["world", "world/camera", "world/camera/rgb", "world/camera/depth"]
+STATIC += [f"world/camera/heatmaps/{k}" for k in PARTS]
+STATIC += [f"world/objects/{k}/mesh" for k in PARTS] + [f"world/gt/{k}" for k in PARTS]
+STATIC += [f"world/gt/{k}/mesh" for k in PARTS]
+TEMPORAL = ["world/camera/estimate_mask", "metrics/iteration_ms"]
+TEMPORAL += [f"world/objects/{k}" for k in PARTS] + [f"world/particles/{k}" for k in PARTS]
+TEMPORAL += [f"metrics/{k}/{m}" for k in PARTS for m in ("max_log_weight", "ess", "add_m")]
+
+
+def test_layout_timeline_and_static(tmp_path, rng):
+    """Every documented entity exists; static ones are static, the others lie on 'iteration' at 0, 2, 4, 6."""
+    _, _, obs, path = _record(tmp_path, rng)
+    chunks = _read(path)
+    missing = sorted(set(STATIC + TEMPORAL) - set(chunks))
+    assert not missing, f"entities missing from the recording: {missing}"
+    for e in STATIC:
+        assert all(c.is_static for c in chunks[e]), f"{e} has temporal data"
+    for e in TEMPORAL:
+        assert not any(c.is_static for c in chunks[e]), f"{e} has static data"
+        assert all("iteration" in c.timeline_names for c in chunks[e]), (
+            f"{e} is not on the iteration timeline"
+        )
+        its = [it for c in chunks[e] for it in c.to_record_batch().column("iteration").to_pylist()]
+        assert sorted(its) == [0, 2, 4, 6], f"{e} recorded at {sorted(its)}"
+    assert obs.recorded == [0, 2, 4, 6]
+    assert len(rr.chunk.RrdReader(path).blueprints()) == 1, "the default blueprint is missing"
+
+
+def test_logged_values_match_the_solver_state(tmp_path, rng):
+    """Particles are the top-weight ones (capped); transforms, scalars, ADD and the mask match references."""
+    max_points = 50
+    solver, gt, _, path = _record(tmp_path, rng, max_points=max_points)
+    chunks = _read(path)
+    top_color = (np.asarray(colormaps["viridis"](1.0)[:3]) * 255).round().astype(np.uint32)
+    for g, key in enumerate(PARTS):
+        points = _rows(chunks[f"world/particles/{key}"], "Points3D:positions")
+        colors = _rows(chunks[f"world/particles/{key}"], "Points3D:colors")
+        translation = _rows(chunks[f"world/objects/{key}"], "Transform3D:translation")
+        mat = _rows(chunks[f"world/objects/{key}"], "Transform3D:mat3x3")
+        max_lw = _rows(chunks[f"metrics/{key}/max_log_weight"], "Scalars:scalars")
+        ess = _rows(chunks[f"metrics/{key}/ess"], "Scalars:scalars")
+        add_m = _rows(chunks[f"metrics/{key}/add_m"], "Scalars:scalars")
+        obj, part = key.split("/")
+        model = solver.models[solver.part_object[g]]
+        pts = model.parts[model.part_index(part)].points
+        for it in (0, 2, 4, 6):
+            snap = solver.history[it]
+            got = np.asarray(points[it], dtype=np.float64)
+            assert got.shape == (max_points, 3)
+            top = np.argsort(-snap.log_w[g])[:max_points]
+            np.testing.assert_allclose(got, snap.poses[g, top, :3, 3], rtol=0, atol=1e-6)
+            # Packed RGBA: the highest weight is the top of the colormap.
+            assert colors[it][0] >> 8 == (top_color[0] << 16) | (top_color[1] << 8) | top_color[2]
+            np.testing.assert_allclose(translation[it][0], snap.best[g, :3, 3], atol=1e-6)
+            np.testing.assert_allclose(
+                np.asarray(mat[it][0]).reshape(3, 3, order="F"), snap.best[g, :3, :3], atol=1e-6
+            )
+            np.testing.assert_allclose(max_lw[it], [snap.best_log_w[g]], rtol=1e-12)
+            np.testing.assert_allclose(ess[it], [snap.ess[g]], rtol=1e-12)
+            a = pts @ gt[obj][part][:3, :3].T + gt[obj][part][:3, 3]
+            b = pts @ snap.best[g, :3, :3].T + snap.best[g, :3, 3]
+            np.testing.assert_allclose(add_m[it], [np.linalg.norm(a - b, axis=1).mean()], rtol=1e-9)
+
+    masks = _rows(chunks["world/camera/estimate_mask"], "SegmentationImage:buffer")
+    for it in (0, 2, 4, 6):
+        mask = np.asarray(masks[it], dtype=np.uint8).reshape(H, W)
+        best = solver.history[it].best
+        for g in range(len(PARTS)):
+            c = best[g, :3, 3]
+            u, v = K[0, 0] * c[0] / c[2] + K[0, 2], K[1, 1] * c[1] / c[2] + K[1, 2]
+            assert mask[int(v), int(u)] == g + 1, f"iteration {it}: part {g} missing at its centre pixel"
+        assert mask[0, 0] == 0 and set(np.unique(mask)) == {0, 1, 2, 3}
+
+
+def test_last_iteration_always_recorded(tmp_path, rng):
+    """With every=3 over 8 iterations the recorded set is {0, 3, 6, 7}; the context manager adds the last."""
+    _, _, obs, path = _record(tmp_path, rng, iterations=8, every=3, with_gt=False)
+    assert obs.recorded == [0, 3, 6, 7]
+    rows = _rows(_read(path)["world/particles/clamp_1/bar"], "Points3D:positions")
+    assert sorted(rows) == [0, 3, 6, 7]
+
+    solver = FakeSolver(20, rng)
+    with RerunObserver(tmp_path / "ctx.rrd", solver, every=4) as obs2:
+        solver.run(6, callback=obs2)
+    assert obs2.recorded == [0, 4, 5]
+    assert sorted(_rows(_read(tmp_path / "ctx.rrd")["metrics/iteration_ms"], "Scalars:scalars")) == [0, 4, 5]
+    with pytest.raises(RuntimeError):
+        obs2.log_iteration(solver, 9)
+    with pytest.raises(ValueError):
+        RerunObserver(tmp_path / "bad.rrd", solver, every=0)
+
+
+def test_file_size_of_a_large_run(tmp_path, rng):
+    """10,000 particles per part, max_points 200, 10 recorded iterations: file under 5 MB, points capped."""
+    _, _, obs, path = _record(tmp_path, rng, n_particles=10_000, iterations=10, every=1, max_points=200)
+    size = os.path.getsize(path)
+    print(f"trace of 10 iterations, 3 parts x 10000 particles, max_points 200: {size} bytes")
+    assert obs.recorded == list(range(10))
+    assert size < 5_000_000
+    rows = _rows(_read(path)["world/particles/hammer_1/head"], "Points3D:positions")
+    assert sorted(rows) == list(range(10)) and all(len(p) == 200 for p in rows.values())
+
+
+def test_select_particles_and_colors(rng):
+    """select_particles gives the top-k indices in weight order; weight_colors maps min/max to map ends."""
+    lw = rng.normal(size=1000)
+    lw[3] = -np.inf
+    np.testing.assert_array_equal(select_particles(lw, 10), np.argsort(-lw)[:10])
+    np.testing.assert_array_equal(select_particles(lw[:5], 10), np.argsort(-lw[:5], kind="stable"))
+    cmap = colormaps["viridis"]
+    ends = (np.asarray([cmap(0.0)[:3], cmap(1.0)[:3]]) * 255).round().astype(np.uint8)
+    c = weight_colors(lw)
+    np.testing.assert_array_equal(c[np.argmin(np.where(np.isfinite(lw), lw, np.inf))], ends[0])
+    np.testing.assert_array_equal(c[3], ends[0])
+    np.testing.assert_array_equal(c[np.argmax(lw)], ends[1])
+    np.testing.assert_array_equal(weight_colors(np.zeros(4)), np.tile(ends[1], (4, 1)))

@@ -1,0 +1,404 @@
+"""Rerun trace of a solver run: an observer that records particles, estimates and metrics to an ``.rrd`` file.
+
+The observer is never imported by the solver or the kernels (machines without rerun can still run them); the
+CLI imports it when a trace is asked for::
+
+    with RerunObserver("out/trace.rrd", solver, every=5) as trace:
+        solver.run(callback=trace)  # callback(solver, iteration, iteration_ms)
+    # leaving the block records the last iteration (``finish``) and completes the file (``close``)
+
+Poses are camera-from-part, so the 3D scene is the camera frame: ``world`` is the camera, with view
+coordinates RDF (x right, y down, z forward). Entity layout (``<object>`` and ``<part>`` are the object and
+URDF link names, escaped with ``rr.escape_entity_path_part``)::
+
+    world                                   static: ViewCoordinates RDF, AnnotationContext (mask classes)
+    world/camera                            static: Pinhole (K, width, height); the camera sits at the origin
+    world/camera/rgb                        static: Image, the frame's colour image
+    world/camera/depth                      static: DepthImage (metres, meter=1.0)
+    world/camera/heatmaps/<object>/<part>   static: Image RGBA, the part's colour with alpha = heat
+    world/camera/estimate_mask              per iteration: SegmentationImage of the rendered estimate
+                                            (class 0 = background, class g + 1 = global part g)
+    world/objects/<object>/<part>           per iteration: Transform3D, the part's current estimate
+    world/objects/<object>/<part>/mesh      static: Mesh3D in the part frame (moves with the transform above)
+    world/particles/<object>/<part>         per iteration: Points3D, particle positions (<= max_points),
+                                            coloured by min-max normalised log weight (viridis)
+    world/gt/<object>/<part>                static, only with gt: Transform3D of the ground truth
+    world/gt/<object>/<part>/mesh           static, only with gt: Mesh3D in grey
+    metrics/<object>/<part>/max_log_weight  per iteration: Scalars, the estimate's log weight
+    metrics/<object>/<part>/ess             per iteration: Scalars, effective sample size
+    metrics/<object>/<part>/add_m           per iteration, only with gt: Scalars, ADD [m] of the estimate
+    metrics/iteration_ms                    per iteration: Scalars, wall time of the iteration [ms]
+
+Per-iteration data lies on the sequence timeline ``iteration``. The recording carries a default blueprint: a
+3D view of ``world``, a 2D camera view (rgb, heatmaps, estimate mask), a 2D depth view and time-series views
+of the metrics.
+"""
+
+from __future__ import annotations
+
+import math
+import uuid
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+from matplotlib import colormaps
+
+from .metrics import add
+from .render import Renderer
+
+TIMELINE = "iteration"
+"""Name of the sequence timeline of the per-iteration data."""
+
+_OBJECT_PALETTE = "tab10"
+_PART_PALETTE = "tab20"
+_WEIGHT_COLORMAP = "viridis"
+_GT_COLOR = (160, 160, 160, 255)
+_POINT_RADIUS_UI = 2.0
+
+
+def _host(a: Any) -> np.ndarray:
+    """A NumPy copy of a Warp array (``.numpy()``) or anything array-like."""
+    return a.numpy() if hasattr(a, "numpy") else np.asarray(a)
+
+
+def _palette(name: str, n: int) -> np.ndarray:
+    """``n`` RGBA uint8 colours cycling through a qualitative matplotlib palette, shape (n, 4)."""
+    cmap = colormaps[name]
+    k = getattr(cmap, "N", 10)
+    return (np.asarray([cmap(i % k) for i in range(n)]) * 255.0).round().astype(np.uint8).reshape(n, 4)
+
+
+def weight_colors(log_w: np.ndarray) -> np.ndarray:
+    """Viridis colours of particles by log weight min-max normalised over the given particles.
+
+    Args:
+        log_w: Log weights, shape (n,); non-finite values count as the lowest weight.
+
+    Returns:
+        RGB colours, shape (n, 3), uint8: the lowest weight dark purple, the highest yellow (all yellow when
+        every weight is equal).
+    """
+    lw = np.asarray(log_w, dtype=np.float64)
+    finite = np.isfinite(lw)
+    if not finite.any():
+        v = np.zeros(lw.shape)
+    else:
+        lo, hi = lw[finite].min(), lw[finite].max()
+        v = np.where(finite, lw, lo)
+        v = np.ones(lw.shape) if hi <= lo else (v - lo) / (hi - lo)
+    rgba = colormaps[_WEIGHT_COLORMAP](v)
+    return (np.asarray(rgba)[..., :3] * 255.0).round().astype(np.uint8).reshape(lw.shape + (3,))
+
+
+def select_particles(log_w: np.ndarray, max_points: int) -> np.ndarray:
+    """Indices of the at most ``max_points`` highest-weight particles, in decreasing weight order.
+
+    Args:
+        log_w: Log weights of one part's particles, shape (N,).
+        max_points: Upper bound on the number of indices returned.
+
+    Returns:
+        Particle indices, shape (min(N, max_points),), int64.
+    """
+    lw = np.nan_to_num(np.asarray(log_w, dtype=np.float64), nan=-np.inf)
+    n = lw.shape[0]
+    if n > max_points:
+        idx = np.argpartition(-lw, max_points - 1)[:max_points]
+    else:
+        idx = np.arange(n)
+    return idx[np.argsort(-lw[idx], kind="stable")]
+
+
+class RerunObserver:
+    """Records a solver run to an ``.rrd`` file (module docstring: entity layout).
+
+    Serves as the solver's ``callback(solver, iteration, iteration_ms)``: it records iteration 0 and every
+    ``every``-th one; ``finish(solver)`` records the last iteration seen when it was skipped. ``close()``
+    completes the file; used as a context manager, leaving the block calls ``finish`` (without an exception)
+    and ``close``.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        solver: Any,
+        every: int = 1,
+        max_points: int = 500,
+        gt: dict[str, dict[str, np.ndarray]] | None = None,
+        application_id: str = "wbp",
+    ) -> None:
+        """Open the recording and log the static data.
+
+        Args:
+            path: The ``.rrd`` file to write (parent folders are created).
+            solver: The solver observed (``wbp.solver.Solver`` or anything with its attributes).
+            every: Record every ``every``-th iteration (iteration numbers divisible by it), plus the last one.
+            max_points: At most this many particles per part are logged per iteration (the highest-weight).
+            gt: Ground-truth camera-from-part poses (4x4) by object and part name; enables the ADD metrics.
+            application_id: Rerun application id (the viewer groups recordings and blueprints by it).
+        """
+        if every < 1:
+            raise ValueError(f"every must be >= 1, got {every}")
+        if max_points < 1:
+            raise ValueError(f"max_points must be >= 1, got {max_points}")
+        self.path = Path(path)
+        self.every = int(every)
+        self.max_points = int(max_points)
+        self.gt = gt
+        self.solver = solver
+        self.recorded: list[int] = []
+        """Iteration numbers recorded so far, in order."""
+        self._last: tuple[int, float | None] | None = None
+        self._closed = False
+
+        part_object = np.asarray(solver.part_object, dtype=np.int64)
+        self._object_of: list[int] = [int(o) for o in part_object]
+        self._local: list[int] = []
+        seen: dict[int, int] = {}
+        for o in self._object_of:
+            self._local.append(seen.get(o, 0))
+            seen[o] = seen.get(o, 0) + 1
+        esc = rr.escape_entity_path_part
+        self._keys = [
+            f"{esc(solver.object_names[o])}/{esc(solver.part_names[g])}"
+            for g, o in enumerate(self._object_of)
+        ]
+        self._object_colors = _palette(_OBJECT_PALETTE, max(1, len(solver.models)))
+        self._part_colors = _palette(_PART_PALETTE, max(1, len(self._keys)))
+        self._renderer = Renderer(solver.part_meshes, solver.device)
+
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.rec = rr.RecordingStream(application_id, recording_id=uuid.uuid4())
+        self.rec.save(self.path, default_blueprint=self.blueprint())
+        self.log_static()
+
+    # Layout.
+
+    def entity(self, kind: str, part: int) -> str:
+        """Entity path of a global part's ``kind`` ("objects", "particles", "gt", "heatmaps" or "metrics")."""
+        key = self._keys[part]
+        if kind == "heatmaps":
+            return f"world/camera/heatmaps/{key}"
+        if kind == "metrics":
+            return f"metrics/{key}"
+        return f"world/{kind}/{key}"
+
+    def blueprint(self) -> rrb.Blueprint:
+        """The default blueprint: 3D scene, camera and depth views, and the metric time series."""
+        n = len(self._keys)
+        parts = range(n)
+        series = [
+            rrb.TimeSeriesView(
+                name="max log weight",
+                origin="metrics",
+                contents=[f"{self.entity('metrics', g)}/max_log_weight" for g in parts],
+            ),
+            rrb.TimeSeriesView(
+                name="ESS", origin="metrics", contents=[f"{self.entity('metrics', g)}/ess" for g in parts]
+            ),
+        ]
+        if self.gt is not None:
+            series.append(
+                rrb.TimeSeriesView(
+                    name="ADD [m]",
+                    origin="metrics",
+                    contents=[f"{self.entity('metrics', g)}/add_m" for g in parts],
+                )
+            )
+        series.append(
+            rrb.TimeSeriesView(name="iteration [ms]", origin="metrics", contents=["metrics/iteration_ms"])
+        )
+        scene = rrb.Spatial3DView(
+            name="scene",
+            origin="world",
+            contents=["+ world/**", "- world/camera/heatmaps/**", "- world/camera/estimate_mask"],
+        )
+        camera = rrb.Spatial2DView(
+            name="camera",
+            origin="world/camera",
+            contents=["+ world/camera/rgb", "+ world/camera/heatmaps/**", "+ world/camera/estimate_mask"],
+        )
+        depth = rrb.Spatial2DView(name="depth", origin="world/camera", contents=["+ world/camera/depth"])
+        return rrb.Blueprint(
+            rrb.Horizontal(
+                scene, rrb.Vertical(camera, depth), rrb.Vertical(*series), column_shares=[3, 2, 2]
+            ),
+            collapse_panels=False,
+        )
+
+    # Static data.
+
+    def log_static(self) -> None:
+        """Log the static data: view coordinates, camera, rgb, depth, heatmaps, meshes (and ground truth)."""
+        solver, rec = self.solver, self.rec
+        frame = solver.frame
+        rec.log("world", rr.ViewCoordinates.RDF, static=True)
+        info = [rr.AnnotationInfo(id=0, label="background", color=(0, 0, 0, 0))]
+        for g, key in enumerate(self._keys):
+            info.append(
+                rr.AnnotationInfo(id=g + 1, label=key, color=tuple(int(c) for c in self._part_colors[g]))
+            )
+        rec.log("world", rr.AnnotationContext(info), static=True)
+
+        depth = np.asarray(frame.depth, dtype=np.float32)
+        valid = depth[depth > 0]
+        plane = 0.5 * float(np.median(valid)) if valid.size else 0.5
+        rec.log(
+            "world/camera",
+            rr.Pinhole(
+                image_from_camera=np.asarray(frame.K, dtype=np.float64),
+                width=frame.width,
+                height=frame.height,
+                camera_xyz=rr.ViewCoordinates.RDF,
+                image_plane_distance=plane,
+            ),
+            static=True,
+        )
+        rec.log(
+            "world/camera/rgb", rr.Image(np.asarray(frame.rgb, dtype=np.uint8), draw_order=0.0), static=True
+        )
+        rec.log("world/camera/depth", rr.DepthImage(depth, meter=1.0), static=True)
+
+        for g in range(len(self._keys)):
+            o = self._object_of[g]
+            heat = frame.heatmaps.get(solver.object_names[o], {}).get(solver.part_names[g])
+            if heat is not None:
+                rgba = np.empty(np.shape(heat) + (4,), dtype=np.uint8)
+                rgba[..., :3] = self._part_colors[g][:3]
+                rgba[..., 3] = np.round(np.clip(np.asarray(heat, dtype=np.float64), 0.0, 1.0) * 255.0)
+                rec.log(
+                    self.entity("heatmaps", g),
+                    rr.Image(rgba, color_model="RGBA", draw_order=1.0),
+                    static=True,
+                )
+            mesh = solver.part_meshes[g]
+            rec.log(
+                self.entity("objects", g) + "/mesh",
+                self._mesh3d(mesh, tuple(int(c) for c in self._object_colors[o])),
+                static=True,
+            )
+            gt_pose = self._gt_pose(g)
+            if gt_pose is not None:
+                rec.log(self.entity("gt", g), self._transform(gt_pose), static=True)
+                rec.log(self.entity("gt", g) + "/mesh", self._mesh3d(mesh, _GT_COLOR), static=True)
+
+    @staticmethod
+    def _mesh3d(mesh: Any, color: tuple[int, ...]) -> rr.Mesh3D:
+        return rr.Mesh3D(
+            vertex_positions=np.asarray(mesh.vertices, dtype=np.float32),
+            triangle_indices=np.asarray(mesh.faces, dtype=np.uint32),
+            vertex_normals=np.asarray(mesh.vertex_normals, dtype=np.float32),
+            albedo_factor=color,
+        )
+
+    @staticmethod
+    def _transform(pose: np.ndarray) -> rr.Transform3D:
+        pose = np.asarray(pose, dtype=np.float64)
+        return rr.Transform3D(translation=pose[:3, 3], mat3x3=pose[:3, :3])
+
+    def _gt_pose(self, part: int) -> np.ndarray | None:
+        if self.gt is None:
+            return None
+        obj = self.gt.get(self.solver.object_names[self._object_of[part]], {})
+        pose = obj.get(self.solver.part_names[part])
+        return None if pose is None else np.asarray(pose, dtype=np.float64)
+
+    # Per-iteration data.
+
+    def __call__(self, solver: Any, iteration: int, iteration_ms: float | None = None) -> None:
+        """Solver callback: record ``iteration`` when it is a multiple of ``every``.
+
+        Args:
+            solver: The solver (its ``snapshot()`` is taken only for recorded iterations).
+            iteration: The iteration number reported by the solver.
+            iteration_ms: Wall time of the iteration [ms], when known.
+        """
+        self._last = (int(iteration), iteration_ms)
+        if int(iteration) % self.every == 0:
+            self.log_iteration(solver, int(iteration), iteration_ms)
+
+    def finish(self, solver: Any) -> None:
+        """Record the last iteration when it was skipped (no-op when already recorded).
+
+        The last iteration is that of the last callback; without one, ``solver.snapshot().iteration``.
+        """
+        if self._last is not None:
+            iteration, ms = self._last
+        else:
+            iteration, ms = int(solver.snapshot().iteration), None
+        if iteration not in self.recorded:
+            self.log_iteration(solver, iteration, ms)
+
+    def log_iteration(self, solver: Any, iteration: int, iteration_ms: float | None = None) -> None:
+        """Record the solver's current state on the ``iteration`` timeline at ``iteration``.
+
+        Logs each part's particles, its estimate's transform and metrics, the rendered estimate mask and the
+        iteration time.
+        """
+        if self._closed:
+            raise RuntimeError(f"RerunObserver for {self.path} is closed")
+        snap = solver.snapshot()
+        rec = self.rec
+        rec.set_time(TIMELINE, sequence=int(iteration))
+        poses = np.asarray(snap.poses)
+        log_w = np.asarray(snap.log_w)
+        best = np.asarray(snap.best, dtype=np.float64)
+        for g in range(len(self._keys)):
+            idx = select_particles(log_w[g], self.max_points)
+            rec.log(
+                self.entity("particles", g),
+                rr.Points3D(
+                    poses[g, idx, :3, 3].astype(np.float32),
+                    colors=weight_colors(log_w[g, idx]),
+                    radii=rr.components.Radius.ui_points(_POINT_RADIUS_UI),
+                ),
+            )
+            rec.log(self.entity("objects", g), self._transform(best[g]))
+            metrics = self.entity("metrics", g)
+            rec.log(f"{metrics}/max_log_weight", rr.Scalars(float(snap.best_log_w[g])))
+            rec.log(f"{metrics}/ess", rr.Scalars(float(snap.ess[g])))
+            gt_pose = self._gt_pose(g)
+            if gt_pose is not None:
+                model = solver.models[self._object_of[g]]
+                rec.log(
+                    f"{metrics}/add_m", rr.Scalars(add(model.parts[self._local[g]].points, gt_pose, best[g]))
+                )
+
+        frame = solver.frame
+        result = self._renderer.render(best, np.asarray(frame.K, dtype=np.float64), frame.width, frame.height)
+        label = _host(result.label).reshape(frame.height, frame.width).astype(np.int64)
+        dtype = np.uint8 if len(self._keys) < 255 else np.uint16
+        mask = np.where(label >= 0, label + 1, 0).astype(dtype)
+        rec.log("world/camera/estimate_mask", rr.SegmentationImage(mask, opacity=0.5, draw_order=2.0))
+        if iteration_ms is not None and math.isfinite(float(iteration_ms)):
+            rec.log("metrics/iteration_ms", rr.Scalars(float(iteration_ms)))
+        self.recorded.append(int(iteration))
+
+    # File.
+
+    def close(self) -> None:
+        """Flush everything logged and complete the ``.rrd`` file (footer included). Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        self.rec.flush()
+        self.rec.disconnect()
+
+    def __enter__(self) -> RerunObserver:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        try:
+            if exc_type is None and not self._closed:
+                self.finish(self.solver)
+        finally:
+            self.close()
