@@ -22,8 +22,26 @@ import trimesh
 import warp as wp
 
 from .geometry import matrix_to_pq, pq_to_matrix
+from .kernels.common import advance_seed
+from .messages import JointArrays, launch_joint_state, launch_messages, launch_reweight
 from .model import ObjectModel
+from .render import build_warp_mesh
+from .resample import (
+    AugmentBuffers,
+    PixelProposals,
+    ResampleBuffers,
+    advance_iteration,
+    anneal,
+    aug_schedule,
+    augment,
+    diffuse,
+    fallback_point,
+    init_particles,
+    resample,
+    sample_senders,
+)
 from .types import Config, Frame
+from .unary import launch_unary
 
 STAGES = ("augment", "unary", "messages", "resample")
 
@@ -58,7 +76,346 @@ class Snapshot:
     """Effective sample size of the last reweight, shape (n_parts,)."""
 
 
-def _mesh_arrays(mesh: trimesh.Trimesh, device: str) -> wp.Mesh:
-    points = wp.array(np.asarray(mesh.vertices, dtype=np.float32), dtype=wp.vec3, device=device)
-    indices = wp.array(np.asarray(mesh.faces, dtype=np.int32).reshape(-1), dtype=wp.int32, device=device)
-    return wp.Mesh(points=points, indices=indices)
+class Solver:
+    """NBP over the part poses of every object of one frame.
+
+    Args:
+        models: The object models to localise (one per object instance).
+        frame: The observation; ``frame.heatmaps[object][part]`` gives each part's heatmap (a missing one
+            counts as no heat: the part is then initialised through its joints).
+        config: Method settings (defaults: the paper's MP+RGB-D).
+        device: Warp device, e.g. ``"cuda:0"`` or ``"cpu"``.
+        object_names: Name of each object instance (keys of heatmaps and estimates); default: model names.
+        use_graph: Capture one iteration as a CUDA graph and replay it (CUDA only; default True there).
+    """
+
+    def __init__(
+        self,
+        models: list[ObjectModel],
+        frame: Frame,
+        config: Config | None = None,
+        device: str = "cpu",
+        object_names: list[str] | None = None,
+        use_graph: bool | None = None,
+    ) -> None:
+        if not models:
+            raise ValueError("Solver needs at least one object model")
+        self.models = list(models)
+        self.object_names = list(object_names) if object_names is not None else [m.name for m in models]
+        if len(self.object_names) != len(self.models) or len(set(self.object_names)) != len(
+            self.object_names
+        ):
+            raise ValueError(f"object_names must be unique, one per model: {self.object_names}")
+        self.frame = frame
+        self.config = config or Config()
+        self.device = str(wp.get_device(device))
+        is_cuda = wp.get_device(self.device).is_cuda
+        self.use_graph = is_cuda if use_graph is None else (use_graph and is_cuda)
+        cfg = self.config
+
+        # Global part list over all objects.
+        self.part_names: list[str] = []
+        self.part_object_names: list[str] = []
+        part_object, meshes, centers, radii, heat = [], [], [], [], []
+        H, W = frame.height, frame.width
+        for k, (name, model) in enumerate(zip(self.object_names, self.models, strict=True)):
+            maps = frame.heatmaps.get(name, {})
+            for part in model.parts:
+                self.part_names.append(part.name)
+                self.part_object_names.append(name)
+                part_object.append(k)
+                meshes.append(part.mesh)
+                centers.append(part.center)
+                radii.append(part.radius)
+                h = maps.get(part.name)
+                heat.append(np.zeros((H, W), np.float32) if h is None else np.asarray(h, dtype=np.float32))
+        self.part_object = np.asarray(part_object, dtype=np.int32)
+        self.part_meshes: list[trimesh.Trimesh] = meshes
+        self.n_parts = len(self.part_names)
+        self.n_keep = cfg.n_particles
+        self.n_cap = cfg.n_capacity
+        dev = self.device
+
+        # Static device data: one BVH per part (the wp.Mesh objects are kept alive by this list).
+        self.warp_meshes = [build_warp_mesh(m, dev) for m in meshes]
+        self.mesh_ids = wp.array([m.id for m in self.warp_meshes], dtype=wp.uint64, device=dev)
+        self.part_center = wp.array(np.asarray(centers, np.float32), dtype=wp.vec3, device=dev)
+        self.part_radius = wp.array(np.asarray(radii, np.float32), dtype=float, device=dev)
+        heat_np = np.stack(heat) if heat else np.zeros((0, H, W), np.float32)
+        self.heatmaps = wp.array(heat_np, dtype=float, device=dev)
+        self.heat_total = wp.array(
+            heat_np.reshape(self.n_parts, -1).sum(axis=1, dtype=np.float64).astype(np.float32),
+            dtype=float,
+            device=dev,
+        )
+        depth = np.asarray(frame.depth, dtype=np.float32)
+        self.depth = wp.array(depth, dtype=float, device=dev)
+        K = np.asarray(frame.K, dtype=np.float64)
+        self.intrinsics = (float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
+        self.joints = JointArrays.from_models(self.models, dev)
+
+        # Particle state and per-iteration buffers (nothing is allocated after this point).
+        n, n_cap, P = self.n_keep, self.n_cap, self.n_parts
+        self.poses = wp.zeros((P, n_cap), dtype=wp.transform, device=dev)
+        self.poses_next = wp.zeros((P, n_cap), dtype=wp.transform, device=dev)
+        self.log_unary = wp.zeros((P, n_cap), dtype=float, device=dev)
+        self.unary_stats = wp.zeros((P, n_cap), dtype=wp.vec4, device=dev)
+        self.log_msg = wp.zeros((max(1, self.joints.n_msgs), n_cap), dtype=float, device=dev)
+        self.log_w = wp.zeros((P, n_cap), dtype=float, device=dev)
+        self.res = ResampleBuffers.allocate(P, n_cap, n, dev)
+        m = cfg.message_particles
+        self.sender_idx = None
+        if cfg.use_messages and 0 < m < n_cap:
+            self.sender_res = ResampleBuffers.allocate(P, n_cap, min(m, n_cap), dev)
+            self.sender_idx = wp.zeros((P, m), dtype=int, device=dev)
+        self.seed = wp.array([cfg.seed], dtype=int, device=dev)
+        self.iteration_dev = wp.zeros(1, dtype=int, device=dev)
+        self.noise_scale = wp.array([1.0], dtype=float, device=dev)
+        self.aug_frac = wp.zeros(1, dtype=wp.vec3, device=dev)
+        self.aug_buffers = AugmentBuffers.allocate(P, n_cap, dev)
+        self.joint_log_psi = wp.zeros(max(1, self.joints.n_joints), dtype=float, device=dev)
+        self.joint_q = wp.zeros(max(1, self.joints.n_joints), dtype=float, device=dev)
+
+        # Initialisation (paper): positions from high-heat pixels at their depth, orientations uniform; a part
+        # without heat gets poses through a joint from a neighbour with heat.
+        init_pixels = PixelProposals.build(
+            heat_np, depth, K, np.asarray(centers), cfg.init_heat_threshold, dev, part_object=self.part_object
+        )
+        if cfg.use_augmentation:
+            self.aug_pixels = PixelProposals.build(
+                heat_np, depth, K, np.asarray(centers), cfg.heat_threshold, dev
+            )
+        init_particles(
+            self.poses,
+            self.seed,
+            init_pixels,
+            self.joints,
+            fallback_point(depth, K),
+            0.05,
+            self.aug_buffers,
+            dev,
+        )
+        advance_seed_on(self.seed, dev)
+        self.has_heat = init_pixels.has_heat.numpy().astype(bool)
+        self.iteration = 0
+        self._graph = None
+        self.capture_s: float | None = None
+
+    # ------------------------------------------------------------------ iteration
+    def _stage_augment(self) -> None:
+        cfg = self.config
+        if cfg.use_augmentation and self.n_cap > self.n_keep:
+            aug_schedule(self.iteration_dev, cfg, self.aug_frac, self.device)
+            augment(
+                self.poses,
+                self.n_keep,
+                self.seed,
+                self.aug_frac,
+                self.joints,
+                self.aug_pixels,
+                cfg.aug_rand_pos,
+                cfg.aug_rand_rot,
+                self.aug_buffers,
+                self.device,
+            )
+
+    def _stage_unary(self) -> None:
+        fx, fy, cx, cy = self.intrinsics
+        launch_unary(
+            self.mesh_ids,
+            self.part_center,
+            self.part_radius,
+            self.poses,
+            self.heatmaps,
+            self.heat_total,
+            self.depth,
+            fx,
+            fy,
+            cx,
+            cy,
+            self.config,
+            self.log_unary,
+            self.unary_stats,
+            device=self.device,
+        )
+
+    def _stage_messages(self) -> None:
+        cfg = self.config
+        use = cfg.use_messages and self.joints.n_msgs > 0
+        if use:
+            if self.sender_idx is not None:
+                sample_senders(self.log_unary, self.seed, self.sender_res, self.sender_idx, self.device)
+            launch_messages(
+                self.joints,
+                self.poses,
+                self.log_unary,
+                cfg.sigma_t,
+                cfg.sigma_r,
+                self.log_msg,
+                self.device,
+                sender_idx=self.sender_idx,
+            )
+        launch_reweight(self.joints, self.log_unary, self.log_msg, self.log_w, use, self.device)
+
+    def _stage_resample(self) -> None:
+        cfg, dev = self.config, self.device
+        resample(self.poses, self.log_w, self.seed, self.res, self.poses_next, dev)
+        wp.copy(self.poses, self.poses_next)
+        diffuse(self.poses, self.seed, self.noise_scale, cfg.diffuse_pos, cfg.diffuse_rot, self.n_keep, dev)
+        anneal(self.noise_scale, cfg.anneal, cfg.diffuse_min_scale, dev)
+        advance_iteration(self.iteration_dev, dev)
+        advance_seed_on(self.seed, dev)
+
+    def _launch_step(self) -> None:
+        self._stage_augment()
+        self._stage_unary()
+        self._stage_messages()
+        self._stage_resample()
+
+    def step(self) -> None:
+        """One NBP iteration, asynchronous on the device (replays the captured CUDA graph on CUDA)."""
+        if self.use_graph:
+            if self._graph is None:
+                t0 = time.perf_counter()
+                with wp.ScopedCapture(device=self.device) as capture:
+                    self._launch_step()
+                self._graph = capture.graph
+                self.capture_s = time.perf_counter() - t0
+            wp.capture_launch(self._graph)
+        else:
+            self._launch_step()
+        self.iteration += 1
+
+    def step_profiled(self) -> dict[str, float]:
+        """One iteration run stage by stage with device timing; returns milliseconds per stage and in total.
+
+        Stages run eagerly (no graph), so on CUDA their sum includes launch gaps that the graph removes.
+        """
+        stages = {
+            "augment": self._stage_augment,
+            "unary": self._stage_unary,
+            "messages": self._stage_messages,
+            "resample": self._stage_resample,
+        }
+        out = {}
+        dev = wp.get_device(self.device)
+        if dev.is_cuda:
+            events = [wp.Event(dev, enable_timing=True) for _ in range(len(stages) + 1)]
+            wp.record_event(events[0])
+            for k, fn in enumerate(stages.values()):
+                fn()
+                wp.record_event(events[k + 1])
+            wp.synchronize_event(events[-1])
+            for k, name in enumerate(stages):
+                out[name] = wp.get_event_elapsed_time(events[k], events[k + 1])
+        else:
+            for name, fn in stages.items():
+                t0 = time.perf_counter()
+                fn()
+                wp.synchronize_device(dev)
+                out[name] = (time.perf_counter() - t0) * 1e3
+        out["total"] = sum(out[s] for s in STAGES)
+        self.iteration += 1
+        return out
+
+    def run(
+        self,
+        iterations: int | None = None,
+        callback: Callable[[Solver, int, float], None] | None = None,
+        progress: bool = False,
+    ) -> dict[str, Estimate]:
+        """Run NBP iterations and return the estimate of every object.
+
+        Args:
+            iterations: Number of iterations (default ``config.n_iterations``).
+            callback: Called after each iteration as ``callback(solver, iteration, ms)`` with the 0-based
+                index of the iteration just done and its wall time (the device is synchronised first, so
+                a callback costs a host round trip; without one the iterations run back to back).
+            progress: Show a progress bar (tqdm) on stderr.
+
+        Returns:
+            Estimate by object name.
+        """
+        iterations = self.config.n_iterations if iterations is None else int(iterations)
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=iterations, desc="NBP", unit="it", leave=False)
+        for _ in range(iterations):
+            t0 = time.perf_counter()
+            self.step()
+            if callback is not None or bar is not None:
+                wp.synchronize_device(self.device)
+            ms = (time.perf_counter() - t0) * 1e3
+            if callback is not None:
+                callback(self, self.iteration - 1, ms)
+            if bar is not None:
+                bar.update(1)
+        if bar is not None:
+            bar.close()
+        wp.synchronize_device(self.device)
+        return self.estimate()
+
+    # ------------------------------------------------------------------ results
+    def best_poses(self) -> np.ndarray:
+        """Current estimate of every part (max-weight particle of the last reweight), (n_parts, 4, 4).
+
+        Before the first iteration, the first particle of each part.
+        """
+        if self.iteration == 0:
+            return pq_to_matrix(self.poses.numpy()[:, 0].astype(np.float64))
+        return pq_to_matrix(self.res.best_pose.numpy().astype(np.float64))
+
+    def estimate(self) -> dict[str, Estimate]:
+        """Per object: part poses, the joint values they imply, and the score (sum of best log weights)."""
+        best = self.best_poses()
+        best_logw = self.res.best_logw.numpy() if self.iteration else np.zeros(self.n_parts, np.float32)
+        q = np.zeros(0)
+        if self.joints.n_joints:
+            pq = wp.array(matrix_to_pq(best).astype(np.float32), dtype=wp.transform, device=self.device)
+            launch_joint_state(
+                self.joints,
+                pq,
+                self.config.sigma_t,
+                self.config.sigma_r,
+                self.joint_log_psi,
+                self.joint_q,
+                self.device,
+            )
+            q = self.joint_q.numpy()
+        out = {}
+        for k, (name, model) in enumerate(zip(self.object_names, self.models, strict=True)):
+            p0, j0 = self.joints.part_offset[k], self.joints.joint_offset[k]
+            parts = {p.name: best[p0 + i] for i, p in enumerate(model.parts)}
+            joints = {j.name: float(q[j0 + i]) for i, j in enumerate(model.joints)}
+            score = float(np.sum(best_logw[p0 : p0 + len(model.parts)]))
+            out[name] = Estimate(parts=parts, joints=joints, score=score)
+        return out
+
+    def snapshot(self) -> Snapshot:
+        """Host copies of the particles and weights (for traces; synchronises the device)."""
+        n = self.n_keep
+        poses = pq_to_matrix(self.poses.numpy()[:, :n].astype(np.float64))
+        if self.iteration:
+            idx = self.res.idx.numpy()
+            log_w = np.take_along_axis(self.log_w.numpy(), idx, axis=1)
+            ess = self.res.ess.numpy().astype(np.float64)
+            best_log_w = self.res.best_logw.numpy().astype(np.float64)
+        else:
+            log_w = np.zeros((self.n_parts, n), np.float32)
+            ess = np.full(self.n_parts, float(n))
+            best_log_w = np.zeros(self.n_parts)
+        return Snapshot(
+            iteration=self.iteration,
+            poses=poses,
+            log_w=log_w.astype(np.float64),
+            best=self.best_poses(),
+            best_log_w=best_log_w,
+            ess=ess,
+        )
+
+
+def advance_seed_on(seed: wp.array, device: str) -> None:
+    """seed[0] += 1 on the device (one thread), so the next iteration draws fresh random numbers."""
+    wp.launch(advance_seed, dim=1, inputs=[seed], device=device)
