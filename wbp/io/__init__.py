@@ -1,0 +1,32 @@
+"""The loader module: URDF and meshes in, scene folders in and out. Nothing else in wbp reads files.
+
+Object models: ``load_object`` parses a URDF with yourdfpy, loads the link geometry with trimesh and
+folds links without geometry into the joints around them (see ``wbp.model``).
+
+Scene folders (DESIGN.md, "Scene directory"): ``read_scene`` / ``write_scene`` convert between a folder
+and a ``Scene``. A round trip is loss-free up to the storage quantisation, which ``quantize_depth`` and
+``quantize_heatmap`` reproduce in memory.
+"""
+
+from .results import read_estimate, write_estimate
+from .scene import (
+    load_scene_models,
+    quantize_depth,
+    quantize_heatmap,
+    read_scene,
+    validate_scene,
+    write_scene,
+)
+from .urdf import load_object
+
+__all__ = [
+    "load_object",
+    "load_scene_models",
+    "quantize_depth",
+    "quantize_heatmap",
+    "read_estimate",
+    "read_scene",
+    "validate_scene",
+    "write_estimate",
+    "write_scene",
+]

@@ -1,0 +1,423 @@
+"""Scene folders (DESIGN.md, "Scene directory"): ``read_scene`` / ``write_scene`` convert between a folder
+and a ``Scene``. A round trip is loss-free up to the storage quantisation, which ``quantize_depth`` and
+``quantize_heatmap`` reproduce in memory."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..model import ObjectModel
+from ..types import Frame, Scene, SceneError, SceneObject
+from .urdf import load_object
+
+_UINT16_MAX = 65535
+
+
+def quantize_depth(depth: np.ndarray, depth_scale: float) -> np.ndarray:
+    """The depth (metres) a scene round trip gives: rounded to a multiple of depth_scale.
+
+    Args:
+        depth: Depth image (H, W) in metres, 0 = missing; finite, non-negative.
+        depth_scale: Metres per unit of depth.png.
+
+    Returns:
+        The quantised depth (H, W), float32, metres.
+    """
+    return _depth_from_units(_depth_to_units(np.asarray(depth), depth_scale), depth_scale)
+
+
+def quantize_heatmap(heatmap: np.ndarray) -> np.ndarray:
+    """The heatmap a scene round trip gives: rounded to a multiple of 1/255.
+
+    Args:
+        heatmap: Heatmap (H, W) with values in [0, 1].
+
+    Returns:
+        The quantised heatmap (H, W), float32.
+    """
+    return _heat_from_uint8(_heat_to_uint8(np.asarray(heatmap)))
+
+
+def _depth_to_units(depth: np.ndarray, depth_scale: float) -> np.ndarray:
+    return np.rint(depth.astype(np.float64) / depth_scale).astype(np.uint16)
+
+
+def _depth_from_units(units: np.ndarray, depth_scale: float) -> np.ndarray:
+    return (units.astype(np.float64) * depth_scale).astype(np.float32)
+
+
+def _heat_to_uint8(heatmap: np.ndarray) -> np.ndarray:
+    return np.rint(heatmap.astype(np.float64) * 255.0).astype(np.uint8)
+
+
+def _heat_from_uint8(raw: np.ndarray) -> np.ndarray:
+    return (raw.astype(np.float64) / 255.0).astype(np.float32)
+
+
+def read_scene(path: str | os.PathLike) -> Scene:
+    """Read a scene folder (DESIGN.md, "Scene directory").
+
+    Args:
+        path: The scene folder.
+
+    Returns:
+        The scene; object URDF paths are absolute, depth is float32 metres, heatmaps float32 in [0, 1].
+
+    Raises:
+        SceneError: A file is missing or malformed; the message names the file.
+    """
+    folder = Path(path).absolute()
+    if not folder.is_dir():
+        raise SceneError(f"{folder}: scene folder not found")
+    K, depth_scale, width, height = _read_camera(folder / "camera.json")
+
+    rgb = _read_image(folder / "rgb.png", (height, width))
+    if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] not in (3, 4):
+        raise SceneError(f"{folder / 'rgb.png'}: expected an 8-bit colour image, got {_describe(rgb)}")
+    rgb = np.ascontiguousarray(
+        cv2.cvtColor(rgb, cv2.COLOR_BGR2RGB if rgb.shape[2] == 3 else cv2.COLOR_BGRA2RGB)
+    )
+
+    raw_depth = _read_image(folder / "depth.png", (height, width))
+    if raw_depth.dtype != np.uint16 or raw_depth.ndim != 2:
+        raise SceneError(
+            f"{folder / 'depth.png'}: expected a 16-bit single-channel image, got {_describe(raw_depth)}"
+        )
+    depth = _depth_from_units(raw_depth, depth_scale)
+
+    objects = _read_objects(folder / "objects.json", folder)
+    names = [o.name for o in objects]
+
+    heatmaps: dict[str, dict[str, np.ndarray]] = {}
+    heat_dir = folder / "heatmaps"
+    if heat_dir.is_dir():
+        for obj_dir in sorted(p for p in heat_dir.iterdir() if p.is_dir()):
+            if obj_dir.name not in names:
+                raise SceneError(
+                    f"{obj_dir}: heatmaps of object {obj_dir.name!r}, which objects.json does not list"
+                )
+            for file in sorted(obj_dir.glob("*.png")):
+                raw = _read_image(file, (height, width))
+                if raw.dtype != np.uint8 or raw.ndim != 2:
+                    raise SceneError(
+                        f"{file}: expected an 8-bit single-channel heatmap, got {_describe(raw)}"
+                    )
+                heatmaps.setdefault(obj_dir.name, {})[file.stem] = _heat_from_uint8(raw)
+
+    gt = _read_gt(folder / "gt.json", names)
+    frame = Frame(rgb=rgb, depth=depth, K=K, heatmaps=heatmaps)
+    return Scene(frame=frame, objects=objects, gt=gt, depth_scale=depth_scale)
+
+
+def write_scene(path: str | os.PathLike, scene: Scene) -> None:
+    """Write a scene folder (DESIGN.md, "Scene directory"); everything is checked before anything is written.
+
+    Depth is stored in units of ``scene.depth_scale`` and heatmaps in 1/255 steps (see ``quantize_depth``,
+    ``quantize_heatmap``). A URDF path is written relative to the folder when it lies inside it, else
+    absolute; a relative ``SceneObject.urdf`` is taken as relative to the folder. Scene files left in the
+    folder by an earlier write (heatmaps, gt.json) that this scene does not have are removed.
+
+    Args:
+        path: The scene folder (created if missing).
+        scene: The scene to write.
+
+    Raises:
+        SceneError: The scene is invalid; the message names the file it would go to.
+    """
+    folder = Path(path).absolute()
+    frame = scene.frame
+    K = _check_K(frame.K, folder / "camera.json")
+    depth_scale = scene.depth_scale
+    if not (isinstance(depth_scale, int | float) and math.isfinite(depth_scale) and depth_scale > 0):
+        raise SceneError(
+            f"{folder / 'camera.json'}: depth_scale must be a positive number, got {depth_scale!r}"
+        )
+
+    rgb = np.asarray(frame.rgb)
+    if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise SceneError(f"{folder / 'rgb.png'}: rgb must be (H, W, 3) uint8, got {_describe(rgb)}")
+    height, width = rgb.shape[:2]
+    depth = np.asarray(frame.depth)
+    if depth.shape != (height, width):
+        raise SceneError(f"{folder / 'depth.png'}: depth has shape {depth.shape}, rgb is {height}x{width}")
+    if not np.issubdtype(depth.dtype, np.floating):
+        raise SceneError(f"{folder / 'depth.png'}: depth must be a float array in metres, got {depth.dtype}")
+    if not np.all(np.isfinite(depth)):
+        raise SceneError(
+            f"{folder / 'depth.png'}: depth has {int(np.sum(~np.isfinite(depth)))} NaN/inf values"
+        )
+    if np.any(depth < 0):
+        raise SceneError(f"{folder / 'depth.png'}: depth has {int(np.sum(depth < 0))} negative values")
+    if depth.size and float(depth.max()) / depth_scale >= _UINT16_MAX + 0.5:
+        raise SceneError(
+            f"{folder / 'depth.png'}: depth {float(depth.max())} m exceeds the uint16 range at "
+            f"depth_scale {depth_scale} (max {_UINT16_MAX * depth_scale} m)"
+        )
+
+    names = [o.name for o in scene.objects]
+    for o in scene.objects:
+        _check_name(o.name, folder / "objects.json", "object")
+    if len(set(names)) != len(names):
+        raise SceneError(f"{folder / 'objects.json'}: object names are not unique: {names}")
+    heat_files: dict[Path, np.ndarray] = {}
+    for obj, parts in frame.heatmaps.items():
+        if obj not in names:
+            raise SceneError(
+                f"{folder / 'heatmaps' / str(obj)}: heatmaps of object {obj!r}, which is not in the scene"
+            )
+        for part, h in parts.items():
+            file = folder / "heatmaps" / obj / f"{part}.png"
+            _check_name(part, file, "part")
+            h = np.asarray(h)
+            if h.shape != (height, width):
+                raise SceneError(f"{file}: heatmap has shape {h.shape}, rgb is {height}x{width}")
+            if not np.all(np.isfinite(h)) or h.min(initial=0.0) < 0.0 or h.max(initial=0.0) > 1.0:
+                raise SceneError(f"{file}: heatmap values must lie in [0, 1]")
+            heat_files[file] = _heat_to_uint8(h)
+    gt_json = None
+    if scene.gt is not None:
+        gt_json = {}
+        for obj, parts in scene.gt.items():
+            if obj not in names:
+                raise SceneError(
+                    f"{folder / 'gt.json'}: ground truth of object {obj!r}, which is not in the scene"
+                )
+            gt_json[obj] = {
+                part: _check_pose(T, folder / "gt.json", obj, part).tolist() for part, T in parts.items()
+            }
+
+    folder.mkdir(parents=True, exist_ok=True)
+    camera = {"K": K.tolist(), "depth_scale": float(depth_scale), "width": int(width), "height": int(height)}
+    _write_json(folder / "camera.json", camera)
+    _write_image(folder / "rgb.png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    _write_image(folder / "depth.png", _depth_to_units(depth, depth_scale))
+    objects_json = [{"name": o.name, "urdf": _urdf_for_json(o.urdf, folder)} for o in scene.objects]
+    _write_json(folder / "objects.json", objects_json)
+
+    heat_dir = folder / "heatmaps"
+    if heat_dir.is_dir():
+        for old in heat_dir.glob("*/*.png"):
+            if old not in heat_files:
+                old.unlink()
+        for d in heat_dir.iterdir():
+            if d.is_dir() and not any(d.iterdir()):
+                d.rmdir()
+    for file, raw in heat_files.items():
+        file.parent.mkdir(parents=True, exist_ok=True)
+        _write_image(file, raw)
+    if gt_json is not None:
+        _write_json(folder / "gt.json", gt_json)
+    elif (folder / "gt.json").exists():
+        (folder / "gt.json").unlink()
+
+
+def validate_scene(
+    scene: Scene, models: dict[str, ObjectModel], path: str | os.PathLike | None = None
+) -> None:
+    """Check a scene against its object models: every heatmap and ground-truth part must exist in the model.
+
+    Args:
+        scene: The scene.
+        models: Object model by object name (one per object of the scene).
+        path: The scene folder, used only to name files in error messages.
+
+    Raises:
+        SceneError: An object has no model, or a heatmap or gt.json names a part its object lacks.
+    """
+    folder = Path(path).absolute() if path is not None else Path()
+    for o in scene.objects:
+        if o.name not in models:
+            raise SceneError(f"{folder / 'objects.json'}: no object model given for object {o.name!r}")
+    for obj, parts in scene.frame.heatmaps.items():
+        if obj not in models:
+            raise SceneError(f"{folder / 'heatmaps' / obj}: no object model given for object {obj!r}")
+        known = models[obj].part_names
+        for part in parts:
+            if part not in known:
+                raise SceneError(
+                    f"{folder / 'heatmaps' / obj / (part + '.png')}: object {obj!r} has no part {part!r} "
+                    f"(parts: {', '.join(known)})"
+                )
+    for obj, parts in (scene.gt or {}).items():
+        if obj not in models:
+            raise SceneError(f"{folder / 'gt.json'}: no object model given for object {obj!r}")
+        known = models[obj].part_names
+        for part in parts:
+            if part not in known:
+                raise SceneError(
+                    f"{folder / 'gt.json'}: object {obj!r} has no part {part!r} (parts: {', '.join(known)})"
+                )
+
+
+def load_scene_models(scene: Scene, n_points: int = 500, seed: int = 0) -> dict[str, ObjectModel]:
+    """Load the object model of every object of a scene (each URDF once), keyed by object name.
+
+    Args:
+        scene: The scene (object URDF paths absolute, as ``read_scene`` gives them).
+        n_points: Surface sample points per part.
+        seed: Seed of the surface sampling.
+
+    Returns:
+        Object model by object name; objects with the same URDF share one model.
+
+    Raises:
+        ModelError: A URDF or mesh could not be loaded.
+    """
+    cache: dict[str, ObjectModel] = {}
+    out = {}
+    for o in scene.objects:
+        key = str(Path(o.urdf).absolute())
+        if key not in cache:
+            cache[key] = load_object(key, n_points=n_points, seed=seed)
+        out[o.name] = cache[key]
+    return out
+
+
+def _describe(image: np.ndarray) -> str:
+    return f"shape {image.shape}, {image.dtype}"
+
+
+def _read_json(file: Path):
+    if not file.is_file():
+        raise SceneError(f"{file}: required file missing")
+    try:
+        return json.loads(file.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise SceneError(f"{file}: malformed JSON: {e}") from e
+
+
+def _write_json(file: Path, data) -> None:
+    try:
+        file.write_text(json.dumps(data, indent=2) + "\n")
+    except OSError as e:
+        raise SceneError(f"{file}: cannot write: {e}") from e
+
+
+def _read_image(file: Path, size: tuple[int, int]) -> np.ndarray:
+    if not file.is_file():
+        raise SceneError(f"{file}: required file missing")
+    image = cv2.imread(str(file), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise SceneError(f"{file}: unreadable image")
+    if image.shape[:2] != size:
+        raise SceneError(
+            f"{file}: image is {image.shape[1]}x{image.shape[0]} (WxH), camera.json says {size[1]}x{size[0]}"
+        )
+    return image
+
+
+def _write_image(file: Path, image: np.ndarray) -> None:
+    if not cv2.imwrite(str(file), image):
+        raise SceneError(f"{file}: cannot write image")
+
+
+def _check_K(K, file: Path) -> np.ndarray:
+    try:
+        K = np.asarray(K, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise SceneError(f"{file}: K must be a 3x3 matrix of numbers: {e}") from e
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+        raise SceneError(f"{file}: K must be a finite 3x3 matrix, got shape {K.shape}")
+    if not (K[0, 0] > 0 and K[1, 1] > 0) or K[1, 0] != 0 or not np.array_equal(K[2], [0.0, 0.0, 1.0]):
+        raise SceneError(
+            f"{file}: K is not a pinhole matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0: "
+            f"{K.tolist()}"
+        )
+    return K
+
+
+def _read_camera(file: Path) -> tuple[np.ndarray, float, int, int]:
+    camera = _read_json(file)
+    if not isinstance(camera, dict):
+        raise SceneError(f"{file}: expected an object with keys K, depth_scale, width, height")
+    missing = [k for k in ("K", "depth_scale", "width", "height") if k not in camera]
+    if missing:
+        raise SceneError(f"{file}: missing keys {missing}")
+    K = _check_K(camera["K"], file)
+    scale = camera["depth_scale"]
+    if (
+        isinstance(scale, bool)
+        or not isinstance(scale, int | float)
+        or not math.isfinite(scale)
+        or scale <= 0
+    ):
+        raise SceneError(f"{file}: depth_scale must be a positive number, got {scale!r}")
+    size = []
+    for key in ("width", "height"):
+        v = camera[key]
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise SceneError(f"{file}: {key} must be a positive integer, got {v!r}")
+        size.append(v)
+    return K, float(scale), size[0], size[1]
+
+
+def _check_name(name, file: Path, what: str) -> None:
+    if (
+        not isinstance(name, str)
+        or not name
+        or name in (".", "..")
+        or "/" in name
+        or "\\" in name
+        or "\0" in name
+    ):
+        raise SceneError(f"{file}: {what} name {name!r} cannot be used as a file name")
+
+
+def _read_objects(file: Path, folder: Path) -> list[SceneObject]:
+    data = _read_json(file)
+    if not isinstance(data, list):
+        raise SceneError(f"{file}: expected a list of {{'name': ..., 'urdf': ...}}")
+    objects = []
+    for i, entry in enumerate(data):
+        if not isinstance(entry, dict) or not isinstance(entry.get("urdf"), str) or not entry["urdf"]:
+            raise SceneError(f"{file}: entry {i} must be an object with a string 'name' and 'urdf'")
+        _check_name(entry.get("name"), file, f"entry {i}:")
+        urdf = Path(entry["urdf"])
+        urdf = Path(os.path.normpath(urdf if urdf.is_absolute() else folder / urdf))
+        if not urdf.is_file():
+            raise SceneError(f"{file}: URDF of object {entry['name']!r} not found: {urdf}")
+        objects.append(SceneObject(name=entry["name"], urdf=str(urdf)))
+    names = [o.name for o in objects]
+    if len(set(names)) != len(names):
+        raise SceneError(f"{file}: object names are not unique: {names}")
+    return objects
+
+
+def _urdf_for_json(urdf: str, folder: Path) -> str:
+    p = Path(urdf)
+    p = Path(os.path.normpath(p if p.is_absolute() else folder / p))
+    if p.is_relative_to(folder):
+        return p.relative_to(folder).as_posix()
+    return str(p)
+
+
+def _check_pose(T, file: Path, obj: str, part: str) -> np.ndarray:
+    try:
+        T = np.asarray(T, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise SceneError(f"{file}: pose of {obj}/{part} is not a 4x4 matrix of numbers: {e}") from e
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise SceneError(f"{file}: pose of {obj}/{part} must be a finite 4x4 matrix, got shape {T.shape}")
+    if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9):
+        raise SceneError(f"{file}: pose of {obj}/{part} has last row {T[3].tolist()}, expected [0, 0, 0, 1]")
+    return T
+
+
+def _read_gt(file: Path, names: list[str]) -> dict[str, dict[str, np.ndarray]] | None:
+    if not file.exists():
+        return None
+    data = _read_json(file)
+    if not isinstance(data, dict) or not all(isinstance(v, dict) for v in data.values()):
+        raise SceneError(f"{file}: expected {{object: {{part: 4x4}}}}")
+    gt = {}
+    for obj, parts in data.items():
+        if obj not in names:
+            raise SceneError(f"{file}: ground truth of object {obj!r}, which objects.json does not list")
+        gt[obj] = {part: _check_pose(T, file, obj, part) for part, T in parts.items()}
+    return gt
