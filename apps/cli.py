@@ -13,9 +13,9 @@ from wbp.types import WbpError
 
 
 def _add_run_options(p: argparse.ArgumentParser, *, device_default: str | None = None) -> None:
-    p.add_argument("--device", default=device_default, help="Warp device, e.g. cuda:0 or cpu (default: cuda when present)")
-    p.add_argument("--particles", type=int, default=None, help="particles per part (default: 300, fewer on cpu)")
-    p.add_argument("--iterations", type=int, default=None, help="NBP iterations (default: 100, fewer on cpu)")
+    p.add_argument("--device", default=device_default, help="Warp device (default: cuda:0 if present)")
+    p.add_argument("--particles", type=int, default=None, help="particles per part (300; fewer on cpu)")
+    p.add_argument("--iterations", type=int, default=None, help="NBP iterations (100; fewer on cpu)")
     p.add_argument("--seed", type=int, default=0, help="random seed")
     p.add_argument(
         "--method",
@@ -23,7 +23,7 @@ def _add_run_options(p: argparse.ArgumentParser, *, device_default: str | None =
         choices=["MP+RGB-D", "MP+RGB", "MP+RGB-D+Aug", "Parts-PF"],
         help="solver variant (ablation switches)",
     )
-    p.add_argument("--profile", action="store_true", help="print the per-stage time breakdown of an iteration")
+    p.add_argument("--profile", action="store_true", help="print the per-stage time of an iteration")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -33,7 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
-    p = sub.add_parser("demo", help="synthesise a cluttered eight-tool scene, localise every tool, write demo.rrd")
+    p = sub.add_parser("demo", help="localise the tools of a synthetic cluttered scene")
     _add_run_options(p)
     p.add_argument("--out", default="demo.rrd", help="Rerun trace to write (default: demo.rrd)")
     p.add_argument("--no-trace", action="store_true", help="do not write a Rerun trace")
@@ -63,6 +63,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    import warp as wp
+
+    wp.config.quiet = True
     if args.command is None:
         parser.print_help()
         return 0

@@ -1,0 +1,180 @@
+"""Localising a scene end to end: method variants, one batched solve, error tables.
+
+This is the layer the command line and the evaluation share: it maps the paper's method names to solver
+switches, runs one ``Solver`` over every object of a scene (optionally recording a Rerun trace, which is
+imported only then), and turns estimates and ground truth into ADD / ADD-S rows.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+
+import numpy as np
+import warp as wp
+
+from . import metrics
+from .model import ObjectModel
+from .solver import Estimate, Solver
+from .types import Config, Scene
+
+METHODS = ("MP+RGB-D", "MP+RGB", "MP+RGB-D+Aug", "Parts-PF")
+"""Solver variants by their names in the paper (DRN+ICP and MP+RGB+ICP add ICP; see ``wbp.eval``)."""
+
+PASS_THRESHOLD = 0.04
+"""ADD [m] under which an object counts as localised (the paper's 4 cm)."""
+
+
+def default_device() -> str:
+    """``cuda:0`` when Warp sees a CUDA device, else ``cpu``."""
+    return "cuda:0" if wp.is_cuda_available() else "cpu"
+
+
+def method_config(method: str, base: Config | None = None) -> Config:
+    """The configuration of one of the paper's variants (``METHODS``), built on ``base``.
+
+    Parts-PF: independent particle filters (no messages), 85 iterations as in the paper unless ``base``
+    sets another count; MP+RGB: no depth term; MP+RGB-D+Aug: with augmentation.
+    """
+    base = base or Config()
+    if method == "MP+RGB-D":
+        return dataclasses.replace(base)
+    if method == "MP+RGB":
+        return dataclasses.replace(base, use_depth=False)
+    if method == "MP+RGB-D+Aug":
+        return dataclasses.replace(base, use_augmentation=True)
+    if method == "Parts-PF":
+        iterations = 85 if base.n_iterations == Config.n_iterations else base.n_iterations
+        return dataclasses.replace(base, use_messages=False, n_iterations=iterations)
+    raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+
+
+@dataclasses.dataclass
+class LocalizeResult:
+    """What one batched solve of a scene produced."""
+
+    estimates: dict[str, Estimate]
+    """Estimate by object name."""
+    seconds: float
+    """Wall time of the iterations (device synchronised), initialisation excluded."""
+    init_seconds: float
+    """Wall time of building the solver (uploads, BVHs, initial particles)."""
+    iterations: int
+    """Iterations run."""
+    profile: dict[str, float] | None = None
+    """Median milliseconds per stage over the profiled iterations (``profile=True``)."""
+    graph: bool = False
+    """Whether the iterations replayed a captured CUDA graph."""
+    capture_seconds: float | None = None
+    """Time to capture the CUDA graph, when one was captured."""
+
+
+def localize(
+    scene: Scene,
+    models: dict[str, ObjectModel],
+    config: Config,
+    device: str,
+    trace: str | Path | None = None,
+    trace_every: int = 1,
+    trace_points: int = 300,
+    progress: bool = False,
+    profile: bool = False,
+) -> LocalizeResult:
+    """Localise every object of ``scene`` in one solver.
+
+    Args:
+        scene: The scene (frame with heatmaps, objects, optional gt).
+        models: Object model by object name (``wbp.io.load_scene_models``).
+        config: Solver settings.
+        device: Warp device.
+        trace: Write a Rerun recording to this path (imports ``wbp.viz`` and rerun only then).
+        trace_every: Record every k-th iteration (and the last).
+        trace_points: Cap on particles drawn per part and iteration.
+        progress: Show a progress bar.
+        profile: After the timed run, time ``min(20, iterations)`` extra iterations stage by stage.
+
+    Returns:
+        Estimates, timings and the optional per-stage profile.
+    """
+    names = [o.name for o in scene.objects]
+    t0 = time.perf_counter()
+    solver = Solver([models[n] for n in names], scene.frame, config, device, object_names=names)
+    wp.synchronize_device(solver.device)
+    init_s = time.perf_counter() - t0
+    observer = None
+    if trace is not None:
+        from .viz import RerunObserver  # rerun stays off the solver's import path
+
+        observer = RerunObserver(trace, solver, every=trace_every, max_points=trace_points, gt=scene.gt)
+    try:
+        t0 = time.perf_counter()
+        estimates = solver.run(config.n_iterations, callback=observer, progress=progress)
+        seconds = time.perf_counter() - t0
+        if observer is not None:
+            observer.finish(solver)
+    finally:
+        if observer is not None:
+            observer.close()
+    stages = None
+    if profile:
+        rows = [solver.step_profiled() for _ in range(min(20, max(1, config.n_iterations)))]
+        stages = {k: float(np.median([r[k] for r in rows])) for k in rows[0]}
+    return LocalizeResult(
+        estimates=estimates,
+        seconds=seconds,
+        init_seconds=init_s,
+        iterations=config.n_iterations,
+        profile=stages,
+        graph=solver.use_graph,
+        capture_seconds=solver.capture_s,
+    )
+
+
+def error_rows(
+    scene: Scene, models: dict[str, ObjectModel], estimates: dict[str, Estimate]
+) -> list[dict[str, float | str | bool]]:
+    """One row per object with ground truth: ADD and ADD-S [m] over all of its parts, and pass at 4 cm."""
+    rows = []
+    for obj in scene.objects:
+        if scene.gt is None or obj.name not in scene.gt:
+            continue
+        err = metrics.object_errors(models[obj.name], scene.gt[obj.name], estimates[obj.name].parts)
+        rows.append(
+            {
+                "object": obj.name,
+                "add": err["object"]["add"],
+                "add_s": err["object"]["add_s"],
+                "pass": err["object"]["add"] < PASS_THRESHOLD,
+                "parts": {p: e["add"] for p, e in err["parts"].items()},
+            }
+        )
+    return rows
+
+
+def format_error_table(rows: list[dict], seconds: float | None = None) -> str:
+    """A plain-text table of ``error_rows`` (cm), with the mean and the pass rate as the last line."""
+    lines = [f"{'object':<18} {'ADD cm':>7} {'ADD-S cm':>9} {'<4 cm':>6}" + ("  time s" if seconds else "")]
+    for r in rows:
+        t = f"  {seconds:6.2f}" if seconds else ""
+        ok = "yes" if r["pass"] else "no"
+        lines.append(f"{r['object']:<18} {100 * r['add']:7.2f} {100 * r['add_s']:9.2f} {ok:>6}{t}")
+    if rows:
+        add = np.mean([r["add"] for r in rows])
+        adds = np.mean([r["add_s"] for r in rows])
+        rate = np.mean([r["pass"] for r in rows])
+        lines.append(f"{'mean':<18} {100 * add:7.2f} {100 * adds:9.2f} {rate:6.2f}")
+    return "\n".join(lines)
+
+
+def format_profile(profile: dict[str, float], n_parts: int, n_particles: int) -> str:
+    """The per-stage breakdown (median ms per iteration) as text."""
+    total = profile.get("total", sum(v for k, v in profile.items() if k != "total"))
+    lines = [f"per-iteration profile ({n_parts} parts x {n_particles} particles), median ms:"]
+    for k, v in profile.items():
+        if k == "total":
+            continue
+        share = 100 * v / total if total > 0 else 0.0
+        lines.append(f"  {k:<10} {v:9.3f}  {share:5.1f}%")
+    lines.append(f"  {'total':<10} {total:9.3f}")
+    return "\n".join(lines)
