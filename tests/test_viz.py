@@ -9,7 +9,7 @@ from collections import defaultdict
 
 import numpy as np
 import pytest
-import rerun as rr
+rr = pytest.importorskip("rerun")
 import trimesh
 from matplotlib import colormaps
 

@@ -1,0 +1,260 @@
+"""The unary kernel against a float64 full-image reference (trimesh ray casting), exact and capped."""
+
+import numpy as np
+import pytest
+import trimesh
+import warp as wp
+from reference import raycast_reference
+
+from wbp.model import axis_angle_matrix
+from wbp.types import Config
+from wbp.unary import bounding_sphere, compute_unary, launch_unary
+
+
+def random_primitive(rng: np.random.Generator) -> trimesh.Trimesh:
+    """A closed box, cylinder or capsule of 3-10 cm, randomly shaped."""
+    kind = rng.integers(3)
+    if kind == 0:
+        return trimesh.creation.box(extents=rng.uniform(0.03, 0.10, size=3))
+    radius = rng.uniform(0.015, 0.04)
+    height = rng.uniform(0.03, 0.10)
+    if kind == 1:
+        return trimesh.creation.cylinder(radius=radius, height=height, sections=16)
+    return trimesh.creation.capsule(height=max(height - 2 * radius, 0.005), radius=radius, count=[10, 10])
+
+
+def warp_mesh(mesh: trimesh.Trimesh, device: str) -> wp.Mesh:
+    """The Warp mesh (BVH) of a trimesh mesh."""
+    return wp.Mesh(
+        points=wp.array(mesh.vertices.astype(np.float32), dtype=wp.vec3, device=device),
+        indices=wp.array(mesh.faces.astype(np.int32).ravel(), dtype=int, device=device),
+    )
+
+
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    """A rotation matrix drawn uniformly from SO(3)."""
+    q = rng.normal(size=4)
+    return trimesh.transformations.quaternion_matrix(q / np.linalg.norm(q))[:3, :3]
+
+
+def pose_ahead(rng: np.random.Generator, K: np.ndarray, width: int, height: int, z_range) -> np.ndarray:
+    """A random camera-from-part pose projecting into the middle half of the image, z in z_range."""
+    z = rng.uniform(*z_range)
+    u = rng.uniform(0.25, 0.75) * width
+    v = rng.uniform(0.25, 0.75) * height
+    pose = np.eye(4)
+    pose[:3, :3] = random_rotation(rng)
+    pose[:3, 3] = [(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z]
+    return pose
+
+
+def perturb(rng: np.random.Generator, pose: np.ndarray, sigma_t: float, sigma_r: float) -> np.ndarray:
+    """The pose moved by Gaussian translation noise sigma_t [m] and rotation noise sigma_r [rad]."""
+    out = pose.copy()
+    w = rng.normal(size=3) * sigma_r
+    out[:3, :3] = pose[:3, :3] @ axis_angle_matrix(w, np.linalg.norm(w))
+    out[:3, 3] += rng.normal(size=3) * sigma_t
+    return out
+
+
+def box_blur(image: np.ndarray, radius: int) -> np.ndarray:
+    """Mean over the (2 radius + 1)^2 window of every pixel (edge-padded), a cheap smoothing filter."""
+    size = 2 * radius + 1
+    out = np.pad(image, radius, mode="edge")
+    for axis in (0, 1):
+        c = np.cumsum(np.insert(out, 0, 0.0, axis=axis), axis=axis)
+        out = (
+            np.take(c, range(size, c.shape[axis]), axis=axis)
+            - np.take(c, range(c.shape[axis] - size), axis=axis)
+        ) / size
+    return out
+
+
+def observation(rng, meshes, poses, K, width, height, smooth=False):
+    """Depth (rendered at slightly moved poses, mm noise, 10% missing) and soft heatmaps of those poses.
+
+    Heatmaps have i.i.d. per-pixel values (the hardest case for a subsampled unary) or, with ``smooth``,
+    blurred masks with a smooth random gain, as a segmentation network produces.
+    """
+    moved = [perturb(rng, p, 0.003, 0.03) for p in poses]
+    depth, label = raycast_reference(meshes, moved, K, width, height)
+    hit = depth > 0
+    depth = np.where(hit, depth + rng.normal(scale=0.002, size=depth.shape), 0.0)
+    depth[rng.random(depth.shape) < 0.1] = 0.0
+    heat = np.empty((len(meshes), height, width), dtype=np.float32)
+    for s in range(len(meshes)):
+        on = label == s
+        if smooth:
+            gain = box_blur(rng.uniform(0.4, 1.0, on.shape), 6)
+            heat[s] = np.clip(box_blur(on * gain, 2) + 0.05 * box_blur(rng.random(on.shape), 6), 0.0, 1.0)
+        else:
+            heat[s] = np.where(on, rng.uniform(0.3, 1.0, on.shape), rng.uniform(0.0, 0.35, on.shape) ** 2)
+    return depth.astype(np.float32), heat
+
+
+def reference_unary(meshes, poses, heatmaps, depth, K, config):
+    """Float64 unary from full-resolution renders: (log_unary (n_parts, n), stats (n_parts, n, 4))."""
+    n_parts, n = poses.shape[:2]
+    height, width = depth.shape
+    z_obs = depth.astype(np.float64)
+    stats = np.zeros((n_parts, n, 4))
+    log_unary = np.zeros((n_parts, n))
+    for s in range(n_parts):
+        heat = heatmaps[s].astype(np.float64)
+        heat_total = heat.sum()
+        for i in range(n):
+            z_render, label = raycast_reference([meshes[s]], [poses[s, i]], K, width, height)
+            mask = label == 0
+            both = mask & (heatmaps[s] > np.float32(config.heat_threshold)) & (depth > 0)
+            area, inter = mask.sum(), heat[mask].sum()
+            err = np.abs(z_render - z_obs)[both].sum() if config.use_depth else 0.0
+            overlap = both.sum() if config.use_depth else 0.0
+            stats[s, i] = area, inter, err, overlap
+            union = area + heat_total - inter
+            iou = inter / union if union > 0 else 0.0
+            log_unary[s, i] = config.rgb_weight * np.log(max(iou, config.iou_floor))
+            if config.use_depth:
+                mean_err = err / overlap if overlap > 0 else config.depth_max_error
+                log_unary[s, i] -= config.depth_weight * mean_err / config.depth_sigma
+    return log_unary, stats
+
+
+def iou_of(stats: np.ndarray, heatmaps: np.ndarray) -> np.ndarray:
+    """Soft IoU of each particle from its (|M|, |M∩Z|, ...) sums and the heatmap totals."""
+    total = heatmaps.reshape(len(heatmaps), -1).sum(axis=1, dtype=np.float64)[:, None]
+    union = stats[..., 0] + total - stats[..., 1]
+    return np.where(union > 0, stats[..., 1] / np.where(union > 0, union, 1.0), 0.0)
+
+
+def intrinsics(width: int, height: int, f: float) -> np.ndarray:
+    """Pinhole K with focal length f [px] and a principal point slightly off the image centre."""
+    return np.array([[f, 0.0, width / 2 + 0.37], [0.0, f * 1.02, height / 2 - 0.21], [0.0, 0.0, 1.0]])
+
+
+@pytest.mark.parametrize(("max_rays", "use_depth"), [(0, True), (200, True), (0, False)])
+def test_exact_matches_reference(device, rng, max_rays, use_depth):
+    """Uncapped (S = 0, or S >= the box) sums and log unary match the full-image float64 reference."""
+    width, height = 96, 72
+    K = intrinsics(width, height, 110.0)
+    meshes = [random_primitive(rng) for _ in range(3)]
+    truth = [pose_ahead(rng, K, width, height, (0.3, 0.8)) for _ in meshes]
+    depth, heat = observation(rng, meshes, truth, K, width, height)
+    poses = np.stack([[truth[s]] + [perturb(rng, truth[s], 0.01, 0.2) for _ in range(3)] for s in range(3)])
+    config = Config(max_rays=max_rays, use_depth=use_depth, rgb_weight=0.7, depth_weight=1.3)
+    log_unary, stats = compute_unary([warp_mesh(m, device) for m in meshes], poses, heat, depth, K, config)
+    ref_log, ref_stats = reference_unary(meshes, poses, heat, depth, K, config)
+    assert ref_stats[..., 0].min() > 10 and (not use_depth or ref_stats[..., 3].sum() > 50)
+    np.testing.assert_allclose(stats, ref_stats, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(log_unary, ref_log, rtol=1e-4, atol=1e-5)
+
+
+def test_capped_iou_close_to_exact(device, rng):
+    """With S = 32, IoU stays within 0.02 of the exact reference, also for parts close to the camera."""
+    width, height = 320, 240
+    K = intrinsics(width, height, 280.0)
+    meshes = [random_primitive(rng) for _ in range(2)]
+    truth = [pose_ahead(rng, K, width, height, (0.15, 0.6)) for _ in meshes]
+    depth, heat = observation(rng, meshes, truth, K, width, height, smooth=True)
+    near = [pose_ahead(rng, K, width, height, (0.1, 0.16)) for _ in meshes]
+    poses = np.stack([[truth[s], perturb(rng, truth[s], 0.005, 0.1), near[s]] for s in range(2)])
+    config = Config(max_rays=32)
+    log_unary, stats = compute_unary([warp_mesh(m, device) for m in meshes], poses, heat, depth, K, config)
+    _, ref_stats = reference_unary(meshes, poses, heat, depth, K, config)
+    # The near poses cover far more than 32 x 32 pixels, so the cap is really in force.
+    assert ref_stats[:, 2, 0].min() > 32 * 32 and ref_stats[:, 2, 0].max() > 4 * 32 * 32
+    np.testing.assert_allclose(iou_of(stats, heat), iou_of(ref_stats, heat), atol=0.02)
+    np.testing.assert_allclose(stats[..., 0], ref_stats[..., 0], rtol=0.05)
+    wide = ref_stats[..., 3] > 1000  # mean depth errors over many pixels
+    ref_mean = ref_stats[..., 2][wide] / ref_stats[..., 3][wide]
+    np.testing.assert_allclose(stats[..., 2][wide] / stats[..., 3][wide], ref_mean, rtol=0.3, atol=2e-3)
+
+
+def test_no_rays_empty_heat_missing_depth(device, rng):
+    """Behind the camera / outside the image: zero sums, floored IoU, max depth error; empty heatmap and
+    missing depth give IoU 0 and no overlap while the mask still matches the reference."""
+    width, height = 64, 48
+    K = intrinsics(width, height, 80.0)
+    meshes = [random_primitive(rng) for _ in range(2)]
+    seen = pose_ahead(rng, K, width, height, (0.3, 0.5))
+    behind, outside, straddle = seen.copy(), seen.copy(), seen.copy()
+    behind[:3, 3] = [0.0, 0.0, -0.4]
+    outside[:3, 3] = [2.0, 0.1, 0.5]
+    straddle[:3, 3] = [0.0, 0.0, 0.01]  # sphere crosses z = 0 (camera inside the part: back faces hit)
+    poses = np.stack([[seen, behind, outside, straddle]] * 2)
+    depth, heat = observation(rng, meshes, [seen, seen], K, width, height)
+    heat[1] = 0.0  # part 1: nothing detected
+    depth[:] = 0.0  # no depth anywhere
+    config = Config(max_rays=0, iou_floor=1e-3, depth_max_error=0.04, depth_sigma=0.02)
+    log_unary, stats = compute_unary([warp_mesh(m, device) for m in meshes], poses, heat, depth, K, config)
+    ref_log, ref_stats = reference_unary(meshes, poses, heat, depth, K, config)
+    floor_log = np.log(1e-3) - 0.04 / 0.02
+    np.testing.assert_array_equal(stats[:, 1:3], 0.0)
+    np.testing.assert_allclose(log_unary[:, 1:3], floor_log, rtol=1e-6)
+    assert ref_stats[:, 0, 0].min() > 10
+    np.testing.assert_array_equal(stats[..., 2:], 0.0)
+    np.testing.assert_allclose(stats, ref_stats, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(log_unary[1], floor_log, rtol=1e-6)
+    np.testing.assert_allclose(log_unary, ref_log, rtol=1e-4)
+
+
+def test_block_dim_invariant_and_deterministic(device, rng):
+    """Any lane count gives the same sums (up to float32 summation order); a relaunch is bitwise equal."""
+    width, height = 96, 72
+    K = intrinsics(width, height, 110.0)
+    meshes = [random_primitive(rng) for _ in range(2)]
+    truth = [pose_ahead(rng, K, width, height, (0.3, 0.6)) for _ in meshes]
+    depth, heat = observation(rng, meshes, truth, K, width, height)
+    poses = np.stack([[perturb(rng, t, 0.01, 0.2) for _ in range(5)] for t in truth])
+    wmeshes = [warp_mesh(m, device) for m in meshes]
+    config = Config(max_rays=16)
+    saved = wp.config.enable_cpu_blocks
+    wp.config.enable_cpu_blocks = True  # lets CPU run several lanes per block
+    try:
+        runs = {b: compute_unary(wmeshes, poses, heat, depth, K, config, block_dim=b) for b in (1, 4, 32)}
+        again = compute_unary(wmeshes, poses, heat, depth, K, config, block_dim=32)
+    finally:
+        wp.config.enable_cpu_blocks = saved
+    for b in (4, 32):
+        np.testing.assert_array_equal(runs[b][1][..., [0, 3]], runs[1][1][..., [0, 3]])
+        np.testing.assert_allclose(runs[b][1], runs[1][1], rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(runs[b][0], runs[1][0], rtol=1e-5)
+    np.testing.assert_array_equal(again[0], runs[32][0])
+    np.testing.assert_array_equal(again[1], runs[32][1])
+    assert runs[1][1][..., 0].min() > 0
+
+
+def test_bounding_sphere_contains_points(rng):
+    """bounding_sphere's radius reaches the farthest point from its centre (the box centre)."""
+    points = rng.normal(size=(200, 3)) * [0.01, 0.05, 0.02] + 0.3
+    centre, radius = bounding_sphere(points)
+    np.testing.assert_allclose(centre, 0.5 * (points.min(0) + points.max(0)))
+    np.testing.assert_allclose(radius, np.linalg.norm(points - centre, axis=1).max())
+
+
+def test_launch_rejects_mismatched_shapes(device):
+    """launch_unary refuses outputs or per-part inputs whose shapes disagree with the poses."""
+    mesh = warp_mesh(trimesh.creation.box(extents=[0.05, 0.05, 0.05]), device)
+    one = dict(
+        mesh_ids=wp.array([mesh.id], dtype=wp.uint64, device=device),
+        part_center=wp.zeros(1, dtype=wp.vec3, device=device),
+        part_radius=wp.full(1, 0.05, dtype=float, device=device),
+        poses=wp.zeros((1, 3), dtype=wp.transform, device=device),
+        heatmaps=wp.zeros((1, 8, 10), dtype=float, device=device),
+        heat_total=wp.zeros(1, dtype=float, device=device),
+        depth=wp.zeros((8, 10), dtype=float, device=device),
+        fx=10.0,
+        fy=10.0,
+        cx=5.0,
+        cy=4.0,
+        config=Config(),
+        log_unary_out=wp.zeros((1, 3), dtype=float, device=device),
+        stats_out=wp.zeros((1, 3), dtype=wp.vec4, device=device),
+    )
+    bad = [
+        ("log_unary_out", wp.zeros((1, 2), dtype=float, device=device)),
+        ("heatmaps", wp.zeros((2, 8, 10), dtype=float, device=device)),
+        ("depth", wp.zeros((8, 9), dtype=float, device=device)),
+    ]
+    for name, value in bad:
+        with pytest.raises(ValueError):
+            launch_unary(**(one | {name: value}), device=device)
