@@ -9,6 +9,7 @@ from collections import defaultdict
 
 import numpy as np
 import pytest
+
 rr = pytest.importorskip("rerun")
 import trimesh
 from matplotlib import colormaps

@@ -1,0 +1,96 @@
+"""End-to-end solver tests on small synthetic frames with known ground truth."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import warp as wp
+
+from wbp import metrics
+from wbp.assets import tool_urdf
+from wbp.io import load_object
+from wbp.render import Renderer
+from wbp.solver import Solver
+from wbp.types import Config, Frame
+
+W, H = 160, 120
+K = np.array([[131.25, 0.0, 80.0], [0.0, 131.25, 60.0], [0.0, 0.0, 1.0]])
+
+
+def _rot_x(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def _rot_z(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+
+
+def make_frame(tool: str, seed: int, device: str):
+    """A clean uncluttered frame of one tool: heatmaps are the part masks, depth the rendered depth."""
+    rng = np.random.default_rng(seed)
+    model = load_object(tool_urdf(tool))
+    base = np.eye(4)
+    base[:3, :3] = _rot_x(np.deg2rad(rng.uniform(40, 60))) @ _rot_z(rng.uniform(-np.pi, np.pi))
+    base[:3, 3] = [rng.uniform(-0.03, 0.03), rng.uniform(-0.03, 0.03), rng.uniform(0.6, 0.8)]
+    q = model.random_joint_values(rng)
+    gt = model.part_poses(base, q)
+    res = Renderer([p.mesh for p in model.parts], device).render(
+        np.stack([gt[p.name] for p in model.parts]), K, W, H
+    )
+    heat = {p.name: (res.label == i).astype(np.float32) for i, p in enumerate(model.parts)}
+    frame = Frame(rgb=np.zeros((H, W, 3), np.uint8), depth=res.depth, K=K, heatmaps={model.name: heat})
+    return model, frame, gt, q
+
+
+CONFIG = Config(n_particles=100, n_iterations=40, max_rays=16, seed=3)
+
+
+@pytest.mark.parametrize("tool", ["hammer", "longnose_pliers"])
+def test_localizes_two_part_tool(tool, device):
+    """MP+RGB-D localises a two-part tool in a clean uncluttered frame to ADD < 2 cm, joint value included."""
+    model, frame, gt, q = make_frame(tool, seed=7, device=device)
+    est = Solver([model], frame, CONFIG, device).run()[model.name]
+    err = metrics.object_errors(model, gt, est.parts)
+    assert err["object"]["add"] < 0.02, err
+    for name, value in q.items():
+        assert abs(est.joints[name] - value) < 0.1
+
+
+def test_same_seed_same_estimate(device):
+    """Two solvers with the same seed on the same device give bit-identical estimates; another seed differs."""
+    model, frame, _, _ = make_frame("longnose_pliers", seed=1, device=device)
+    cfg = dataclasses.replace(CONFIG, n_iterations=10)
+    a = Solver([model], frame, cfg, device).run()[model.name]
+    b = Solver([model], frame, cfg, device).run()[model.name]
+    c = Solver([model], frame, dataclasses.replace(cfg, seed=99), device).run()[model.name]
+    for part in a.parts:
+        np.testing.assert_array_equal(a.parts[part], b.parts[part])
+    assert any(not np.array_equal(a.parts[p], c.parts[p]) for p in a.parts)
+
+
+def test_batched_objects_match_separate(device):
+    """Two objects in one solver are localised as well as separately (objects are independent)."""
+    m1, f1, gt1, _ = make_frame("hammer", seed=11, device=device)
+    m2, f2, gt2, _ = make_frame("screwdriver", seed=12, device=device)
+    # Put both into one frame: depth is the nearer of the two, heat as rendered alone.
+    depth = np.where((f1.depth > 0) & ((f2.depth == 0) | (f1.depth < f2.depth)), f1.depth, f2.depth)
+    frame = Frame(rgb=f1.rgb, depth=depth, K=K, heatmaps={**f1.heatmaps, **f2.heatmaps})
+    est = Solver([m1, m2], frame, CONFIG, device).run()
+    assert set(est) == {"hammer", "screwdriver"}
+    for m, gt in ((m1, gt1), (m2, gt2)):
+        assert metrics.object_errors(m, gt, est[m.name].parts)["object"]["add"] < 0.03
+
+
+@pytest.mark.skipif(not wp.is_cuda_available(), reason="CUDA graph capture needs a GPU")
+def test_cuda_graph_matches_eager():
+    """On CUDA the captured graph replay gives the same estimate as eager launches."""
+    model, frame, _, _ = make_frame("clamp", seed=2, device="cuda:0")
+    cfg = dataclasses.replace(CONFIG, n_iterations=15)
+    g = Solver([model], frame, cfg, "cuda:0", use_graph=True)
+    e = Solver([model], frame, cfg, "cuda:0", use_graph=False)
+    est_g, est_e = g.run()[model.name], e.run()[model.name]
+    assert g._graph is not None
+    for part in est_g.parts:
+        np.testing.assert_allclose(est_g.parts[part], est_e.parts[part], atol=1e-5)
