@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 import warp as wp
 from scipy.spatial.transform import Rotation
-from wbp.kernels import augment as aug_k
-from wbp.kernels.common import advance_seed
 
 from wbp import resample as R
+from wbp.kernels import augment as aug_k
+from wbp.kernels.common import advance_seed
 from wbp.model import joint_motion
 from wbp.types import Config, JointType
 

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import warp as wp
 from scipy.spatial.transform import Rotation
-from wbp.kernels import pairwise as pairwise_k
 
 from wbp.geometry import matrix_to_pq, pq_to_matrix
+from wbp.kernels import pairwise as pairwise_k
 from wbp.messages import JointArrays, launch_joint_state, launch_messages, launch_pairwise
 from wbp.model import joint_motion
 from wbp.types import JointType

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import warp as wp
 from scipy.spatial.transform import Rotation
-from wbp.kernels.common import advance_seed
 
 from wbp import resample as R
+from wbp.kernels.common import advance_seed
 
 
 def reference_weights(log_w: np.ndarray) -> np.ndarray:

@@ -59,7 +59,7 @@ def test_localizes_two_part_tool(tool, device):
 
 
 def test_same_seed_same_estimate(device):
-    """Two solvers with the same seed on the same device give bit-identical estimates; another seed differs."""
+    """The same seed on the same device gives bit-identical estimates; another seed differs."""
     model, frame, _, _ = make_frame("longnose_pliers", seed=1, device=device)
     cfg = dataclasses.replace(CONFIG, n_iterations=10)
     a = Solver([model], frame, cfg, device).run()[model.name]

@@ -43,7 +43,9 @@ def object_errors(
     gt_all, est_all = [], []
     for part in model.parts:
         if part.name not in gt or part.name not in est:
-            raise KeyError(f"part {part.name!r} of {model.name!r} missing from the ground truth or the estimate")
+            raise KeyError(
+                f"part {part.name!r} of {model.name!r} missing from the ground truth or the estimate"
+            )
         parts[part.name] = {
             "add": add(part.points, gt[part.name], est[part.name]),
             "add_s": add_s(part.points, gt[part.name], est[part.name]),
@@ -62,7 +64,9 @@ def pass_rate(errors: np.ndarray, threshold: float = 0.04) -> float:
     return float(np.mean(errors < threshold)) if errors.size else float("nan")
 
 
-def pass_rate_curve(errors: np.ndarray, max_threshold: float = 0.10, n: int = 101) -> tuple[np.ndarray, np.ndarray]:
+def pass_rate_curve(
+    errors: np.ndarray, max_threshold: float = 0.10, n: int = 101
+) -> tuple[np.ndarray, np.ndarray]:
     """Pass rate at thresholds evenly spaced over [0, max_threshold] metres: (thresholds, rates)."""
     thresholds = np.linspace(0.0, max_threshold, n)
     errors = np.asarray(errors, dtype=np.float64)

@@ -131,7 +131,9 @@ class ObjectModel:
                 out.append(j.parent)
         return out
 
-    def part_poses(self, base_pose: np.ndarray, joint_values: dict[str, float] | None = None) -> dict[str, np.ndarray]:
+    def part_poses(
+        self, base_pose: np.ndarray, joint_values: dict[str, float] | None = None
+    ) -> dict[str, np.ndarray]:
         """Forward kinematics: the pose of every part.
 
         Args:
@@ -144,7 +146,9 @@ class ObjectModel:
         joint_values = joint_values or {}
         unknown = set(joint_values) - set(self.joint_names)
         if unknown:
-            raise KeyError(f"object {self.name!r} has no joint(s) {sorted(unknown)} (joints: {self.joint_names})")
+            raise KeyError(
+                f"object {self.name!r} has no joint(s) {sorted(unknown)} (joints: {self.joint_names})"
+            )
         poses: list[np.ndarray | None] = [None] * len(self.parts)
         poses[self.root] = np.asarray(base_pose, dtype=np.float64) @ self.root_offset
         for j in self.joints:
@@ -156,4 +160,6 @@ class ObjectModel:
 
     def random_joint_values(self, rng: np.random.Generator) -> dict[str, float]:
         """Joint values drawn uniformly within the limits (fixed joints take 0)."""
-        return {j.name: float(rng.uniform(j.lower, j.upper)) for j in self.joints if j.type != JointType.FIXED}
+        return {
+            j.name: float(rng.uniform(j.lower, j.upper)) for j in self.joints if j.type != JointType.FIXED
+        }

@@ -34,7 +34,7 @@ class SceneError(WbpError):
 
 @dataclasses.dataclass
 class Config:
-    """Every number of the method. Defaults are the paper's settings (MP+RGB-D, 300 particles, 100 iterations)."""
+    """Every number of the method; defaults are the paper's (MP+RGB-D, 300 particles, 100 iterations)."""
 
     # Particles and iterations.
     n_particles: int = 300
