@@ -11,8 +11,8 @@ JOINT_PRISMATIC = wp.constant(3)
 
 @wp.func
 def joint_motion(joint_type: int, axis: wp.vec3, q: float) -> wp.transform:
-    """Motion transform of a joint at value q: rotation about axis (revolute, continuous), translation along it
-    (prismatic), identity (fixed)."""
+    """Motion transform of a joint at value q: rotation about axis (revolute, continuous), translation
+    along it (prismatic), identity (fixed)."""
     if joint_type == JOINT_REVOLUTE or joint_type == JOINT_CONTINUOUS:
         return wp.transform(wp.vec3(0.0), wp.quat_from_axis_angle(axis, q))
     if joint_type == JOINT_PRISMATIC:
