@@ -37,6 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run_options(p)
     p.add_argument("--out", default="demo.rrd", help="Rerun trace to write (default: demo.rrd)")
     p.add_argument("--no-trace", action="store_true", help="do not write a Rerun trace")
+    p.add_argument("--json", default=None, help="also write the error rows and timings to this JSON file")
 
     p = sub.add_parser("localize", help="localise the objects of a scene folder, write OUT/estimate.json")
     p.add_argument("scene", help="scene folder (DESIGN.md format)")

@@ -1,0 +1,92 @@
+"""The command line: help, synth -> localize round trip through a scene folder, one-line errors (exit 2)."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from wbp.apps.cli import main
+from wbp.io import read_estimate, read_scene, write_scene
+
+
+@pytest.fixture(scope="module")
+def scene_dir(tmp_path_factory):
+    """One small synthetic scene folder with two tools, written by `wbp synth`."""
+    out = tmp_path_factory.mktemp("synth")
+    args = ["synth", "--out", str(out), "--scenes", "1", "--clutter", "none", "--tools", "2"]
+    assert main([*args, "--seed", "3", "--width", "160", "--height", "120", "--device", "cpu"]) == 0
+    (folder,) = [p for p in out.iterdir() if p.is_dir()]
+    return folder
+
+
+def test_help_lists_subcommands(capsys):
+    """`wbp --help` lists every subcommand."""
+    with pytest.raises(SystemExit) as e:
+        main(["--help"])
+    assert e.value.code == 0
+    text = capsys.readouterr().out
+    for cmd in ("demo", "localize", "synth"):
+        assert cmd in text
+
+
+def test_localize_round_trip(scene_dir, tmp_path, capsys):
+    """`wbp localize` reads a scene folder and writes estimate.json with every object and part; prints ADD."""
+    out = tmp_path / "out"
+    args = ["localize", str(scene_dir), "--out", str(out), "--device", "cpu"]
+    assert main([*args, "--particles", "40", "--iterations", "5"]) == 0
+    printed = capsys.readouterr().out
+    assert "ADD cm" in printed
+    scene = read_scene(scene_dir)
+    est = read_estimate(out / "estimate.json")
+    assert set(est) == {o.name for o in scene.objects}
+    for name, e in est.items():
+        assert set(e["parts"]) == set(scene.gt[name])
+        for T in e["parts"].values():
+            np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-5)
+            np.testing.assert_allclose(T[3], [0, 0, 0, 1])
+        assert np.isfinite(e["score"])
+    # estimate.json is plain JSON of the documented shape
+    raw = json.loads((out / "estimate.json").read_text())
+    assert set(next(iter(raw.values()))) == {"parts", "joints", "score"}
+
+
+def _broken(scene_dir, tmp_path, edit):
+    bad = tmp_path / "bad"
+    shutil.copytree(scene_dir, bad)
+    edit(bad)
+    return bad
+
+
+@pytest.mark.parametrize(
+    "what, edit, message",
+    [
+        ("missing folder", lambda d: shutil.rmtree(d), "bad"),
+        ("missing depth", lambda d: (d / "depth.png").unlink(), "depth.png"),
+        (
+            "K not 3x3",
+            lambda d: (d / "camera.json").write_text(
+                json.dumps({**json.loads((d / "camera.json").read_text()), "K": [[1, 0], [0, 1]]})
+            ),
+            "camera.json",
+        ),
+        ("heatmap part not in URDF", None, "not_a_part"),
+    ],
+)
+def test_bad_scene_one_line_exit_2(scene_dir, tmp_path, capsys, what, edit, message):
+    """A malformed scene folder gives exit code 2 and a one-line message naming the file, no traceback."""
+    if edit is None:
+
+        def edit(d):
+            scene = read_scene(d)
+            obj = scene.objects[0].name
+            heat = next(iter(scene.frame.heatmaps[obj].values()))
+            scene.frame.heatmaps[obj]["not_a_part"] = heat
+            write_scene(d, scene)
+
+    bad = _broken(scene_dir, tmp_path, edit)
+    code = main(["localize", str(bad), "--out", str(tmp_path / "o"), "--device", "cpu", "--iterations", "1"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2, what
+    assert "Traceback" not in err and len(err.splitlines()) == 1, err
+    assert message in err
