@@ -58,6 +58,13 @@ def build_parser() -> argparse.ArgumentParser:
         add_bench_parser = None
     if add_bench_parser is not None:
         add_bench_parser(sub)
+
+    try:
+        from wbp.apps.eval_cmd import add_eval_parser
+    except ImportError:  # pragma: no cover
+        add_eval_parser = None
+    if add_eval_parser is not None:
+        add_eval_parser(sub)
     return parser
 
 

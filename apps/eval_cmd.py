@@ -1,0 +1,117 @@
+"""``wbp eval``: the paper's evaluation (Tables 1 and 2, pass-rate plot) on the fixed synthetic benchmark."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import time
+from pathlib import Path
+
+from wbp.types import WbpError
+
+
+def add_eval_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add the ``eval`` subcommand to the ``wbp`` parser.
+
+    Args:
+        subparsers: The ``wbp`` parser's subparsers.
+
+    Returns:
+        The ``eval`` parser; its ``func`` default is ``run_eval_cmd``.
+    """
+    p = subparsers.add_parser(
+        "eval",
+        help="evaluate the methods on the synthetic benchmark: Tables 1 and 2, pass-rate plot",
+        description="Writes OUT/table1.md|json, table2.md|json, pass_rate.png, results.jsonl.",
+    )
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--methods", default=None, help="comma-separated methods (default: all six)")
+    p.add_argument("--scenes", type=int, default=None, help="N scenes, split like 20:17 (default: all 37)")
+    p.add_argument("--uncluttered", type=int, default=None, help="uncluttered scenes (default: 20)")
+    p.add_argument("--cluttered", type=int, default=None, help="cluttered scenes (default: 17)")
+    p.add_argument("--device", default=None, help="Warp device (default: cuda:0 if present)")
+    p.add_argument("--particles", type=int, default=300, help="particles per part (default: 300)")
+    p.add_argument("--iterations", type=int, default=None, help="iterations (default: 100, Parts-PF 85)")
+    p.add_argument("--seed", type=int, default=0, help="solver / proposal seed (scenes are fixed)")
+    p.add_argument("--cache", default=None, help="scene cache folder (default: $WBP_CACHE or ~/.cache/wbp)")
+    p.add_argument("--quality", type=float, default=0.5, help="heatmap quality in [0, 1] (default: 0.5)")
+    p.add_argument("--width", type=int, default=640, help="image width [px] (default: 640)")
+    p.add_argument("--height", type=int, default=480, help="image height [px] (default: 480)")
+    p.add_argument("--icp-points", type=int, default=1000, help="ICP points per part (default: 1000)")
+    p.add_argument("--icp-iterations", type=int, default=25, help="ICP iterations (default: 25)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=run_eval_cmd)
+    return p
+
+
+def _split(args: argparse.Namespace) -> tuple[int, int]:
+    if args.scenes is not None:
+        if args.uncluttered is not None or args.cluttered is not None:
+            raise WbpError("give --scenes or --uncluttered/--cluttered, not both")
+        if args.scenes < 1:
+            raise WbpError(f"--scenes must be >= 1, got {args.scenes}")
+        u = min(args.scenes, max(1, round(args.scenes * 20 / 37)))
+        return u, args.scenes - u
+    u = 20 if args.uncluttered is None else args.uncluttered
+    c = 17 if args.cluttered is None else args.cluttered
+    if u < 0 or c < 0 or u + c < 1:
+        raise WbpError(f"need at least one scene, got --uncluttered {u} --cluttered {c}")
+    return u, c
+
+
+def run_eval_cmd(args: argparse.Namespace) -> int:
+    """Run ``wbp eval``: build (or reuse) the benchmark, evaluate, print Table 1.
+
+    Args:
+        args: Parsed arguments of the ``eval`` subcommand.
+
+    Returns:
+        The exit code (0).
+
+    Raises:
+        WbpError: An argument is out of range or a method is unknown.
+    """
+    from wbp.eval import EVAL_METHODS, EvalSettings, benchmark_scenes, run_eval
+    from wbp.localize import default_device
+
+    methods = list(EVAL_METHODS) if args.methods is None else [m.strip() for m in args.methods.split(",")]
+    unknown = [m for m in methods if m not in EVAL_METHODS]
+    if unknown or not methods:
+        raise WbpError(f"unknown method(s) {unknown}; choose from {', '.join(EVAL_METHODS)}")
+    if not 0.0 <= args.quality <= 1.0:
+        raise WbpError(f"--quality must lie in [0, 1], got {args.quality}")
+    if args.particles < 1 or (args.iterations is not None and args.iterations < 0):
+        raise WbpError("--particles must be >= 1 and --iterations >= 0")
+    u, c = _split(args)
+    device = args.device or default_device()
+    cache = args.cache or os.environ.get("WBP_CACHE") or str(Path.home() / ".cache" / "wbp")
+    progress = not args.quiet
+    scenes = benchmark_scenes(cache, u, c, args.quality, args.width, args.height, device, progress)
+    settings = EvalSettings(
+        particles=args.particles,
+        iterations=args.iterations,
+        seed=args.seed,
+        quality=args.quality,
+        icp_points=args.icp_points,
+        icp_iterations=args.icp_iterations,
+    )
+    start = time.perf_counter()
+    result = run_eval(methods, scenes, device, settings, args.out, progress=progress)
+    seconds = time.perf_counter() - start
+    n_inst = sum(1 for r in result["rows"] if r["method"] == methods[0])
+    print(
+        f"wbp eval: {len(scenes)} scenes ({u} uncluttered, {c} cluttered), {n_inst} instances "
+        f"({result['excluded']} with no visible part left out), heatmap quality {args.quality}, "
+        f"{device}, {seconds:.1f} s"
+    )
+    for m, splits in result["table1"].items():
+        o = splits["overall"]
+        add = o["add_cm"][0]
+        print(
+            f"  {m:<14} ADD {add:6.2f} cm  ADD-S {o['adds_cm'][0]:6.2f} cm  n={o['n']}"
+            if not math.isnan(add)
+            else f"  {m}: no instances"
+        )
+    print(f"wbp eval: wrote {args.out}/table1.md, table2.md, pass_rate.png, results.jsonl")
+    return 0

@@ -1,0 +1,96 @@
+"""The evaluation (wbp.eval): the no-heat joint rule, table aggregation, and a CPU smoke run of `wbp eval`."""
+
+import json
+
+import numpy as np
+
+from wbp.apps.cli import main
+from wbp.eval import fill_missing_parts, table1, table2
+from wbp.model import axis_angle_matrix
+from wbp.synth import tool_model
+
+
+def _angle_about(R, axis):
+    """Signed rotation angle of R about a unit axis (R assumed to be such a rotation)."""
+    ang = np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))
+    return ang * np.sign(np.dot([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]], axis) or 1.0)
+
+
+def test_no_heat_part_placed_through_joint(rng):
+    """A part without a pose is placed from its neighbour through the joint at a value within the limits."""
+    model = tool_model("longnose_pliers")
+    j = model.joints[0]
+    pose = np.eye(4)
+    pose[:3, :3] = axis_angle_matrix(rng.normal(size=3), rng.uniform(0, np.pi))
+    pose[:3, 3] = [0.0, 0.0, 0.7]
+    for known in (j.parent, j.child):
+        name = model.parts[known].name
+        out = fill_missing_parts(model, {name: pose}, rng)
+        parent, child = out[model.parts[j.parent].name], out[model.parts[j.child].name]
+        motion = np.linalg.inv(parent @ j.origin) @ child @ np.linalg.inv(j.child_offset)
+        np.testing.assert_allclose(motion[:3, 3], 0.0, atol=1e-9)
+        q = _angle_about(motion[:3, :3], j.axis)
+        np.testing.assert_allclose(motion[:3, :3], axis_angle_matrix(j.axis, q), atol=1e-9)
+        assert j.lower - 1e-9 <= q <= j.upper + 1e-9
+        np.testing.assert_array_equal(out[name], pose)
+
+
+def _rows(rng, methods):
+    rows = []
+    for m in methods:
+        for i in range(30):
+            rows.append(
+                {
+                    "method": m,
+                    "clutter": "cluttered" if i % 3 else "uncluttered",
+                    "class": ["hammer", "screwdriver", "clamp"][i % 3 if i < 15 else (i + 1) % 3],
+                    "add": float(rng.uniform(0, 0.1)),
+                    "add_s": float(rng.uniform(0, 0.05)),
+                }
+            )
+    return rows
+
+
+def test_tables_equal_hand_aggregation(rng):
+    """Table 1 / 2 numbers equal a NumPy aggregation of the per-instance rows."""
+    methods = ["DRN+ICP", "MP+RGB-D"]
+    rows = _rows(rng, methods)
+    t1, t2 = table1(rows, methods), table2(rows, methods)
+    for m in methods:
+        for split in ("cluttered", "uncluttered", "overall"):
+            sel = [r for r in rows if r["method"] == m and split in ("overall", r["clutter"])]
+            a = 100 * np.array([r["add"] for r in sel])
+            s = 100 * np.array([r["add_s"] for r in sel])
+            assert t1[m][split]["n"] == len(sel)
+            np.testing.assert_allclose(t1[m][split]["add_cm"], [a.mean(), a.std()])
+            np.testing.assert_allclose(t1[m][split]["adds_cm"], [s.mean(), s.std()])
+        for c in ("hammer", "screwdriver", "clamp"):
+            e = np.array([r["add"] for r in rows if r["method"] == m and r["class"] == c])
+            assert t2["classes"][c][m] == np.mean(e < 0.04)
+        sd = np.array([r["add_s"] for r in rows if r["method"] == m and r["class"] == "screwdriver"])
+        np.testing.assert_allclose(t2["screwdriver_adds_cm"][m], 100 * sd.mean())
+
+
+def test_cli_smoke_eval(tmp_path):
+    """`wbp eval` on 2 small scenes with 2 methods writes every file; the JSON shapes follow the spec."""
+    out = tmp_path / "out"
+    args = ["eval", "--out", str(out), "--scenes", "2", "--methods", "DRN+ICP,Parts-PF", "--particles", "20"]
+    args += ["--iterations", "3", "--width", "160", "--height", "120", "--cache", str(tmp_path / "c")]
+    args += ["--icp-points", "150", "--icp-iterations", "10", "--device", "cpu", "--quiet"]
+    assert main(args) == 0
+    for f in ("table1.md", "table1.json", "table2.md", "table2.json", "pass_rate.png", "results.jsonl"):
+        assert (out / f).stat().st_size > 0, f
+    t1 = json.loads((out / "table1.json").read_text())
+    assert set(t1) == {"device", "settings", "methods"} and set(t1["methods"]) == {"DRN+ICP", "Parts-PF"}
+    rows = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]
+    for m, splits in t1["methods"].items():
+        assert set(splits) == {"cluttered", "uncluttered", "overall"}
+        for split, v in splits.items():
+            assert set(v) == {"add_cm", "adds_cm", "n"} and len(v["add_cm"]) == 2
+            sel = [100 * r["add"] for r in rows if r["method"] == m and split in ("overall", r["clutter"])]
+            assert v["n"] == len(sel) > 0
+            np.testing.assert_allclose(v["add_cm"], [np.mean(sel), np.std(sel)])
+    t2 = json.loads((out / "table2.json").read_text())
+    assert {"device", "classes"} <= set(t2)
+    assert all(set(v) == {"DRN+ICP", "Parts-PF"} for v in t2["classes"].values())
+    assert (out / "pass_rate.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

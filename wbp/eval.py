@@ -1,0 +1,629 @@
+"""The paper's evaluation: a fixed synthetic benchmark, the six methods by name, and Tables 1 and 2.
+
+``wbp.eval`` is also the metrics module (ADD, ADD-S, pass rates are re-exported from ``wbp.metrics``).
+
+- Benchmark (``benchmark_scenes``): 20 uncluttered scenes (clutter "none", ``UNCLUTTERED_TOOLS`` tools each,
+  since eight tools rarely fit apart in one view) and 17 cluttered ones (clutter "high", all eight tools):
+  20 x 3 + 17 x 8 = 196 object instances, as in the paper. Seeds are fixed (``BENCH_SEED``); scenes are
+  generated on demand into a cache folder with a ``manifest.json``. Instances with no visible part (every
+  visible fraction 0 in ``synth.json``) are left out and counted. Heatmaps are the simulated ones of
+  ``wbp.synth_sensor`` at ``SynthConfig.quality`` (default 0.5).
+- Methods (``EVAL_METHODS``): the solver variants of ``wbp.localize.METHODS`` through ``method_config``,
+  plus two ICP methods. DRN+ICP: per part, 20 proposals at the centroid of the heatmap-masked depth with
+  uniformly random orientations, each refined by point-to-plane ICP (``wbp.icp``), the best fitness (inlier
+  fraction within 1 cm, then RMSE) wins; a part with no usable heat takes its pose from a random
+  neighbour with an estimate, through the joint at a joint value drawn uniformly within the limits.
+  MP+RGB+ICP: ICP of each part of the MP+RGB estimate against its masked depth (parts without masked
+  depth keep the MP+RGB pose, which the solver already placed through the joints).
+- ``run_eval`` writes ``table1.md/json``, ``table2.md/json``, ``pass_rate.png`` and ``results.jsonl``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import warp as wp
+from tqdm import tqdm
+
+from .geometry import quat_to_matrix
+from .icp import icp
+from .io import load_scene_models, read_scene, write_scene
+from .localize import METHODS, PASS_THRESHOLD, localize, method_config
+from .metrics import add, add_s, object_errors, pass_rate, pass_rate_curve
+from .model import ObjectModel
+from .render import build_warp_mesh
+from .types import Config, JointType, Scene
+
+__all__ = [
+    "BENCH_SEED",
+    "EVAL_METHODS",
+    "BenchScene",
+    "EvalSettings",
+    "add",
+    "add_s",
+    "benchmark_scenes",
+    "drn_icp",
+    "fill_missing_parts",
+    "icp_refine",
+    "object_errors",
+    "part_clouds",
+    "pass_rate",
+    "pass_rate_curve",
+    "run_eval",
+    "run_method",
+    "table1",
+    "table2",
+]
+
+EVAL_METHODS = ("DRN+ICP", "Parts-PF", "MP+RGB", "MP+RGB+ICP", "MP+RGB-D+Aug", "MP+RGB-D")
+"""Every method of the paper's Table 1, by name."""
+
+BENCH_SEED = 2019
+"""Data-set seed of the benchmark (fixed: every run evaluates the same scenes)."""
+
+UNCLUTTERED_TOOLS = 3
+"""Tools per uncluttered scene: 20 x 3 + 17 x 8 = 196 instances, the paper's count."""
+
+
+@dataclasses.dataclass
+class EvalSettings:
+    """Settings of an evaluation run (the paper's unless overridden for smoke runs)."""
+
+    particles: int = 300
+    """Particles per part of the solver methods."""
+    iterations: int | None = None
+    """NBP iterations; None: the paper's (100 for the MP methods, 85 for Parts-PF)."""
+    seed: int = 0
+    """Seed of the solver and of the ICP proposals."""
+    max_rays: int = Config.max_rays
+    """Ray cap of the unary (``Config.max_rays``)."""
+    n_proposals: int = 20
+    """DRN+ICP proposals per part."""
+    icp_iterations: int = 25
+    """ICP iterations."""
+    icp_points: int = 1000
+    """At most this many masked-depth points per part are used by ICP (a seeded subsample)."""
+    heat_threshold: float = 0.5
+    """Heat above which a pixel with depth belongs to a part's masked depth."""
+    min_points: int = 10
+    """A part with fewer masked-depth points counts as having no heat (ICP methods)."""
+    quality: float = 0.5
+    """Heatmap quality of the benchmark scenes (recorded in the outputs)."""
+
+    def solver_config(self, method: str) -> Config:
+        """The solver configuration of a solver method under these settings."""
+        base = Config(n_particles=self.particles, seed=self.seed, max_rays=self.max_rays)
+        if self.iterations is not None:
+            base = dataclasses.replace(base, n_iterations=self.iterations)
+        return method_config(method, base)
+
+
+@dataclasses.dataclass
+class BenchScene:
+    """One benchmark scene folder and what was left out of it."""
+
+    name: str
+    """Scene name, e.g. ``uncluttered_003``."""
+    folder: Path
+    """The scene folder (DESIGN.md format plus synth.json)."""
+    clutter: str
+    """"uncluttered" or "cluttered"."""
+    seed: int
+    """Seed the scene was generated from (``wbp.synth.generate_scene``)."""
+    excluded: list[str] = dataclasses.field(default_factory=list)
+    """Objects with no visible part, left out of the evaluation."""
+
+    def load(self) -> tuple[Scene, dict[str, ObjectModel]]:
+        """The scene without its excluded objects, and its object models."""
+        scene = read_scene(self.folder)
+        keep = [o for o in scene.objects if o.name not in self.excluded]
+        heat = {k: v for k, v in scene.frame.heatmaps.items() if k not in self.excluded}
+        gt = {k: v for k, v in scene.gt.items() if k not in self.excluded} if scene.gt else scene.gt
+        scene = dataclasses.replace(
+            scene, objects=keep, gt=gt, frame=dataclasses.replace(scene.frame, heatmaps=heat)
+        )
+        return scene, load_scene_models(scene)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Benchmark
+# ---------------------------------------------------------------------------------------------------------
+
+
+def _invisible(folder: Path) -> list[str]:
+    meta = json.loads((folder / "synth.json").read_text())
+    return sorted(o for o, parts in meta["visible_fraction"].items() if all(v == 0 for v in parts.values()))
+
+
+def benchmark_scenes(
+    cache_dir: str | Path,
+    n_uncluttered: int = 20,
+    n_cluttered: int = 17,
+    quality: float = 0.5,
+    width: int = 640,
+    height: int = 480,
+    device: str = "cpu",
+    progress: bool = True,
+) -> list[BenchScene]:
+    """The benchmark's scenes, generated into ``cache_dir`` on first use (fixed seeds).
+
+    Scene i of each kind always has the same seed (``scene_seed(BENCH_SEED, i)`` uncluttered,
+    ``scene_seed(BENCH_SEED, 1000 + i)`` cluttered), so asking for fewer scenes gives a prefix of the full
+    benchmark. The folder ``cache_dir/bench_q{quality}_{W}x{H}`` holds the scenes and ``manifest.json``
+    (seeds, clutter, tools, excluded objects).
+
+    Args:
+        cache_dir: Cache folder (created if missing; not part of the repository).
+        n_uncluttered: Uncluttered scenes (paper: 20).
+        n_cluttered: Cluttered scenes (paper: 17).
+        quality: Heatmap quality in [0, 1] (``SynthConfig.quality``).
+        width: Image width [px] (intrinsics scale with it).
+        height: Image height [px].
+        device: Warp device to render on.
+        progress: Show a progress bar while generating.
+
+    Returns:
+        The scenes, uncluttered first.
+    """
+    from .synth import SynthConfig, generate_scene, scene_seed, write_synth_extras
+
+    root = Path(cache_dir) / f"bench_q{quality:.2f}_{width}x{height}"
+    root.mkdir(parents=True, exist_ok=True)
+    todo = [
+        ("uncluttered", "none", UNCLUTTERED_TOOLS, i, scene_seed(BENCH_SEED, i)) for i in range(n_uncluttered)
+    ]
+    todo += [("cluttered", "high", 8, i, scene_seed(BENCH_SEED, 1000 + i)) for i in range(n_cluttered)]
+    manifest_file = root / "manifest.json"
+    manifest = json.loads(manifest_file.read_text()) if manifest_file.exists() else {"scenes": {}}
+    manifest.update({"bench_seed": BENCH_SEED, "quality": quality, "width": width, "height": height})
+    out = []
+    for kind, clutter, n_tools, i, seed in tqdm(todo, desc="benchmark scenes", disable=not progress):
+        name = f"{kind}_{i:03d}"
+        folder = root / name
+        entry = manifest["scenes"].get(name)
+        if entry is None or entry["seed"] != seed or not (folder / "synth.json").exists():
+            cfg = SynthConfig(
+                width=width, height=height, clutter=clutter, n_tools=n_tools, quality=quality, seed=seed
+            )
+            result = generate_scene(seed, cfg, device)
+            write_scene(folder, result.scene)
+            write_synth_extras(folder, result)
+            entry = {
+                "seed": seed,
+                "clutter": kind,
+                "tools": [o.name for o in result.scene.objects],
+                "excluded": _invisible(folder),
+            }
+            manifest["scenes"][name] = entry
+        out.append(BenchScene(name=name, folder=folder, clutter=kind, seed=seed, excluded=entry["excluded"]))
+    manifest_file.write_text(json.dumps(manifest, indent=1))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------------
+# ICP methods
+# ---------------------------------------------------------------------------------------------------------
+
+
+def part_clouds(
+    scene: Scene, models: dict[str, ObjectModel], settings: EvalSettings, rng: np.random.Generator
+) -> dict[tuple[str, str], np.ndarray]:
+    """Heatmap-masked depth (heat > threshold, depth > 0) of each part, back-projected to camera-frame points.
+
+    Parts with fewer than ``settings.min_points`` points are left out; clouds are subsampled (seeded) to
+    at most ``settings.icp_points`` points.
+    """
+    frame = scene.frame
+    K = np.asarray(frame.K, dtype=np.float64)
+    depth = np.asarray(frame.depth, dtype=np.float64)
+    out = {}
+    for obj in scene.objects:
+        for part in models[obj.name].parts:
+            heat = frame.heatmaps.get(obj.name, {}).get(part.name)
+            if heat is None:
+                continue
+            v, u = np.nonzero((heat > settings.heat_threshold) & (depth > 0))
+            if len(v) < settings.min_points:
+                continue
+            if len(v) > settings.icp_points:
+                keep = rng.choice(len(v), settings.icp_points, replace=False)
+                v, u = v[np.sort(keep)], u[np.sort(keep)]
+            z = depth[v, u]
+            x = (u + 0.0 - K[0, 2]) * z / K[0, 0]
+            y = (v + 0.0 - K[1, 2]) * z / K[1, 1]
+            out[(obj.name, part.name)] = np.stack([x, y, z], axis=1)
+    return out
+
+
+def _random_rotations(rng: np.random.Generator, n: int) -> np.ndarray:
+    q = rng.normal(size=(n, 4))
+    return quat_to_matrix(q / np.linalg.norm(q, axis=1, keepdims=True))
+
+
+def fill_missing_parts(
+    model: ObjectModel,
+    poses: dict[str, np.ndarray],
+    rng: np.random.Generator,
+    fallback: np.ndarray | None = None,
+) -> dict[str, np.ndarray]:
+    """Give every part without a pose one through a joint from a random neighbour that has one.
+
+    The joint value is drawn uniformly within the joint's limits (fixed joints: 0). For a child placed
+    from its parent, ``Joint.child_from_parent``; for a parent placed from its child, its inverse. Parts are
+    filled outwards until all are placed. When no part has a pose, the root is put at ``fallback``.
+
+    Args:
+        model: The object model.
+        poses: Camera-from-part poses of the parts that have one, by part name.
+        rng: Random generator (neighbour choice and joint values).
+        fallback: Root pose when no part has one (default: identity rotation 0.7 m in front of the camera).
+
+    Returns:
+        A pose for every part of ``model`` (the given ones unchanged).
+    """
+    out = {k: np.asarray(v, dtype=np.float64) for k, v in poses.items()}
+    names = model.part_names
+    if not any(n in out for n in names):
+        if fallback is None:
+            fallback = np.eye(4)
+            fallback[2, 3] = 0.7
+        out[names[model.root]] = np.asarray(fallback, dtype=np.float64)
+    while any(n not in out for n in names):
+        for i, name in enumerate(names):
+            if name in out:
+                continue
+            options = [
+                j
+                for j in model.joints
+                if (j.child == i and names[j.parent] in out) or (j.parent == i and names[j.child] in out)
+            ]
+            if not options:
+                continue
+            j = options[int(rng.integers(len(options)))]
+            q = 0.0 if j.type == JointType.FIXED else float(rng.uniform(j.lower, j.upper))
+            if j.child == i:
+                out[name] = j.child_from_parent(out[names[j.parent]], q)
+            else:
+                child_pose = out[names[j.child]]
+                out[name] = child_pose @ np.linalg.inv(j.origin @ j.motion(q) @ j.child_offset)
+    return out
+
+
+class _MeshCache:
+    """Warp meshes of parts, built once per (object model, part) and device."""
+
+    def __init__(self, device: str):
+        self.device = device
+        self.meshes: list[wp.Mesh] = []
+        self.index: dict[tuple[int, str], int] = {}
+
+    def get(self, model: ObjectModel, part_name: str) -> int:
+        key = (id(model), part_name)
+        if key not in self.index:
+            part = model.parts[model.part_index(part_name)]
+            self.meshes.append(build_warp_mesh(part.mesh, self.device))
+            self.index[key] = len(self.meshes) - 1
+        return self.index[key]
+
+
+def _icp_problems(
+    keys: list[tuple[str, str]],
+    clouds: dict,
+    inits: list[np.ndarray],
+    models: dict[str, ObjectModel],
+    meshes: _MeshCache,
+    settings: EvalSettings,
+    device: str,
+):
+    """Run ICP for problems (part key, initial pose); returns the ``ICPResult``."""
+    cloud_keys = sorted(set(keys))
+    cloud_index = {k: i for i, k in enumerate(cloud_keys)}
+    mesh_of = np.array([meshes.get(models[o], p) for o, p in keys], dtype=np.int64)
+    cloud_of = np.array([cloud_index[k] for k in keys], dtype=np.int64)
+    return icp(
+        meshes.meshes,
+        [clouds[k] for k in cloud_keys],
+        mesh_of,
+        cloud_of,
+        np.stack(inits),
+        device,
+        iterations=settings.icp_iterations,
+    )
+
+
+def drn_icp(
+    scene: Scene,
+    models: dict[str, ObjectModel],
+    settings: EvalSettings,
+    device: str,
+    meshes: _MeshCache | None = None,
+) -> dict[str, dict[str, np.ndarray]]:
+    """The DRN+ICP baseline: per part, ICP from random-orientation proposals at the masked-depth centroid.
+
+    Returns:
+        Camera-from-part pose by object and part name.
+    """
+    rng = np.random.default_rng([settings.seed, 1])
+    meshes = meshes or _MeshCache(device)
+    clouds = part_clouds(scene, models, settings, rng)
+    keys, inits = [], []
+    for (o, p), cloud in clouds.items():
+        part = models[o].parts[models[o].part_index(p)]
+        centroid = cloud.mean(axis=0)
+        for R in _random_rotations(rng, settings.n_proposals):
+            T = np.eye(4)
+            T[:3, :3] = R
+            T[:3, 3] = centroid - R @ part.center
+            keys.append((o, p))
+            inits.append(T)
+    best: dict[str, dict[str, np.ndarray]] = {o.name: {} for o in scene.objects}
+    if keys:
+        res = _icp_problems(keys, clouds, inits, models, meshes, settings, device)
+        n = settings.n_proposals
+        for b in range(len(keys) // n):
+            sl = slice(b * n, (b + 1) * n)
+            k = int(np.lexsort((res.rmse[sl], -res.fitness[sl]))[0])
+            o, p = keys[b * n]
+            best[o][p] = res.poses[b * n + k]
+    return {
+        o.name: fill_missing_parts(models[o.name], best[o.name], rng, _fallback(scene)) for o in scene.objects
+    }
+
+
+def _fallback(scene: Scene) -> np.ndarray:
+    """Identity rotation at the median valid depth on the optical axis (a pose when nothing is seen)."""
+    d = scene.frame.depth[scene.frame.depth > 0]
+    T = np.eye(4)
+    T[2, 3] = float(np.median(d)) if d.size else 0.7
+    return T
+
+
+def icp_refine(
+    scene: Scene,
+    models: dict[str, ObjectModel],
+    estimates: dict[str, dict[str, np.ndarray]],
+    settings: EvalSettings,
+    device: str,
+    meshes: _MeshCache | None = None,
+) -> dict[str, dict[str, np.ndarray]]:
+    """ICP of each part of an estimate against its masked depth (MP+RGB+ICP); parts without keep theirs."""
+    rng = np.random.default_rng([settings.seed, 2])
+    meshes = meshes or _MeshCache(device)
+    clouds = part_clouds(scene, models, settings, rng)
+    out = {o: dict(parts) for o, parts in estimates.items()}
+    keys = [k for k in clouds if k[0] in estimates]
+    if keys:
+        res = _icp_problems(
+            keys, clouds, [estimates[o][p] for o, p in keys], models, meshes, settings, device
+        )
+        for i, (o, p) in enumerate(keys):
+            if res.fitness[i] > 0:
+                out[o][p] = res.poses[i]
+    return out
+
+
+def run_method(
+    method: str,
+    scene: Scene,
+    models: dict[str, ObjectModel],
+    settings: EvalSettings,
+    device: str,
+    cache: dict | None = None,
+) -> dict[str, dict[str, np.ndarray]]:
+    """Part poses by object for one method on one scene (``cache`` shares MP+RGB with MP+RGB+ICP)."""
+    cache = {} if cache is None else cache
+    if method in cache:
+        return cache[method]
+    meshes = cache.setdefault("_meshes", _MeshCache(device))
+    if method == "DRN+ICP":
+        out = drn_icp(scene, models, settings, device, meshes)
+    elif method == "MP+RGB+ICP":
+        base = run_method("MP+RGB", scene, models, settings, device, cache)
+        out = icp_refine(scene, models, base, settings, device, meshes)
+    elif method in METHODS:
+        res = localize(scene, models, settings.solver_config(method), device)
+        out = {o: e.parts for o, e in res.estimates.items()}
+    else:
+        raise ValueError(f"unknown method {method!r}; choose from {', '.join(EVAL_METHODS)}")
+    cache[method] = out
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Tables
+# ---------------------------------------------------------------------------------------------------------
+
+
+def _mean_std(x: list[float]) -> list[float]:
+    a = np.asarray(x, dtype=np.float64) * 100.0
+    return [float(a.mean()), float(a.std())] if a.size else [math.nan, math.nan]
+
+
+def table1(rows: Sequence[dict], methods: Sequence[str]) -> dict[str, dict[str, dict]]:
+    """Table 1: per method and split, ADD and ADD-S [cm] as [mean, population std] and the count.
+
+    Args:
+        rows: Per-instance rows (``results.jsonl``): method, clutter, add, add_s [m].
+        methods: Methods, in column order.
+    """
+    out = {}
+    for m in methods:
+        out[m] = {}
+        for split in ("cluttered", "uncluttered", "overall"):
+            sel = [r for r in rows if r["method"] == m and (split == "overall" or r["clutter"] == split)]
+            out[m][split] = {
+                "add_cm": _mean_std([r["add"] for r in sel]),
+                "adds_cm": _mean_std([r["add_s"] for r in sel]),
+                "n": len(sel),
+            }
+    return out
+
+
+def table2(rows: Sequence[dict], methods: Sequence[str]) -> dict:
+    """Table 2: per class and method, the fraction of instances with ADD < 4 cm.
+
+    Also ``screwdriver_adds_cm`` (mean ADD-S [cm] of the screwdriver by method) and
+    ``screwdriver_adds_pass`` (its fraction with ADD-S < 4 cm, the paper's entry for it).
+    """
+    classes = sorted({r["class"] for r in rows})
+    out = {
+        c: {m: pass_rate([r["add"] for r in rows if r["class"] == c and r["method"] == m]) for m in methods}
+        for c in classes
+    }
+    sd = {m: [r["add_s"] for r in rows if r["class"] == "screwdriver" and r["method"] == m] for m in methods}
+    return {
+        "classes": out,
+        "screwdriver_adds_cm": {m: (100.0 * float(np.mean(v)) if v else math.nan) for m, v in sd.items()},
+        "screwdriver_adds_pass": {m: pass_rate(v) for m, v in sd.items()},
+    }
+
+
+def _header(title: str, device: str, settings: dict) -> list[str]:
+    s = ", ".join(f"{k}={v}" for k, v in settings.items())
+    heat = f"Heatmaps: simulated (wbp.synth_sensor), quality {settings.get('quality')}"
+    return [f"# {title}", "", f"Device: {device}", "", heat, "", f"Settings: {s}", ""]
+
+
+def _table1_md(t1: dict, device: str, settings: dict) -> str:
+    lines = _header("Table 1: ADD / ADD-S [cm], mean ± std", device, settings)
+    lines.append("| method | split | n | ADD cm | ADD-S cm | <4 cm |")
+    lines.append("|---|---|---|---|---|---|")
+    for m, splits in t1.items():
+        for split, v in splits.items():
+            a, s = v["add_cm"], v["adds_cm"]
+            rate = v.get("pass", math.nan)
+            lines.append(
+                f"| {m} | {split} | {v['n']} | {a[0]:.2f} ± {a[1]:.2f} "
+                f"| {s[0]:.2f} ± {s[1]:.2f} | {rate:.3f} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def _table2_md(t2: dict, methods: Sequence[str], device: str, settings: dict) -> str:
+    lines = _header("Table 2: fraction of instances with ADD < 4 cm, per class", device, settings)
+    lines.append("| class | " + " | ".join(methods) + " |")
+    lines.append("|---" * (len(methods) + 1) + "|")
+    for c, v in t2["classes"].items():
+        lines.append(f"| {c} | " + " | ".join(f"{v[m]:.3f}" for m in methods) + " |")
+    lines.append(
+        "| screwdriver (ADD-S < 4 cm) | "
+        + " | ".join(f"{t2['screwdriver_adds_pass'][m]:.3f}" for m in methods)
+        + " |"
+    )
+    lines.append(
+        "| screwdriver mean ADD-S cm | "
+        + " | ".join(f"{t2['screwdriver_adds_cm'][m]:.2f}" for m in methods)
+        + " |"
+    )
+    return "\n".join(lines) + "\n"
+
+
+def _plot(rows: Sequence[dict], methods: Sequence[str], file: Path, device: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for m in methods:
+        t, r = pass_rate_curve([x["add"] for x in rows if x["method"] == m], max_threshold=0.10)
+        ax.plot(100 * t, r, label=m)
+    ax.axvline(100 * PASS_THRESHOLD, color="grey", lw=0.8, ls="--")
+    ax.set(
+        xlabel="ADD threshold [cm]",
+        ylabel="pass rate",
+        xlim=(0, 10),
+        ylim=(0, 1),
+        title=f"wbp eval ({device})",
+    )
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(file, dpi=120)
+    plt.close(fig)
+
+
+def device_name(device: str) -> str:
+    """The device and its name, e.g. ``cuda:0 (NVIDIA H100)``."""
+    d = wp.get_device(device)
+    return f"{d.alias} ({d.name})"
+
+
+def run_eval(
+    methods: Sequence[str],
+    scenes: Sequence[BenchScene],
+    device: str,
+    settings: EvalSettings,
+    out_dir: str | Path,
+    progress: bool = True,
+) -> dict:
+    """Evaluate methods on benchmark scenes and write the tables, the plot and the per-instance rows.
+
+    Writes under ``out_dir``: ``table1.md``, ``table1.json`` ({"device", "settings", "methods": {method:
+    {split: {"add_cm": [mean, std], "adds_cm": [mean, std], "n"}}}}), ``table2.md``, ``table2.json``
+    ({"device", "classes": {class: {method: fraction under 4 cm}}, "screwdriver_adds_cm",
+    "screwdriver_adds_pass"}), ``pass_rate.png`` and ``results.jsonl`` (one row per method and instance).
+
+    Args:
+        methods: Method names from ``EVAL_METHODS``.
+        scenes: Benchmark scenes (``benchmark_scenes``).
+        device: Warp device.
+        settings: Run settings.
+        out_dir: Output folder (created).
+        progress: Show a progress bar over the scenes.
+
+    Returns:
+        ``{"table1": ..., "table2": ..., "rows": [...], "excluded": n}``.
+    """
+    unknown = [m for m in methods if m not in EVAL_METHODS]
+    if unknown:
+        raise ValueError(f"unknown method(s) {unknown}; choose from {', '.join(EVAL_METHODS)}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    dev = device_name(device)
+    sett = dataclasses.asdict(settings)
+    excluded = sum(len(s.excluded) for s in scenes)
+    sett.update({"scenes": len(scenes), "excluded_instances": excluded})
+    rows: list[dict] = []
+    with open(out / "results.jsonl", "w") as f:
+        for bs in tqdm(scenes, desc="wbp eval", unit="scene", disable=not progress):
+            scene, models = bs.load()
+            cache: dict = {}
+            for m in methods:
+                t0 = time.perf_counter()
+                est = run_method(m, scene, models, settings, device, cache)
+                seconds = time.perf_counter() - t0
+                for obj in scene.objects:
+                    err = object_errors(models[obj.name], scene.gt[obj.name], est[obj.name])
+                    row = {
+                        "scene": bs.name,
+                        "clutter": bs.clutter,
+                        "method": m,
+                        "object": obj.name,
+                        "class": models[obj.name].name,
+                        "add": err["object"]["add"],
+                        "add_s": err["object"]["add_s"],
+                        "parts_add": {p: e["add"] for p, e in err["parts"].items()},
+                        "seconds": seconds,
+                    }
+                    rows.append(row)
+                    f.write(json.dumps(row) + "\n")
+    t1 = table1(rows, methods)
+    t2 = table2(rows, methods)
+    (out / "table1.json").write_text(json.dumps({"device": dev, "settings": sett, "methods": t1}, indent=1))
+    (out / "table2.json").write_text(json.dumps({"device": dev, **t2}, indent=1))
+    for m in methods:  # the md also shows the pass rate; the json keeps the required shape
+        for split in t1[m]:
+            sel = [
+                r["add"] for r in rows if r["method"] == m and (split == "overall" or r["clutter"] == split)
+            ]
+            t1[m][split] = {**t1[m][split], "pass": pass_rate(sel)}
+    (out / "table1.md").write_text(_table1_md(t1, dev, sett))
+    (out / "table2.md").write_text(_table2_md(t2, methods, dev, sett))
+    _plot(rows, methods, out / "pass_rate.png", dev)
+    return {"table1": table1(rows, methods), "table2": t2, "rows": rows, "excluded": excluded}
