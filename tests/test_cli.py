@@ -90,3 +90,23 @@ def test_bad_scene_one_line_exit_2(scene_dir, tmp_path, capsys, what, edit, mess
     assert code == 2, what
     assert "Traceback" not in err and len(err.splitlines()) == 1, err
     assert message in err
+
+
+def test_localize_trace_records_real_solver(scene_dir, tmp_path):
+    """`wbp localize --trace` records the real solver: entities for every part, iterations 0..K-1."""
+    rr = pytest.importorskip("rerun")
+    out = tmp_path / "out"
+    args = ["localize", str(scene_dir), "--out", str(out), "--device", "cpu", "--trace"]
+    assert main([*args, "--particles", "30", "--iterations", "4"]) == 0
+    entities: dict[str, list] = {}
+    for chunk in rr.chunk.RrdReader(out / "trace.rrd").store().stream():
+        entities.setdefault(chunk.entity_path.lstrip("/"), []).append(chunk)
+    scene = read_scene(scene_dir)
+    iterations = set()
+    for obj in scene.objects:
+        for part in scene.gt[obj.name]:
+            assert f"world/particles/{obj.name}/{part}" in entities
+            assert f"world/objects/{obj.name}/{part}/mesh" in entities
+            for c in entities[f"metrics/{obj.name}/{part}/add_m"]:
+                iterations |= set(c.to_record_batch().column("iteration").to_pylist())
+    assert iterations == {0, 1, 2, 3}
