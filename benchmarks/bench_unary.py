@@ -37,7 +37,7 @@ import warp as wp
 
 from wbp.geometry import matrix_to_pq
 from wbp.types import Config
-from wbp.unary import bounding_sphere, launch_unary
+from wbp.unary import bounding_box, bounding_sphere, launch_unary
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 TOOLS = ROOT / "wbp" / "assets" / "tools"
@@ -107,23 +107,45 @@ def render_observation(
     return heat.reshape(-1, HEIGHT, WIDTH), depth.reshape(HEIGHT, WIDTH).astype(np.float32)
 
 
-def count_rays(poses: np.ndarray, centers: np.ndarray, radii: np.ndarray, max_rays: int) -> int:
-    """Rays the kernel casts: cells of each particle's sphere box (NumPy replica of the kernel's rule)."""
+def pixel_boxes(
+    poses: np.ndarray, centers: np.ndarray, radii: np.ndarray, bboxes: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Width and height [px] of each particle's pixel box (NumPy replica of the kernel's rule): the sphere's
+    box cut by the projected corners' box (whole image when a corner reaches the near plane)."""
     c = np.einsum("pnij,pj->pni", poses[..., :3, :3], centers) + poses[..., :3, 3]
     r = np.broadcast_to(radii[:, None] * (1 + 1e-4) + 1e-6, c.shape[:2])
     x, y, z = c[..., 0], c[..., 1], c[..., 2]
     d2 = np.maximum(z * z - r * r, 1e-12)
     sx, sy = np.sqrt(x * x + d2), np.sqrt(y * y + d2)
-    u0 = np.clip(np.floor(np.clip(K[0, 0] * (x * z - r * sx) / d2 + K[0, 2], -1, WIDTH + 1)), 0, None)
-    u1 = np.clip(np.ceil(np.clip(K[0, 0] * (x * z + r * sx) / d2 + K[0, 2], -1, WIDTH + 1)), None, WIDTH)
-    v0 = np.clip(np.floor(np.clip(K[1, 1] * (y * z - r * sy) / d2 + K[1, 2], -1, HEIGHT + 1)), 0, None)
-    v1 = np.clip(np.ceil(np.clip(K[1, 1] * (y * z + r * sy) / d2 + K[1, 2], -1, HEIGHT + 1)), None, HEIGHT)
-    bw, bh = np.maximum(u1 - u0, 0), np.maximum(v1 - v0, 0)
-    bw = np.where(z - r <= 1e-3, WIDTH, bw)
-    bh = np.where(z - r <= 1e-3, HEIGHT, bh)
-    k = np.maximum(1, np.ceil(np.maximum(bw, bh) / max_rays)) if max_rays > 0 else np.ones_like(bw)
-    rays = np.ceil(bw / k) * np.ceil(bh / k)
-    return int(np.where(z + r <= 1e-3, 0, rays).sum())
+    lo = [K[0, 0] * (x * z - r * sx) / d2 + K[0, 2], K[1, 1] * (y * z - r * sy) / d2 + K[1, 2]]
+    hi = [K[0, 0] * (x * z + r * sx) / d2 + K[0, 2], K[1, 1] * (y * z + r * sy) / d2 + K[1, 2]]
+    near = z - r <= 1e-3
+    # The 8 corners of each part's box, camera frame: (p, n, 8, 3).
+    bits = np.array([[(i >> j) & 1 for j in range(3)] for i in range(8)])
+    corners = np.where(bits[None], bboxes[:, None, 1], bboxes[:, None, 0])  # (p, 8, 3)
+    cam = np.einsum("pnij,pcj->pnci", poses[..., :3, :3], corners) + poses[..., None, :3, 3]
+    corner_near = (cam[..., 2] <= 1e-3).any(axis=-1)
+    proj = [K[0, 0] * cam[..., 0] / cam[..., 2] + K[0, 2], K[1, 1] * cam[..., 1] / cam[..., 2] + K[1, 2]]
+    extents = []
+    for axis, size in ((0, WIDTH), (1, HEIGHT)):
+        a = np.maximum(np.where(near, -np.inf, lo[axis]), np.where(corner_near, -np.inf, proj[axis].min(-1)))
+        b = np.minimum(np.where(near, np.inf, hi[axis]), np.where(corner_near, np.inf, proj[axis].max(-1)))
+        a = np.clip(np.floor(np.clip(a, -1, size + 1)), 0, None)
+        b = np.clip(np.ceil(np.clip(b, -1, size + 1)), None, size)
+        extents.append(np.where(z + r <= 1e-3, 0, np.maximum(b - a, 0)))
+    return extents[0], extents[1]
+
+
+def count_rays(
+    poses: np.ndarray, centers: np.ndarray, radii: np.ndarray, bboxes: np.ndarray, max_rays: int
+) -> int:
+    """Rays the kernel casts: the cells of each particle's pixel box, with per-axis strides."""
+    bw, bh = pixel_boxes(poses, centers, radii, bboxes)
+    if max_rays <= 0:
+        return int((bw * bh).sum())
+    kx = np.maximum(1, np.ceil(bw / max_rays))
+    ky = np.maximum(1, np.ceil(bh / max_rays))
+    return int((np.ceil(bw / kx) * np.ceil(bh / ky)).sum())
 
 
 def device_name(device: wp.context.Device) -> str:
@@ -182,6 +204,7 @@ def bench(
     spheres = [bounding_sphere(m.vertices) for m in meshes]
     centers = np.array([c for c, _ in spheres])
     radii = np.array([r for _, r in spheres])
+    bboxes = np.stack([bounding_box(m.vertices) for m in meshes])
     poses = np.stack([perturbed(rng, t, n_particles, 0.01, 0.2) for t in truth])
     wmeshes = [
         wp.Mesh(
@@ -194,6 +217,7 @@ def bench(
         mesh_ids=wp.array([m.id for m in wmeshes], dtype=wp.uint64, device=device),
         part_center=wp.array(centers.astype(np.float32), dtype=wp.vec3, device=device),
         part_radius=wp.array(radii.astype(np.float32), dtype=float, device=device),
+        part_bbox=wp.array(bboxes.astype(np.float32), dtype=wp.vec3, device=device),
         poses=wp.array(matrix_to_pq(poses).astype(np.float32), dtype=wp.transform, device=device),
         heatmaps=wp.array(heat, dtype=float, device=device),
         heat_total=wp.array(heat.reshape(N_PARTS, -1).sum(axis=1), dtype=float, device=device),
@@ -211,7 +235,7 @@ def bench(
         launch_unary(**args, device=device, block_dim=block_dim)
 
     first, median_ms = time_launch(launch, device, repeats)
-    rays = count_rays(poses, centers, radii, max_rays)
+    rays = count_rays(poses, centers, radii, bboxes, max_rays)
     return {
         "device": str(device),
         "device_name": device_name(device),

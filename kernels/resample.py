@@ -23,6 +23,7 @@ CHUNK = wp.constant(64)
 STAGE_RESAMPLE = wp.constant(11)
 STAGE_SENDERS = wp.constant(12)
 STAGE_DIFFUSE = wp.constant(13)
+STAGE_FLIP = wp.constant(14)
 
 
 @wp.func
@@ -261,6 +262,36 @@ def diffuse(
     dp = wp.vec3(wp.randn(state), wp.randn(state), wp.randn(state)) * s_pos
     q, state = perturb_quat(wp.transform_get_rotation(x), sigma_rot * scale, state)
     poses_out[p, i] = wp.transform(wp.transform_get_translation(x) + dp, q)
+
+
+@wp.kernel
+def flip(
+    # Data in:
+    seed: wp.array(dtype=int),
+    part_center: wp.array(dtype=wp.vec3),
+    flip_prob: float,
+    # Data out:
+    poses_out: wp.array2d(dtype=wp.transform),
+):
+    """Mirror-symmetry moves in place: with probability flip_prob, turn a particle by pi about one of its part
+    frame's axes (chosen uniformly) through the part's bounding-sphere centre, so the part stays where it is.
+
+    Flat tools look nearly the same turned over, and diffusion alone cannot cross from one such mode to the
+    other; the reweighting keeps whichever pose explains the observation better. Launch (n_parts, n).
+    """
+    p, i = wp.tid()
+    state = stage_rng(seed[0], STAGE_FLIP, p * poses_out.shape[1] + i)
+    if wp.randf(state) >= flip_prob:
+        return
+    k = wp.min(int(wp.randf(state) * 3.0), 2)
+    axis = wp.vec3(0.0)
+    axis[k] = 1.0
+    x = poses_out[p, i]
+    q = wp.transform_get_rotation(x)
+    c = part_center[p]
+    q_flip = q * wp.quat_from_axis_angle(axis, wp.pi)
+    t = wp.transform_get_translation(x) + wp.quat_rotate(q, c) - wp.quat_rotate(q_flip, c)
+    poses_out[p, i] = wp.transform(t, wp.normalize(q_flip))
 
 
 @wp.kernel

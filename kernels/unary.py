@@ -20,22 +20,38 @@ Design:
   each keeps four running sums in registers. ``wp.tile_sum`` reduces them across the block in a fixed order
   (deterministic for a given B and device, no atomics) and lane 0 writes the log unary and the sums. No image
   is ever written.
-- Pixel box: the part's bounding sphere (centre X·c, radius r) projects to an ellipse whose exact bounding
-  box follows from the planes through the camera tangent to the sphere: along x they are x = t z with
-  t = (x z ± r sqrt(x² + z² - r²)) / (z² - r²), likewise along y. The box [u0, u1) x [v0, v1) holds every
-  pixel that touches it, clipped to the image. A sphere that reaches z <= ``NEAR`` uses the whole image; one
-  entirely at z <= ``NEAR`` (behind the camera) or with an empty box casts no rays.
-- Ray cap: with S = ``max_rays`` > 0 the box is split into k x k cells,
-  k = max(1, ceil(max(box_w, box_h) / S)), so at most S x S rays are cast; S = 0 means k = 1. One ray per
-  cell goes through the centre pixel of the part of the cell inside the box (pixel ``start + extent // 2``
-  along each axis; border cells are cut by the box), and weighs as many pixels as that part of the cell
-  holds (k * k inside, fewer at the border). The heatmap and depth are read at that pixel. With k = 1 every
-  pixel of the box is cast once with weight 1, so the unary is exact.
+- Pixel box: the smaller of two conservative boxes, both clipped to the image, as [u0, u1) x [v0, v1) holding
+  every pixel that touches the projected region:
+  - the box of the 8 projected corners of the part's axis-aligned bounding box (part frame, ``part_bbox``).
+    The mesh lies inside that convex box, so its image lies inside the corners' convex hull. When a corner
+    reaches z <= ``NEAR`` the projection is unbounded and this box is the whole image;
+  - the box of the bounding sphere (centre X·c, radius r), which projects to an ellipse whose exact bounding
+    box follows from the planes through the camera tangent to the sphere: along x they are x = t z with
+    t = (x z ± r sqrt(x² + z² - r²)) / (z² - r²), likewise along y. A sphere that reaches z <= ``NEAR`` gives
+    the whole image, one entirely at z <= ``NEAR`` (behind the camera) an empty box.
+  For long thin parts the corner box is the tight one (a 30 cm x 6 mm bar lying along the image x axis gets
+  a box ~10x smaller than its sphere's); for round parts the sphere's can be. An empty box casts no rays.
+- Ray cap: with S = ``max_rays`` > 0 and a box wider or taller than S, the box is split into kx x ky cells and
+  one ray is cast per cell, so that about S x S rays fall on the part's projected bounding box (not on its
+  pixel box: a thin part lying diagonally fills a few percent of its pixel box, and a cap on the box's cells
+  left it only a few dozen rays). With A the image area [px²] of the bounding box (its orthographic shadow
+  along the ray to its centre, ``box_image_area``) and k = ceil(sqrt(A) / S):
+  kx = min(k, ceil(box_w / S)) and ky = min(k, ceil(box_h / S)) (never fewer than S rays along an axis that
+  is long enough, so a thin axis is sampled at every pixel); when one of them is cut below k the other grows
+  to ceil(A / (S² k_cut)) so that kx ky >= A / S² still holds. Each stride is at least
+  ceil(extent / (4 S)), which bounds the cells scanned per particle by (4 S)². A box within S x S pixels, or
+  S = 0, has kx = ky = 1. One ray per cell goes through the centre pixel of the part of the cell inside the
+  box (pixel ``start + extent // 2`` along each axis; border cells are cut by the box), and weighs as many
+  pixels as that part of the cell holds (kx * ky inside, fewer at the border). The heatmap and depth are
+  read at that pixel. With kx = ky = 1 every pixel of the box is cast once with weight 1, so the unary is
+  exact.
 - Rays: the ray through pixel (u, v) has camera direction d = ((u + 0.5 - cx) / fx, (v + 0.5 - cy) / fy, 1).
   Because d has unit z and rigid transforms keep the ray parameter, the hit parameter t of
   ``wp.mesh_query_ray`` in the part frame is the camera-frame depth z of the hit. Only the part's own mesh is
-  cast (no occlusion between parts). A ray that misses the bounding sphere skips the BVH, and the BVH search
-  stops at the sphere's far depth.
+  cast (no occlusion between parts). In the part frame each ray is first clipped against the (padded)
+  bounding box by a slab test (``ray_box_far``): a ray that misses it skips the BVH (most of the cells of a
+  diagonal part), and the BVH search stops where the ray leaves the box. The slab test is exact for the box,
+  so it culls no hit; measured on CPU it was faster than the bounding-sphere test it replaced, and than both.
 - ``use_depth`` is a static specialisation (``make_unary_kernel``): without it the kernel reads no depth,
   uses the cheaper any-hit query, reports zero depth sums and leaves out the depth term.
 """
@@ -45,13 +61,16 @@ import functools
 import warp as wp
 
 NEAR = wp.constant(1.0e-3)
-"""Near plane [m]: a bounding sphere reaching z <= NEAR is not projected; the whole image is searched."""
+"""Near plane [m]: a bounding sphere or box corner reaching z <= NEAR is not projected (whole image)."""
 
 RADIUS_PAD_REL = wp.constant(1.0e-4)
-"""Relative padding of bounding-sphere radii, so float32 rounding never culls a grazing hit."""
+"""Relative padding of bounding-sphere radii and box half-diagonals, so float32 rounding never culls a hit."""
 
 RADIUS_PAD_ABS = wp.constant(1.0e-6)
-"""Absolute padding [m] of bounding-sphere radii."""
+"""Absolute padding [m] of bounding-sphere radii and bounding boxes."""
+
+SCAN_FACTOR = wp.constant(4)
+"""Strides are at least ceil(extent / (SCAN_FACTOR * S)): at most (SCAN_FACTOR * S)² cells per particle."""
 
 
 @wp.func
@@ -88,21 +107,122 @@ def sphere_pixel_box(
 
 
 @wp.func
-def ray_stride(box_w: int, box_h: int, max_rays: int) -> int:
-    """Pixel stride k = max(1, ceil(max(box_w, box_h) / max_rays)); 1 when max_rays is 0 (no cap)."""
-    if max_rays <= 0:
-        return 1
-    m = wp.max(box_w, box_h)
-    return wp.max(1, (m + max_rays - 1) // max_rays)
+def corner_pixel_box(
+    pose: wp.transform,
+    lo: wp.vec3,
+    hi: wp.vec3,
+    fx: float,
+    fy: float,
+    cx: float,
+    cy: float,
+    width: int,
+    height: int,
+) -> wp.vec4i:
+    """Pixel box (u0, v0, u1, v1), half-open, of the 8 projected corners of the part-frame box [lo, hi] placed
+    by camera-from-part ``pose``, clipped to the image; the whole image when a corner reaches z <= NEAR."""
+    c = wp.transform_point(pose, 0.5 * (lo + hi))
+    h = 0.5 * (hi - lo)
+    q = wp.transform_get_rotation(pose)
+    ax = wp.quat_rotate(q, wp.vec3(h[0], 0.0, 0.0))
+    ay = wp.quat_rotate(q, wp.vec3(0.0, h[1], 0.0))
+    az = wp.quat_rotate(q, wp.vec3(0.0, 0.0, h[2]))
+    if c[2] - wp.abs(ax[2]) - wp.abs(ay[2]) - wp.abs(az[2]) <= NEAR:
+        return wp.vec4i(0, 0, width, height)
+    umin = float(1.0e30)
+    umax = float(-1.0e30)
+    vmin = float(1.0e30)
+    vmax = float(-1.0e30)
+    for corner in range(8):
+        p = c - ax - ay - az
+        if corner & 1:
+            p = p + 2.0 * ax
+        if corner & 2:
+            p = p + 2.0 * ay
+        if corner & 4:
+            p = p + 2.0 * az
+        inv_z = 1.0 / p[2]
+        umin = wp.min(umin, p[0] * inv_z)
+        umax = wp.max(umax, p[0] * inv_z)
+        vmin = wp.min(vmin, p[1] * inv_z)
+        vmax = wp.max(vmax, p[1] * inv_z)
+    # Clamp before the float -> int conversion: a corner just in front of the near plane projects far out.
+    wf = float(width)
+    hf = float(height)
+    u0 = wp.max(int(wp.floor(wp.clamp(fx * umin + cx, -1.0, wf + 1.0))), 0)
+    u1 = wp.min(int(wp.ceil(wp.clamp(fx * umax + cx, -1.0, wf + 1.0))), width)
+    v0 = wp.max(int(wp.floor(wp.clamp(fy * vmin + cy, -1.0, hf + 1.0))), 0)
+    v1 = wp.min(int(wp.ceil(wp.clamp(fy * vmax + cy, -1.0, hf + 1.0))), height)
+    return wp.vec4i(u0, v0, u1, v1)
 
 
 @wp.func
-def ray_misses_sphere(centre: wp.vec3, radius: float, d: wp.vec3) -> bool:
-    """True when the line through the camera origin along ``d`` (any length) passes outside the sphere."""
-    tc = wp.dot(centre, d) / wp.dot(d, d)
-    # Perpendicular offset as a vector rather than |c|^2 - tc^2 |d|^2, which cancels for distant spheres.
-    off = centre - tc * d
-    return wp.dot(off, off) > radius * radius
+def box_image_area(pose: wp.transform, lo: wp.vec3, hi: wp.vec3, fx: float, fy: float) -> float:
+    """Approximate image area [px²] of the part-frame box [lo, hi] placed by ``pose``: its orthographic shadow
+    along the ray to its centre, scaled to the image plane at that ray; 1e30 for a centre at z <= NEAR."""
+    c = wp.transform_point(pose, 0.5 * (lo + hi))
+    if c[2] <= NEAR:
+        return 1.0e30
+    h = 0.5 * (hi - lo)
+    q = wp.transform_get_rotation(pose)
+    dist = wp.length(c)
+    view = c / dist
+    # A convex box's shadow is the sum of its three face areas times |cos| of their normals to the view.
+    shadow = 4.0 * (
+        h[1] * h[2] * wp.abs(wp.dot(wp.quat_rotate(q, wp.vec3(1.0, 0.0, 0.0)), view))
+        + h[0] * h[2] * wp.abs(wp.dot(wp.quat_rotate(q, wp.vec3(0.0, 1.0, 0.0)), view))
+        + h[0] * h[1] * wp.abs(wp.dot(wp.quat_rotate(q, wp.vec3(0.0, 0.0, 1.0)), view))
+    )
+    # Area perpendicular to the view at distance dist -> image plane z = 1: / dist², / cos³ of the view.
+    return fx * fy * shadow * dist / (c[2] * c[2] * c[2])
+
+
+@wp.func
+def axis_stride(extent: int, n: int) -> int:
+    """Smallest stride that covers ``extent`` pixels with at most ``n`` cells: max(1, ceil(extent / n))."""
+    return wp.max(1, (extent + n - 1) // n)
+
+
+@wp.func
+def ray_strides(box_w: int, box_h: int, image_area: float, max_rays: int) -> wp.vec2i:
+    """Pixel strides (kx, ky) of the ray cells (module docstring, "Ray cap"); (1, 1) when max_rays is 0 or the
+    box is within max_rays x max_rays pixels."""
+    if max_rays <= 0 or (box_w <= max_rays and box_h <= max_rays):
+        return wp.vec2i(1, 1)
+    s2 = float(max_rays * max_rays)
+    # Clamp before the float -> int conversion; a stride beyond the box extent changes nothing.
+    k = wp.max(int(wp.ceil(wp.min(wp.sqrt(image_area / s2), float(wp.max(box_w, box_h))))), 1)
+    kx = wp.min(k, axis_stride(box_w, max_rays))
+    ky = wp.min(k, axis_stride(box_h, max_rays))
+    # An axis cut below k (a thin box) hands its share of the budget to the other axis.
+    if kx < ky:
+        ky = wp.max(ky, int(wp.ceil(wp.min(image_area / (s2 * float(kx)), float(box_h)))))
+    elif ky < kx:
+        kx = wp.max(kx, int(wp.ceil(wp.min(image_area / (s2 * float(ky)), float(box_w)))))
+    kx = wp.max(kx, axis_stride(box_w, SCAN_FACTOR * max_rays))
+    ky = wp.max(ky, axis_stride(box_h, SCAN_FACTOR * max_rays))
+    return wp.vec2i(kx, ky)
+
+
+@wp.func
+def ray_box_far(origin: wp.vec3, d: wp.vec3, lo: wp.vec3, hi: wp.vec3) -> float:
+    """Ray parameter where the ray ``origin + t d`` leaves the box [lo, hi], or -1 when it meets no point of
+    the box at t >= 0 (slab test)."""
+    t_near = float(0.0)
+    t_far = float(1.0e30)
+    for j in range(3):
+        if wp.abs(d[j]) < 1.0e-12:
+            # Parallel to this slab: inside it for every t, or never (avoids 0 * inf).
+            if origin[j] < lo[j] or origin[j] > hi[j]:
+                t_far = -1.0
+        else:
+            inv = 1.0 / d[j]
+            t0 = (lo[j] - origin[j]) * inv
+            t1 = (hi[j] - origin[j]) * inv
+            t_near = wp.max(t_near, wp.min(t0, t1))
+            t_far = wp.min(t_far, wp.max(t0, t1))
+    if t_far < t_near:
+        return -1.0
+    return t_far
 
 
 @functools.cache
@@ -125,6 +245,7 @@ def make_unary_kernel(use_depth: bool):
         mesh_ids: wp.array(dtype=wp.uint64),
         part_center: wp.array(dtype=wp.vec3),
         part_radius: wp.array(dtype=float),
+        part_bbox: wp.array2d(dtype=wp.vec3),
         poses: wp.array2d(dtype=wp.transform),
         heatmaps: wp.array3d(dtype=float),
         heat_total: wp.array(dtype=float),
@@ -153,20 +274,29 @@ def make_unary_kernel(use_depth: bool):
         pose = poses[s, i]
         centre = wp.transform_point(pose, part_center[s])
         radius = part_radius[s] * (1.0 + RADIUS_PAD_REL) + RADIUS_PAD_ABS
-        box = sphere_pixel_box(centre, radius, fx, fy, cx, cy, width, height)
-        u0 = box[0]
-        v0 = box[1]
-        box_w = wp.max(box[2] - u0, 0)
-        box_h = wp.max(box[3] - v0, 0)
-        k = ray_stride(box_w, box_h, max_rays)
-        n_cols = (box_w + k - 1) // k
-        n_rays = n_cols * ((box_h + k - 1) // k)
+        lo = part_bbox[s, 0]
+        hi = part_bbox[s, 1]
+        pad = wp.vec3(RADIUS_PAD_REL * 0.5 * wp.length(hi - lo) + RADIUS_PAD_ABS)
+        lo = lo - pad
+        hi = hi + pad
+        ball = sphere_pixel_box(centre, radius, fx, fy, cx, cy, width, height)
+        corners = corner_pixel_box(pose, lo, hi, fx, fy, cx, cy, width, height)
+        u0 = wp.max(ball[0], corners[0])
+        v0 = wp.max(ball[1], corners[1])
+        box_w = wp.max(wp.min(ball[2], corners[2]) - u0, 0)
+        box_h = wp.max(wp.min(ball[3], corners[3]) - v0, 0)
+        image_area = float(0.0)
+        if max_rays > 0 and (box_w > max_rays or box_h > max_rays):
+            image_area = box_image_area(pose, lo, hi, fx, fy)
+        k = ray_strides(box_w, box_h, image_area, max_rays)
+        kx = k[0]
+        ky = k[1]
+        n_cols = (box_w + kx - 1) // kx
+        n_rays = n_cols * ((box_h + ky - 1) // ky)
 
         inv = wp.transform_inverse(pose)
         origin = wp.transform_get_translation(inv)
         mesh = mesh_ids[s]
-        # Rays have unit z, so the ray parameter is the camera z; nothing in the sphere lies beyond this.
-        t_max = centre[2] + radius
 
         area = float(0.0)
         heat = float(0.0)
@@ -175,16 +305,18 @@ def make_unary_kernel(use_depth: bool):
         for r in range(lane, n_rays, wp.block_dim()):
             row = r // n_cols
             col = r - row * n_cols
-            us = u0 + col * k
-            vs = v0 + row * k
-            cell_w = wp.min(k, u0 + box_w - us)
-            cell_h = wp.min(k, v0 + box_h - vs)
+            us = u0 + col * kx
+            vs = v0 + row * ky
+            cell_w = wp.min(kx, u0 + box_w - us)
+            cell_h = wp.min(ky, v0 + box_h - vs)
             u = us + cell_w // 2
             v = vs + cell_h // 2
             d = wp.vec3((float(u) + 0.5 - cx) / fx, (float(v) + 0.5 - cy) / fy, 1.0)
-            if ray_misses_sphere(centre, radius, d):
-                continue
             d_part = wp.transform_vector(inv, d)
+            # Rays have unit camera z, so t is the camera depth; nothing of the part lies beyond t_max.
+            t_max = ray_box_far(origin, d_part, lo + wp.vec3(1.0e-3), hi - wp.vec3(1.0e-3))
+            if t_max < 0.0:
+                continue
             w = float(cell_w * cell_h)
             if wp.static(use_depth):
                 q = wp.mesh_query_ray(mesh, origin, d_part, t_max)

@@ -253,3 +253,37 @@ def test_buffers_reject_bad_sizes():
     """ResampleBuffers.allocate refuses N > n_cap."""
     with pytest.raises(ValueError, match="n_keep"):
         R.ResampleBuffers.allocate(2, 10, 11, "cpu")
+
+
+def test_flip_turns_by_pi_about_part_axis_in_place(device, rng):
+    """A mirror move turns a particle by pi about a part axis, keeps its centre, at the rate flip_prob."""
+    n_parts, n = 2, 4000
+    pq = np.concatenate(
+        [
+            rng.normal(size=(n_parts, n, 3)),
+            Rotation.random(n_parts * n, random_state=1).as_quat().reshape(n_parts, n, 4),
+        ],
+        axis=-1,
+    ).astype(np.float32)
+    centers = rng.normal(scale=0.05, size=(n_parts, 3)).astype(np.float32)
+    poses = wp.array(pq, dtype=wp.transform, device=device)
+    seed = wp.array([int(rng.integers(1 << 20))], dtype=int, device=device)
+    c_dev = wp.array(centers, dtype=wp.vec3, device=device)
+    R.flip(poses, seed, c_dev, 0.1, n, device)
+    out = poses.numpy().astype(np.float64)
+    r0 = Rotation.from_quat(pq[..., 3:].reshape(-1, 4).astype(np.float64))
+    r1 = Rotation.from_quat(out[..., 3:].reshape(-1, 4))
+    rel = (r0.inv() * r1).as_rotvec().reshape(n_parts, n, 3)
+    angle = np.linalg.norm(rel, axis=-1)
+    flipped = angle > 1e-3
+    assert abs(flipped.mean() - 0.1) < 0.02
+    np.testing.assert_allclose(angle[flipped], np.pi, atol=1e-3)
+    # the rotation axis is a part-frame axis
+    axes = np.abs(rel[flipped]) / angle[flipped][:, None]
+    np.testing.assert_allclose(np.sort(axes, axis=1)[:, -1], 1.0, atol=1e-3)
+    # the bounding-sphere centre stays where it was; unflipped particles are untouched
+    c = np.broadcast_to(centers[:, None, :], (n_parts, n, 3)).reshape(-1, 3)
+    before = r0.apply(c) + pq[..., :3].reshape(-1, 3)
+    after = r1.apply(c) + out[..., :3].reshape(-1, 3)
+    np.testing.assert_allclose(after, before, atol=1e-5)
+    np.testing.assert_array_equal(out[~flipped], pq[~flipped].astype(np.float64))

@@ -47,11 +47,14 @@ def make_frame(tool: str, seed: int, device: str):
 CONFIG = Config(n_particles=100, n_iterations=40, max_rays=16, seed=3)
 
 
-@pytest.mark.parametrize("tool", ["hammer", "longnose_pliers"])
+# The hammer is left out on purpose: turned over about its handle it renders the same silhouette and depth,
+# so ADD (not ADD-S) of a correct solve can be ~4 cm. The boxcutter and the pliers have no such symmetry.
+@pytest.mark.parametrize("tool", ["boxcutter", "longnose_pliers"])
 def test_localizes_two_part_tool(tool, device):
     """MP+RGB-D localises a two-part tool in a clean uncluttered frame to ADD < 2 cm, joint value included."""
     model, frame, gt, q = make_frame(tool, seed=7, device=device)
-    est = Solver([model], frame, CONFIG, device).run()[model.name]
+    cfg = dataclasses.replace(CONFIG, n_particles=200, n_iterations=60)
+    est = Solver([model], frame, cfg, device).run()[model.name]
     err = metrics.object_errors(model, gt, est.parts)
     assert err["object"]["add"] < 0.02, err
     for name, value in q.items():

@@ -1,14 +1,18 @@
 """The unary kernel against a float64 full-image reference (trimesh ray casting), exact and capped."""
 
+import functools
+
 import numpy as np
 import pytest
 import trimesh
 import warp as wp
 from reference import raycast_reference
 
+from wbp.assets import TOOLS, tool_urdf
+from wbp.io import load_object
 from wbp.model import axis_angle_matrix
 from wbp.types import Config
-from wbp.unary import bounding_sphere, compute_unary, launch_unary
+from wbp.unary import bounding_box, bounding_sphere, compute_unary, launch_unary
 
 
 def random_primitive(rng: np.random.Generator) -> trimesh.Trimesh:
@@ -223,12 +227,90 @@ def test_block_dim_invariant_and_deterministic(device, rng):
     assert runs[1][1][..., 0].min() > 0
 
 
-def test_bounding_sphere_contains_points(rng):
-    """bounding_sphere's radius reaches the farthest point from its centre (the box centre)."""
+def test_bounding_sphere_and_box_contain_points(rng):
+    """bounding_sphere's radius reaches the farthest point from its centre (the box centre); bounding_box
+    is the (min, max) corner pair of the points."""
     points = rng.normal(size=(200, 3)) * [0.01, 0.05, 0.02] + 0.3
     centre, radius = bounding_sphere(points)
     np.testing.assert_allclose(centre, 0.5 * (points.min(0) + points.max(0)))
     np.testing.assert_allclose(radius, np.linalg.norm(points - centre, axis=1).max())
+    np.testing.assert_array_equal(bounding_box(points), np.stack([points.min(0), points.max(0)]))
+
+
+@functools.cache
+def tool_part_meshes() -> tuple[tuple[str, trimesh.Trimesh], ...]:
+    """(name, mesh) of every part of every shipped tool, loaded once per test session."""
+    return tuple((p.name, p.mesh) for tool in TOOLS for p in load_object(tool_urdf(tool)).parts)
+
+
+def projected_extent(mesh: trimesh.Trimesh, pose: np.ndarray, K: np.ndarray) -> float:
+    """Largest side [px] of the image box of the mesh's vertices at pose (all in front of the camera)."""
+    p = mesh.vertices @ pose[:3, :3].T + pose[:3, 3]
+    uv = p[:, :2] / p[:, 2:] * [K[0, 0], K[1, 1]]
+    return float((uv.max(0) - uv.min(0)).max())
+
+
+def test_capped_clamp_bar_iou_close_to_exact(device, rng):
+    """On the 30 cm x 6 mm clamp bar (the case a sphere-sized box gets wrong) at random poses 0.4-0.8 m
+    ahead, 320x240, S = 32: IoU within 0.02 of the exact reference and |M| within 5%."""
+    bar = dict(tool_part_meshes())["clamp_bar"]
+    width, height, max_rays = 320, 240, 32
+    K = intrinsics(width, height, 300.0)  # the 640x480, f = 600 px camera at half resolution
+    truth = pose_ahead(rng, K, width, height, (0.4, 0.8))
+    while projected_extent(bar, truth, K) < 3 * max_rays:  # the bar seen end-on is not a capped case
+        truth = pose_ahead(rng, K, width, height, (0.4, 0.8))
+    # A mask-like heatmap (IoU ~ 0.7 at the truth) makes IoU errors follow the |M| error closely.
+    _, label = raycast_reference([bar], [truth], K, width, height)
+    gain = box_blur(rng.uniform(0.6, 1.0, label.shape), 6)
+    heat = np.clip(box_blur((label == 0) * gain, 1), 0.0, 1.0).astype(np.float32)[None]
+    depth = np.zeros((height, width), np.float32)
+    poses = np.stack(
+        [
+            [truth]
+            + [perturb(rng, truth, 0.002, 0.03) for _ in range(2)]
+            + [perturb(rng, truth, 0.005, 0.1)]
+            + [pose_ahead(rng, K, width, height, (0.4, 0.8))]
+        ]
+    )
+    config = Config(max_rays=max_rays, use_depth=False)
+    _, stats = compute_unary([warp_mesh(bar, device)], poses, heat, depth, K, config)
+    _, ref_stats = reference_unary([bar], poses, heat, depth, K, config)
+    assert ref_stats[0, 0, 0] > 300 and iou_of(ref_stats, heat)[0, 0] > 0.4
+    np.testing.assert_allclose(iou_of(stats, heat), iou_of(ref_stats, heat), atol=0.02)
+    np.testing.assert_allclose(stats[..., 0], ref_stats[..., 0], rtol=0.05)
+
+
+def test_tight_box_is_conservative(device, rng):
+    """Exact mode (S = 0): the tight pixel box and the per-ray box test drop no hit; sums and log unary equal
+    those of a whole-image run (no box, no culling) for random poses of all 18 tool parts, near ones (box
+    corners behind the near plane) and ones partly outside the image included."""
+    parts = tool_part_meshes()
+    assert len(parts) == 18
+    width, height = 64, 48
+    K = intrinsics(width, height, 60.0)
+    n = 6
+    poses = np.empty((len(parts), n, 4, 4))
+    for s in range(len(parts)):
+        for i in range(n):
+            z = rng.uniform(0.03, 0.15) if i == 0 else rng.uniform(0.15, 0.8)
+            u, v = rng.uniform(-0.2, 1.2) * width, rng.uniform(-0.2, 1.2) * height
+            poses[s, i] = np.eye(4)
+            poses[s, i, :3, :3] = random_rotation(rng)
+            poses[s, i, :3, 3] = [(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z]
+    heat = rng.random((len(parts), height, width)).astype(np.float32)
+    depth = np.where(rng.random((height, width)) < 0.1, 0.0, rng.uniform(0.1, 0.9, (height, width)))
+    meshes = [warp_mesh(m, device) for _, m in parts]
+    config = Config(max_rays=0, rgb_weight=0.7, depth_weight=1.3)
+    log_unary, stats = compute_unary(meshes, poses, heat, depth, K, config)
+    # Whole image: a sphere and a box around the camera make every pixel a candidate and cull no ray.
+    huge = np.broadcast_to([[-1e3] * 3, [1e3] * 3], (len(parts), 2, 3))
+    everywhere = dict(centers=np.zeros((len(parts), 3)), radii=np.full(len(parts), 1e3), bboxes=huge)
+    full_log, full_stats = compute_unary(meshes, poses, heat, depth, K, config, **everywhere)
+    seen = full_stats[..., 0] > 0
+    assert seen.sum() > len(parts) * n // 2 and (full_stats[:, 0, 0] > 0.3 * width * height).any()
+    np.testing.assert_array_equal(stats[..., [0, 3]], full_stats[..., [0, 3]])
+    np.testing.assert_allclose(stats, full_stats, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(log_unary, full_log, rtol=1e-4)
 
 
 def test_launch_rejects_mismatched_shapes(device):
@@ -238,6 +320,7 @@ def test_launch_rejects_mismatched_shapes(device):
         mesh_ids=wp.array([mesh.id], dtype=wp.uint64, device=device),
         part_center=wp.zeros(1, dtype=wp.vec3, device=device),
         part_radius=wp.full(1, 0.05, dtype=float, device=device),
+        part_bbox=wp.array(np.full((1, 2, 3), [[-0.03], [0.03]], np.float32), dtype=wp.vec3, device=device),
         poses=wp.zeros((1, 3), dtype=wp.transform, device=device),
         heatmaps=wp.zeros((1, 8, 10), dtype=float, device=device),
         heat_total=wp.zeros(1, dtype=float, device=device),
@@ -251,6 +334,8 @@ def test_launch_rejects_mismatched_shapes(device):
         stats_out=wp.zeros((1, 3), dtype=wp.vec4, device=device),
     )
     bad = [
+        ("part_bbox", wp.zeros((1, 3), dtype=wp.vec3, device=device)),
+        ("part_bbox", wp.zeros((2, 2), dtype=wp.vec3, device=device)),
         ("log_unary_out", wp.zeros((1, 2), dtype=float, device=device)),
         ("heatmaps", wp.zeros((2, 8, 10), dtype=float, device=device)),
         ("depth", wp.zeros((8, 9), dtype=float, device=device)),

@@ -233,6 +233,34 @@ def diffuse(
     )
 
 
+def flip(
+    poses: wp.array2d,
+    seed: wp.array,
+    part_center: wp.array,
+    flip_prob: float,
+    n_keep: int,
+    device: str,
+) -> None:
+    """Turn each of the first n_keep particles of every part by pi about a random part axis with
+    probability flip_prob (in place; the part's bounding-sphere centre stays put).
+
+    Args:
+        poses: Particles, (n_parts, n_cap) wp.transform, modified in place.
+        seed: Device seed (1,) int32.
+        part_center: Bounding-sphere centre of each part in its frame, (n_parts,) vec3.
+        flip_prob: Probability of a flip per particle and call.
+        n_keep: Number of leading slots considered.
+        device: Warp device.
+    """
+    wp.launch(
+        res_k.flip,
+        dim=(poses.shape[0], n_keep),
+        inputs=[seed, part_center, float(flip_prob)],
+        outputs=[poses],
+        device=device,
+    )
+
+
 def anneal(noise_scale: wp.array, factor: float, min_scale: float, device: str) -> None:
     """noise_scale[0] <- max(noise_scale[0] * factor, min_scale), on the device.
 

@@ -36,6 +36,7 @@ from .resample import (
     augment,
     diffuse,
     fallback_point,
+    flip,
     init_particles,
     resample,
     sample_senders,
@@ -141,6 +142,8 @@ class Solver:
         self.mesh_ids = wp.array([m.id for m in self.warp_meshes], dtype=wp.uint64, device=dev)
         self.part_center = wp.array(np.asarray(centers, np.float32), dtype=wp.vec3, device=dev)
         self.part_radius = wp.array(np.asarray(radii, np.float32), dtype=float, device=dev)
+        bbox = np.stack([p.bbox for m in self.models for p in m.parts]).astype(np.float32)
+        self.part_bbox = wp.array(bbox, dtype=wp.vec3, device=dev)
         heat_np = np.stack(heat) if heat else np.zeros((0, H, W), np.float32)
         self.heatmaps = wp.array(heat_np, dtype=float, device=dev)
         self.heat_total = wp.array(
@@ -185,21 +188,49 @@ class Solver:
             self.aug_pixels = PixelProposals.build(
                 heat_np, depth, K, np.asarray(centers), cfg.heat_threshold, dev
             )
-        init_particles(
-            self.poses,
-            self.seed,
-            init_pixels,
-            self.joints,
-            fallback_point(depth, K),
-            0.05,
-            self.aug_buffers,
-            dev,
-        )
+        self._initialise(init_pixels, fallback_point(depth, K))
         advance_seed_on(self.seed, dev)
         self.has_heat = init_pixels.has_heat.numpy().astype(bool)
         self.iteration = 0
         self._graph = None
         self.capture_s: float | None = None
+
+    def _initialise(self, pixels: PixelProposals, fallback: np.ndarray) -> None:
+        """Draw the initial particles; with ``init_oversample`` > 1, draw that many times more, score them by
+        the unary and keep n_cap of them by systematic resampling (a wider first look at SO(3), where N
+        uniform orientations are sparse). Runs once; its buffers are freed afterwards."""
+        cfg, dev, P = self.config, self.device, self.n_parts
+        factor = max(1, int(cfg.init_oversample))
+        if factor == 1:
+            init_particles(self.poses, self.seed, pixels, self.joints, fallback, 0.05, self.aug_buffers, dev)
+            return
+        n_init = factor * self.n_cap
+        poses = wp.zeros((P, n_init), dtype=wp.transform, device=dev)
+        log_unary = wp.zeros((P, n_init), dtype=float, device=dev)
+        stats = wp.zeros((P, n_init), dtype=wp.vec4, device=dev)
+        provenance = AugmentBuffers.allocate(P, n_init, dev)
+        init_particles(poses, self.seed, pixels, self.joints, fallback, 0.05, provenance, dev)
+        fx, fy, cx, cy = self.intrinsics
+        launch_unary(
+            self.mesh_ids,
+            self.part_center,
+            self.part_radius,
+            self.part_bbox,
+            poses,
+            self.heatmaps,
+            self.heat_total,
+            self.depth,
+            fx,
+            fy,
+            cx,
+            cy,
+            cfg,
+            log_unary,
+            stats,
+            device=dev,
+        )
+        res = ResampleBuffers.allocate(P, n_init, self.n_cap, dev)
+        resample(poses, log_unary, self.seed, res, self.poses, dev)
 
     # ------------------------------------------------------------------ iteration
     def _stage_augment(self) -> None:
@@ -225,6 +256,7 @@ class Solver:
             self.mesh_ids,
             self.part_center,
             self.part_radius,
+            self.part_bbox,
             self.poses,
             self.heatmaps,
             self.heat_total,
@@ -262,6 +294,8 @@ class Solver:
         resample(self.poses, self.log_w, self.seed, self.res, self.poses_next, dev)
         wp.copy(self.poses, self.poses_next)
         diffuse(self.poses, self.seed, self.noise_scale, cfg.diffuse_pos, cfg.diffuse_rot, self.n_keep, dev)
+        if cfg.flip_prob > 0.0:
+            flip(self.poses, self.seed, self.part_center, cfg.flip_prob, self.n_keep, dev)
         anneal(self.noise_scale, cfg.anneal, cfg.diffuse_min_scale, dev)
         advance_iteration(self.iteration_dev, dev)
         advance_seed_on(self.seed, dev)

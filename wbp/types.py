@@ -34,7 +34,12 @@ class SceneError(WbpError):
 
 @dataclasses.dataclass
 class Config:
-    """Every number of the method; defaults are the paper's (MP+RGB-D, 300 particles, 100 iterations)."""
+    """Every number of the method; defaults are the paper's (MP+RGB-D, 300 particles, 100 iterations).
+
+    Three defaults go beyond the paper, chosen on measured accuracy (benchmarks/ACCURACY.md):
+    ``init_oversample`` = 10, ``flip_prob`` = 0.02 and ``depth_sigma`` = 2 cm. ``init_oversample=1,
+    flip_prob=0`` gives the paper's initialisation and diffusion exactly.
+    """
 
     # Particles and iterations.
     n_particles: int = 300
@@ -57,7 +62,7 @@ class Config:
     """Weight of log phi_rgb (log soft IoU) in the log unary."""
     depth_weight: float = 1.0
     """Weight of log phi_depth in the log unary (ignored when use_depth is False)."""
-    depth_sigma: float = 0.01
+    depth_sigma: float = 0.02
     """Depth error scale [m]: log phi_depth = -mean|rendered - observed| / depth_sigma."""
     depth_max_error: float = 0.05
     """Mean depth error [m] assigned when the rendered mask and the masked depth do not overlap."""
@@ -85,6 +90,9 @@ class Config:
     """Per-iteration factor on the diffusion noise (1.0 keeps it constant)."""
     diffuse_min_scale: float = 0.1
     """Lower bound of the annealed noise scale, as a fraction of the initial noise."""
+    flip_prob: float = 0.02
+    """Probability per particle and iteration of a mirror move: a turn by pi about a random part axis
+    (0 = the paper's diffusion only)."""
 
     # Augmentation (paper: alpha = 1.5, 5% unary, pairwise share +10% every 5 iterations up to 90%).
     alpha: float = 1.5
@@ -105,6 +113,9 @@ class Config:
     # Initialisation.
     init_heat_threshold: float = 0.5
     """Pixels above this heat (with valid depth) seed the initial particle positions."""
+    init_oversample: int = 10
+    """Draw this many times n_capacity initial particles, score them by the unary, keep n_capacity by
+    resampling (1 = the paper's initialisation)."""
 
     def __post_init__(self) -> None:
         if self.n_particles < 1:

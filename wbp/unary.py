@@ -31,6 +31,7 @@ def launch_unary(
     mesh_ids: wp.array,
     part_center: wp.array,
     part_radius: wp.array,
+    part_bbox: wp.array,
     poses: wp.array,
     heatmaps: wp.array,
     heat_total: wp.array,
@@ -52,6 +53,8 @@ def launch_unary(
         mesh_ids: ``wp.Mesh.id`` of each part's mesh (part frame, metres), shape (n_parts,), uint64.
         part_center: Bounding-sphere centre of each part in its frame [m], shape (n_parts,), vec3.
         part_radius: Bounding-sphere radius of each part [m], shape (n_parts,), float.
+        part_bbox: Axis-aligned bounding box of each part in its frame [m], row p = (min, max) corners,
+            shape (n_parts, 2), vec3.
         poses: Camera-from-part particle poses, shape (n_parts, n_cap), transform.
         heatmaps: Part heatmaps in [0, 1], shape (n_parts, H, W), float.
         heat_total: Sum |Z| of each heatmap, shape (n_parts,), float.
@@ -76,9 +79,11 @@ def launch_unary(
         block_dim = default_block_dim(device)
     n_parts, n_cap = poses.shape
     # Shape checks read only array metadata: no sync, safe inside a CUDA graph capture.
-    per_part = (mesh_ids, part_center, part_radius, heat_total, heatmaps)
+    per_part = (mesh_ids, part_center, part_radius, part_bbox, heat_total, heatmaps)
     if any(a.shape[0] != n_parts for a in per_part):
         raise ValueError(f"per-part inputs must have {n_parts} entries (poses {poses.shape})")
+    if part_bbox.ndim != 2 or part_bbox.shape[1] != 2:
+        raise ValueError(f"part_bbox must have shape (n_parts, 2), got {part_bbox.shape}")
     if config.use_depth and tuple(depth.shape) != tuple(heatmaps.shape[1:]):
         raise ValueError(f"depth {depth.shape} and heatmaps {heatmaps.shape} image sizes differ")
     if log_unary_out.shape != poses.shape or stats_out.shape != poses.shape:
@@ -90,6 +95,7 @@ def launch_unary(
             mesh_ids,
             part_center,
             part_radius,
+            part_bbox,
             poses,
             heatmaps,
             heat_total,
@@ -126,6 +132,19 @@ def bounding_sphere(points: np.ndarray) -> tuple[np.ndarray, float]:
     return centre, float(np.linalg.norm(points - centre, axis=1).max())
 
 
+def bounding_box(points: np.ndarray) -> np.ndarray:
+    """Axis-aligned bounding box of a point set.
+
+    Args:
+        points: Points, shape (n, 3).
+
+    Returns:
+        The min and max corners, shape (2, 3).
+    """
+    points = np.asarray(points, dtype=np.float64)
+    return np.stack([points.min(axis=0), points.max(axis=0)])
+
+
 def compute_unary(
     meshes: list[wp.Mesh],
     poses: np.ndarray,
@@ -136,6 +155,7 @@ def compute_unary(
     *,
     centers: np.ndarray | None = None,
     radii: np.ndarray | None = None,
+    bboxes: np.ndarray | None = None,
     device: wp.context.Device | str | None = None,
     block_dim: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -151,6 +171,8 @@ def compute_unary(
         config: Unary settings (see ``launch_unary``).
         centers: Bounding-sphere centres (n_parts, 3); computed from the mesh vertices when None.
         radii: Bounding-sphere radii (n_parts,); computed with ``centers`` when None.
+        bboxes: Part-frame axis-aligned boxes (n_parts, 2, 3), rows (min, max); computed from the mesh
+            vertices when None.
         device: Warp device; defaults to that of the first mesh.
         block_dim: Lanes per particle; defaults to ``default_block_dim(device)``.
 
@@ -169,6 +191,8 @@ def compute_unary(
         spheres = [bounding_sphere(m.points.numpy()) for m in meshes]
         centers = np.array([c for c, _ in spheres])
         radii = np.array([r for _, r in spheres])
+    if bboxes is None:
+        bboxes = np.stack([bounding_box(m.points.numpy()) for m in meshes])
     n_parts, n_cap = poses.shape[:2]
 
     log_unary = wp.zeros((n_parts, n_cap), dtype=float, device=device)
@@ -177,6 +201,7 @@ def compute_unary(
         wp.array([m.id for m in meshes], dtype=wp.uint64, device=device),
         wp.array(np.asarray(centers, dtype=np.float32), dtype=wp.vec3, device=device),
         wp.array(np.asarray(radii, dtype=np.float32), dtype=float, device=device),
+        wp.array(np.asarray(bboxes, dtype=np.float32).reshape(n_parts, 2, 3), dtype=wp.vec3, device=device),
         wp.array(poses.astype(np.float32), dtype=wp.transform, device=device),
         wp.array(heatmaps, dtype=float, device=device),
         wp.array(
