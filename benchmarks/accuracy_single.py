@@ -4,8 +4,8 @@ Each frame holds one tool in a random flat pose 0.6-0.8 m from a 160x120 camera,
 part masks and noise-free depth (tests/test_solver.py's ``make_frame``), so a failure is a search failure,
 not a likelihood one. Prints mean / median ADD and pass rates per variant.
 
-    python benchmarks/accuracy_single.py '{"paper": {"init_oversample": 1, "flip_prob": 0, "depth_sigma": 0.01},
-                                           "default": {}}'
+    python benchmarks/accuracy_single.py '{"paper": {"init_oversample": 1, "flip_prob": 0,
+                                           "depth_sigma": 0.01}, "default": {}}'
 """
 
 import dataclasses
