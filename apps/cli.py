@@ -40,10 +40,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", default=None, help="also write the error rows and timings to this JSON file")
 
     p = sub.add_parser("localize", help="localise the objects of a scene folder, write OUT/estimate.json")
-    p.add_argument("scene", help="scene folder (DESIGN.md format)")
-    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("scene", help="scene folder (DESIGN.md format), or a folder of scene folders (batch)")
+    p.add_argument("--out", required=True, help="output folder (batch: OUT/<scene>/estimate.json)")
     _add_run_options(p)
     p.add_argument("--trace", action="store_true", help="write OUT/trace.rrd (Rerun)")
+    from wbp.distributed import add_scaleout_options
+
+    add_scaleout_options(p)
 
     try:
         from wbp.apps.synth_cmd import add_synth_parser
@@ -65,6 +68,13 @@ def build_parser() -> argparse.ArgumentParser:
         add_eval_parser = None
     if add_eval_parser is not None:
         add_eval_parser(sub)
+
+    try:
+        from wbp.apps.seg_cmd import add_train_seg_parser
+    except ImportError:  # pragma: no cover
+        add_train_seg_parser = None
+    if add_train_seg_parser is not None:
+        add_train_seg_parser(sub)
     return parser
 
 

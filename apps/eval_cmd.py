@@ -41,6 +41,9 @@ def add_eval_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
     p.add_argument("--icp-points", type=int, default=1000, help="ICP points per part (default: 1000)")
     p.add_argument("--icp-iterations", type=int, default=25, help="ICP iterations (default: 25)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    from wbp.distributed import add_scaleout_options
+
+    add_scaleout_options(p)
     p.set_defaults(func=run_eval_cmd)
     return p
 
@@ -72,6 +75,7 @@ def run_eval_cmd(args: argparse.Namespace) -> int:
     Raises:
         WbpError: An argument is out of range or a method is unknown.
     """
+    from wbp.distributed import parse_devices
     from wbp.eval import EVAL_METHODS, EvalSettings, benchmark_scenes, run_eval
     from wbp.localize import default_device
 
@@ -84,7 +88,13 @@ def run_eval_cmd(args: argparse.Namespace) -> int:
     if args.particles < 1 or (args.iterations is not None and args.iterations < 0):
         raise WbpError("--particles must be >= 1 and --iterations >= 0")
     u, c = _split(args)
-    device = args.device or default_device()
+    try:
+        devices = parse_devices(args.devices)
+    except ValueError as e:
+        raise WbpError(str(e)) from None
+    if devices and args.device:
+        raise WbpError("give --device or --devices, not both")
+    device = args.device or (devices[0] if devices else default_device())
     cache = args.cache or os.environ.get("WBP_CACHE") or str(Path.home() / ".cache" / "wbp")
     progress = not args.quiet
     scenes = benchmark_scenes(cache, u, c, args.quality, args.width, args.height, device, progress)
@@ -97,13 +107,16 @@ def run_eval_cmd(args: argparse.Namespace) -> int:
         icp_iterations=args.icp_iterations,
     )
     start = time.perf_counter()
-    result = run_eval(methods, scenes, device, settings, args.out, progress=progress)
+    result = run_eval(
+        methods, scenes, device, settings, args.out, progress=progress, devices=devices, ray_address=args.ray
+    )
     seconds = time.perf_counter() - start
+    where = f"ray {args.ray}" if args.ray else ", ".join(devices) if devices else device
     n_inst = sum(1 for r in result["rows"] if r["method"] == methods[0])
     print(
         f"wbp eval: {len(scenes)} scenes ({u} uncluttered, {c} cluttered), {n_inst} instances "
         f"({result['excluded']} with no visible part left out), heatmap quality {args.quality}, "
-        f"{device}, {seconds:.1f} s"
+        f"{where}, {seconds:.1f} s ({len(scenes) / seconds:.2f} scenes/s)"
     )
     for m, splits in result["table1"].items():
         o = splits["overall"]

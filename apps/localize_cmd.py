@@ -24,7 +24,7 @@ from wbp.types import Config, SceneError
 CPU_DEFAULTS = {"n_particles": 150, "n_iterations": 60, "max_rays": 16}
 
 
-def _config(args: argparse.Namespace, device: str) -> Config:
+def _config(args: argparse.Namespace | LocalizeJob, device: str) -> Config:
     base = Config(seed=args.seed)
     if device.startswith("cpu"):
         base = dataclasses.replace(base, **CPU_DEFAULTS)
@@ -61,18 +61,157 @@ def _report(result, scene, models, config: Config, device: str, n_parts: int) ->
         print(format_profile(result.profile, n_parts, config.n_particles))
 
 
+def _is_batch(folder: Path) -> bool:
+    """A folder without camera.json whose subfolders hold scenes (camera.json) is a batch."""
+    return folder.is_dir() and not (folder / "camera.json").exists() and bool(_batch_scenes(folder))
+
+
+def _batch_scenes(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.iterdir() if p.is_dir() and (p / "camera.json").exists())
+
+
+@dataclasses.dataclass
+class LocalizeJob:
+    """One scene of a batch ``wbp localize`` (picklable: it travels to worker processes and Ray tasks)."""
+
+    scene: str
+    """The scene folder."""
+    out: str
+    """Its output folder (``OUT/<scene name>``)."""
+    method: str
+    """Solver variant (``wbp.localize.METHODS``)."""
+    seed: int
+    """Random seed."""
+    particles: int | None
+    """Particles per part; None: the default of the device."""
+    iterations: int | None
+    """Iterations; None: the default of the device."""
+    trace: bool = False
+    """Also write ``trace.rrd``."""
+
+
+def localize_job(job: LocalizeJob, device: str) -> dict:
+    """Localise one scene folder of a batch on ``device`` and write its estimate.json (worker side).
+
+    Args:
+        job: The scene and the run options.
+        device: Warp device of this worker.
+
+    Returns:
+        ``{"objects", "seconds", "iterations", "rows"}``: object count, solve time [s], iterations and the
+        ``error_rows`` when the scene has ground truth.
+
+    Raises:
+        SceneError: The scene folder is malformed or has no heatmaps.
+    """
+    scene = read_scene(job.scene)
+    models = load_scene_models(scene)
+    validate_scene(scene, models, job.scene)
+    _require_heatmaps(scene, job.scene)
+    config = _config(job, device)
+    out = Path(job.out)
+    out.mkdir(parents=True, exist_ok=True)
+    trace = out / "trace.rrd" if job.trace else None
+    result = localize(scene, models, config, device, trace=trace)
+    write_estimate(out / "estimate.json", result.estimates)
+    return {
+        "objects": len(scene.objects),
+        "seconds": result.seconds,
+        "iterations": result.iterations,
+        "rows": error_rows(scene, models, result.estimates),
+    }
+
+
+def _require_heatmaps(scene, folder) -> None:
+    missing = [o.name for o in scene.objects if o.name not in scene.frame.heatmaps]
+    if missing:
+        raise SceneError(
+            f"{Path(folder) / 'heatmaps'}: no heatmaps for {', '.join(missing)}; there is no "
+            "segmentation network yet, so a scene folder must carry heatmaps/<object>/<part>.png"
+        )
+
+
+def _devices(args: argparse.Namespace) -> list[str] | None:
+    from wbp.distributed import parse_devices
+
+    try:
+        devices = parse_devices(getattr(args, "devices", None))
+    except ValueError as e:
+        raise SceneError(str(e)) from None
+    if devices and getattr(args, "device", None):
+        raise SceneError("give --device or --devices, not both")
+    return devices
+
+
+def run_localize_batch(args: argparse.Namespace) -> int:
+    """Localise every scene folder under ``args.scene`` into OUT/<scene>/estimate.json; print a summary.
+
+    Scenes run in process on ``--device``, one worker process per ``--devices`` entry, or as Ray tasks
+    (``--ray``). A scene that fails is reported after the others completed.
+
+    Returns:
+        0 when every scene succeeded, 2 when any failed.
+    """
+    from wbp.distributed import map_scenes, summarize
+
+    folder = Path(args.scene)
+    devices = _devices(args)
+    ray_address = getattr(args, "ray", None)
+    if devices is None and ray_address is None:
+        devices = [_device(args)]
+    out = Path(args.out)
+    jobs = [
+        LocalizeJob(
+            scene=str(s),
+            out=str(out / s.name),
+            method=args.method,
+            seed=args.seed,
+            particles=args.particles,
+            iterations=args.iterations,
+            trace=args.trace,
+        )
+        for s in _batch_scenes(folder)
+    ]
+    start = time.perf_counter()
+    results = map_scenes(localize_job, jobs, devices, ray_address, progress=sys.stderr.isatty())
+    seconds = time.perf_counter() - start
+    for r in results:
+        name = Path(r.item.scene).name
+        if r.ok:
+            v = r.value
+            add = ""
+            if v["rows"]:
+                mean = sum(x["add"] for x in v["rows"]) / len(v["rows"])
+                rate = sum(bool(x["pass"]) for x in v["rows"]) / len(v["rows"])
+                add = f", mean ADD {100 * mean:.2f} cm, pass {rate:.2f}"
+            print(f"{name}: ok, {v['objects']} objects on {r.device}, {r.seconds:.2f} s{add}")
+        else:
+            print(f"{name}: FAILED on {r.device}: {r.one_line()}")
+    where = f"ray {ray_address}" if ray_address else ", ".join(devices or [])
+    print(f"wbp localize: {len(results)} scenes on {where}: " + summarize(results, seconds, _scene_name))
+    print(f"wrote {out}/<scene>/estimate.json")
+    return 0 if all(r.ok for r in results) else 2
+
+
+def _scene_name(job: LocalizeJob) -> str:
+    return Path(job.scene).name
+
+
 def run_localize(args: argparse.Namespace) -> int:
-    """Localise the objects of a scene folder and write OUT/estimate.json (and OUT/trace.rrd)."""
+    """Localise the objects of a scene folder and write OUT/estimate.json (and OUT/trace.rrd).
+
+    When the folder holds scene folders instead (no camera.json of its own), runs ``run_localize_batch``.
+    """
+    if _is_batch(Path(args.scene)):
+        return run_localize_batch(args)
+    devices = _devices(args)
+    if devices:
+        args.device = devices[0]
     device = _device(args)
     scene = read_scene(args.scene)
     models = load_scene_models(scene)
     validate_scene(scene, models, args.scene)
-    missing = [o.name for o in scene.objects if o.name not in scene.frame.heatmaps]
-    if missing:
-        raise SceneError(
-            f"{Path(args.scene) / 'heatmaps'}: no heatmaps for {', '.join(missing)}; there is no "
-            "segmentation network yet, so a scene folder must carry heatmaps/<object>/<part>.png"
-        )
+    _require_heatmaps(scene, args.scene)
     config = _config(args, device)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -45,10 +45,12 @@ __all__ = [
     "EVAL_METHODS",
     "BenchScene",
     "EvalSettings",
+    "SceneJob",
     "add",
     "add_s",
     "benchmark_scenes",
     "drn_icp",
+    "eval_scene",
     "fill_missing_parts",
     "icp_refine",
     "object_errors",
@@ -554,6 +556,49 @@ def device_name(device: str) -> str:
     return f"{d.alias} ({d.name})"
 
 
+@dataclasses.dataclass
+class SceneJob:
+    """The per-scene work of ``run_eval``: one benchmark scene and the methods to run on it (picklable)."""
+
+    scene: BenchScene
+    """The benchmark scene."""
+    methods: list[str]
+    """Method names, in table order."""
+    settings: EvalSettings
+    """Run settings."""
+
+
+def eval_scene(job: SceneJob, device: str) -> list[dict]:
+    """Run every method of ``job`` on its scene; one ``results.jsonl`` row per method and instance.
+
+    Top-level so that ``wbp.distributed.map_scenes`` can ship it to worker processes and Ray tasks.
+    """
+    bs = job.scene
+    scene, models = bs.load()
+    cache: dict = {}
+    rows = []
+    for m in job.methods:
+        t0 = time.perf_counter()
+        est = run_method(m, scene, models, job.settings, device, cache)
+        seconds = time.perf_counter() - t0
+        for obj in scene.objects:
+            err = object_errors(models[obj.name], scene.gt[obj.name], est[obj.name])
+            rows.append(
+                {
+                    "scene": bs.name,
+                    "clutter": bs.clutter,
+                    "method": m,
+                    "object": obj.name,
+                    "class": models[obj.name].name,
+                    "add": err["object"]["add"],
+                    "add_s": err["object"]["add_s"],
+                    "parts_add": {p: e["add"] for p, e in err["parts"].items()},
+                    "seconds": seconds,
+                }
+            )
+    return rows
+
+
 def run_eval(
     methods: Sequence[str],
     scenes: Sequence[BenchScene],
@@ -561,6 +606,8 @@ def run_eval(
     settings: EvalSettings,
     out_dir: str | Path,
     progress: bool = True,
+    devices: list[str] | None = None,
+    ray_address: str | None = None,
 ) -> dict:
     """Evaluate methods on benchmark scenes and write the tables, the plot and the per-instance rows.
 
@@ -569,50 +616,52 @@ def run_eval(
     ({"device", "classes": {class: {method: fraction under 4 cm}}, "screwdriver_adds_cm",
     "screwdriver_adds_pass"}), ``pass_rate.png`` and ``results.jsonl`` (one row per method and instance).
 
+    The per-scene work (``eval_scene``) goes through ``wbp.distributed.map_scenes``; rows are merged in
+    scene order, so the tables do not depend on how the scenes were spread.
+
     Args:
         methods: Method names from ``EVAL_METHODS``.
         scenes: Benchmark scenes (``benchmark_scenes``).
-        device: Warp device.
+        device: Warp device (used when neither ``devices`` nor ``ray_address`` is given).
         settings: Run settings.
         out_dir: Output folder (created).
         progress: Show a progress bar over the scenes.
+        devices: Spread the scenes over these devices, one worker process each.
+        ray_address: Run the scenes as Ray tasks on this cluster (``"local"`` starts one).
 
     Returns:
         ``{"table1": ..., "table2": ..., "rows": [...], "excluded": n}``.
+
+    Raises:
+        RuntimeError: A scene failed (after all the others ran); the message lists each failure.
     """
+    from .distributed import map_scenes
+
     unknown = [m for m in methods if m not in EVAL_METHODS]
     if unknown:
         raise ValueError(f"unknown method(s) {unknown}; choose from {', '.join(EVAL_METHODS)}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    dev = device_name(device)
+    if ray_address is not None:
+        dev = f"ray {ray_address}" + (f" ({', '.join(devices)})" if devices else "")
+    elif devices and len(set(devices)) > 1:
+        dev = ", ".join(device_name(d) for d in devices)
+    else:
+        dev = device_name(devices[0] if devices else device)
     sett = dataclasses.asdict(settings)
     excluded = sum(len(s.excluded) for s in scenes)
     sett.update({"scenes": len(scenes), "excluded_instances": excluded})
-    rows: list[dict] = []
+    jobs = [SceneJob(scene=bs, methods=list(methods), settings=settings) for bs in scenes]
+    results = map_scenes(eval_scene, jobs, devices or [device], ray_address, progress=progress)
+    failed = [r for r in results if not r.ok]
+    if failed:
+        lines = [f"{r.item.scene.name} on {r.device}: {r.one_line()}" for r in failed]
+        first = f"\nfirst failure:\n{failed[0].traceback}" if failed[0].traceback else ""
+        raise RuntimeError(f"{len(failed)} of {len(results)} scene(s) failed:\n" + "\n".join(lines) + first)
+    rows: list[dict] = [row for r in results for row in r.value]
     with open(out / "results.jsonl", "w") as f:
-        for bs in tqdm(scenes, desc="wbp eval", unit="scene", disable=not progress):
-            scene, models = bs.load()
-            cache: dict = {}
-            for m in methods:
-                t0 = time.perf_counter()
-                est = run_method(m, scene, models, settings, device, cache)
-                seconds = time.perf_counter() - t0
-                for obj in scene.objects:
-                    err = object_errors(models[obj.name], scene.gt[obj.name], est[obj.name])
-                    row = {
-                        "scene": bs.name,
-                        "clutter": bs.clutter,
-                        "method": m,
-                        "object": obj.name,
-                        "class": models[obj.name].name,
-                        "add": err["object"]["add"],
-                        "add_s": err["object"]["add_s"],
-                        "parts_add": {p: e["add"] for p, e in err["parts"].items()},
-                        "seconds": seconds,
-                    }
-                    rows.append(row)
-                    f.write(json.dumps(row) + "\n")
+        for row in rows:
+            f.write(json.dumps(row) + "\n")
     t1 = table1(rows, methods)
     t2 = table2(rows, methods)
     (out / "table1.json").write_text(json.dumps({"device": dev, "settings": sett, "methods": t1}, indent=1))

@@ -1,0 +1,132 @@
+"""Scale-out (wbp.distributed): worker processes and Ray match one process; failures stay local."""
+
+import json
+import os
+import shutil
+import time
+
+import pytest
+
+from wbp.apps.cli import main
+from wbp.distributed import _pin_cuda, map_scenes, parse_devices
+
+ARGS = ["--particles", "30", "--iterations", "3"]
+
+
+def _probe(item, device):
+    """Worker-side probe: fails on negative items, else reports where and how it ran."""
+    import warp as wp
+
+    if item < 0:
+        raise ValueError(f"negative item {item}")
+    time.sleep(0.3)  # long enough that both workers take items
+    return {"square": item * item, "pid": os.getpid(), "device": device, "warp": wp.is_cpu_available()}
+
+
+@pytest.fixture(scope="module")
+def scenes(tmp_path_factory):
+    """Three small synthetic scene folders (160x120, two tools each) under one batch folder."""
+    out = tmp_path_factory.mktemp("batch")
+    args = ["synth", "--out", str(out), "--scenes", "3", "--clutter", "none", "--tools", "2"]
+    assert main([*args, "--seed", "5", "--width", "160", "--height", "120", "--device", "cpu"]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def single(scenes, tmp_path_factory):
+    """The batch localised in this process: estimate.json bytes by scene name."""
+    out = tmp_path_factory.mktemp("single")
+    assert main(["localize", str(scenes), "--out", str(out), "--device", "cpu", *ARGS]) == 0
+    return _estimates(out)
+
+
+def _estimates(out):
+    return {p.parent.name: p.read_bytes() for p in sorted(out.glob("*/estimate.json"))}
+
+
+def test_parse_devices_and_cuda_pinning(monkeypatch):
+    """Device lists parse; a CUDA worker is pinned to its GPU (counted within CUDA_VISIBLE_DEVICES)."""
+    assert parse_devices("cuda:0, cuda:1") == ["cuda:0", "cuda:1"]
+    assert parse_devices("cpu,cpu") == ["cpu", "cpu"] and parse_devices(None) is None
+    with pytest.raises(ValueError):
+        parse_devices("gpu0")
+    monkeypatch.delenv("CUDA_VISIBLE_DEVICES", raising=False)
+    assert _pin_cuda("cuda:1") == "cuda:0" and os.environ["CUDA_VISIBLE_DEVICES"] == "1"
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "4,6")
+    assert _pin_cuda("cuda:1") == "cuda:0" and os.environ["CUDA_VISIBLE_DEVICES"] == "6"
+    assert _pin_cuda("cpu") == "cpu"
+
+
+def test_two_workers_order_and_failure_capture():
+    """Two spawned workers share the items; results come back in item order; a raising item is captured."""
+    items = [3, 1, -2, 4, 2, 5]
+    results = map_scenes(_probe, items, ["cpu", "cpu"], progress=False)
+    assert [r.index for r in results] == list(range(len(items)))
+    assert [r.item for r in results] == items
+    bad = results[2]
+    assert not bad.ok and bad.error_type == "ValueError" and "negative item -2" in bad.error
+    assert bad.one_line() == "ValueError: negative item -2" and "Traceback" in bad.traceback
+    good = [r for r in results if r.ok]
+    assert [r.value["square"] for r in good] == [9, 1, 16, 4, 25]
+    pids = {r.value["pid"] for r in good}
+    assert len(pids) == 2 and os.getpid() not in pids  # two fresh processes, not this one
+    assert all(r.value["warp"] and r.value["device"] == "cpu" for r in good)
+
+
+def test_batch_two_workers_identical(scenes, single, tmp_path, capsys):
+    """`wbp localize BATCH --devices cpu,cpu` writes estimate.json files byte-identical to one process."""
+    assert set(single) == {"scene_0000", "scene_0001", "scene_0002"}
+    out = tmp_path / "multi"
+    assert main(["localize", str(scenes), "--out", str(out), "--devices", "cpu,cpu", *ARGS]) == 0
+    assert _estimates(out) == single
+    printed = capsys.readouterr().out
+    assert "3 ok, 0 failed" in printed and "scenes/s" in printed
+
+
+def test_batch_failed_scene_reported(scenes, single, tmp_path, capsys):
+    """A scene with a corrupt depth.png is reported (exit 2, one-line error); the other scenes complete."""
+    bad = tmp_path / "bad"
+    shutil.copytree(scenes, bad)
+    (bad / "scene_0001" / "depth.png").write_bytes(b"not a png")
+    out = tmp_path / "out"
+    assert main(["localize", str(bad), "--out", str(out), "--devices", "cpu,cpu", *ARGS]) == 2
+    printed = capsys.readouterr().out
+    assert "2 ok, 1 failed" in printed
+    line = next(x for x in printed.splitlines() if x.startswith("  failed: scene_0001"))
+    assert "SceneError" in line and "depth.png" in line
+    got = _estimates(out)
+    assert set(got) == {"scene_0000", "scene_0002"}
+    assert all(got[k] == single[k] for k in got)
+
+
+def test_eval_two_workers_identical_tables(tmp_path):
+    """`wbp eval --devices cpu,cpu` gives the same tables and per-instance errors as one process."""
+    common = ["--scenes", "2", "--methods", "DRN+ICP,MP+RGB", "--particles", "20", "--iterations", "3"]
+    common += ["--width", "160", "--height", "120", "--cache", str(tmp_path / "c"), "--quiet"]
+    common += ["--icp-points", "150", "--icp-iterations", "5"]
+    assert main(["eval", "--out", str(tmp_path / "a"), "--device", "cpu", *common]) == 0
+    assert main(["eval", "--out", str(tmp_path / "b"), "--devices", "cpu,cpu", *common]) == 0
+
+    def load(d):
+        t1 = json.loads((tmp_path / d / "table1.json").read_text())
+        t2 = json.loads((tmp_path / d / "table2.json").read_text())
+        rows = [json.loads(x) for x in (tmp_path / d / "results.jsonl").read_text().splitlines()]
+        for r in rows:
+            r.pop("seconds")
+        return t1["methods"], t2["classes"], rows
+
+    a, b = load("a"), load("b")
+    assert len(a[2]) > 0
+    assert a == b
+
+
+def test_batch_ray_identical(scenes, single, tmp_path):
+    """The batch as Ray tasks on a local instance (2 CPUs) writes the single-process estimate.json files."""
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        out = tmp_path / "ray"
+        assert main(["localize", str(scenes), "--out", str(out), "--ray", "local", *ARGS]) == 0
+    finally:
+        ray.shutdown()
+    assert _estimates(out) == single

@@ -1,0 +1,332 @@
+"""Scale-out: run one function over many scenes, in process, on every GPU of a machine, or on a Ray cluster.
+
+``map_scenes(fn, items, devices, ray_address)`` calls ``fn(item, device)`` for every item and returns one
+``Result`` per item, in item order, whichever way the work ran:
+
+- in process (``devices`` None or one device, no ``ray_address``): a plain loop in this process;
+- one worker process per device (several devices): a ``concurrent.futures.ProcessPoolExecutor`` with the
+  "spawn" context and one worker per device. Each worker takes one device from a queue when it starts and
+  keeps it; items are handed to whichever worker is idle by the executor's own call queue (no scheduler
+  of ours). A CUDA worker is pinned through ``CUDA_VISIBLE_DEVICES`` before Warp initialises, so inside it
+  the device is ``cuda:0``; the ``Result`` records the device as given (``cuda:1``);
+- Ray tasks (``ray_address``): ``ray.remote(num_gpus=1)`` for CUDA work, else ``num_cpus=1``, on the
+  cluster at ``ray_address`` (``"local"`` starts a local instance; an already initialised Ray is reused).
+  Ray pins a GPU task through ``CUDA_VISIBLE_DEVICES`` and, by default, runs each GPU task in a fresh
+  worker process (``max_calls=1``), so Warp always initialises on the GPU the task was given.
+
+Warp is initialised inside every worker (spawned processes inherit nothing from this one). ``fn`` must be
+a top-level (importable) function and the items and return values picklable; items should be small (scene
+folder paths plus settings), so every worker reads its scene itself. With Ray on several machines the
+paths must therefore name a shared file system.
+
+An exception in one item is caught where it ran and becomes an error ``Result`` (exception type, message,
+traceback); it is logged on the ``wbp.distributed`` logger and the other items complete.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import os
+import time
+import traceback
+from collections.abc import Callable, Sequence
+from typing import Any
+
+__all__ = ["Result", "add_scaleout_options", "map_scenes", "parse_devices", "summarize"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass
+class Result:
+    """The outcome of ``fn(item, device)`` for one item."""
+
+    index: int
+    """Position of the item in the input."""
+    item: Any
+    """The item itself."""
+    device: str
+    """Device the item ran on, as given (``cuda:1``, ``cpu``; ``ray:cuda`` / ``ray:cpu`` for Ray tasks)."""
+    value: Any = None
+    """What ``fn`` returned (None on failure)."""
+    error_type: str | None = None
+    """Exception class name on failure, else None."""
+    error: str | None = None
+    """Exception message on failure, else None."""
+    traceback: str | None = None
+    """Formatted traceback on failure, else None."""
+    seconds: float = 0.0
+    """Wall time of ``fn`` [s]."""
+
+    @property
+    def ok(self) -> bool:
+        """Whether the item succeeded."""
+        return self.error_type is None
+
+    def one_line(self) -> str:
+        """The failure as one line: ``Type: first line of the message`` (empty when ok)."""
+        if self.ok:
+            return ""
+        first = (self.error or "").strip().splitlines()
+        return f"{self.error_type}: {first[0] if first else ''}".rstrip(": ")
+
+
+def parse_devices(spec: str | Sequence[str] | None) -> list[str] | None:
+    """Devices from a comma-separated list (``"cuda:0,cuda:1"``), or None when none are given.
+
+    Raises:
+        ValueError: An entry is empty or is neither ``cpu`` nor ``cuda[:N]``.
+    """
+    if spec is None:
+        return None
+    parts = [s.strip() for s in (spec.split(",") if isinstance(spec, str) else spec)]
+    for p in parts:
+        kind, _, idx = p.partition(":")
+        if kind not in ("cpu", "cuda") or (idx and not idx.isdigit()) or (kind == "cpu" and idx):
+            raise ValueError(f"bad device {p!r} in {spec!r}; expected cpu or cuda:N")
+    return [("cuda:0" if p == "cuda" else p) for p in parts] or None
+
+
+def add_scaleout_options(p: argparse.ArgumentParser) -> None:
+    """Add ``--devices`` and ``--ray`` (the ``map_scenes`` arguments) to a subcommand's parser."""
+    p.add_argument(
+        "--devices",
+        default=None,
+        help="comma-separated devices, one worker process each (e.g. cuda:0,cuda:1 or cpu,cpu)",
+    )
+    p.add_argument(
+        "--ray",
+        default=None,
+        metavar="ADDRESS",
+        help="run the scenes as Ray tasks on this cluster ('auto', 'ray://host:10001'; 'local' starts one)",
+    )
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Running one item (in whatever process)
+# ---------------------------------------------------------------------------------------------------------
+
+
+def _call(fn: Callable, index: int, item: Any, device: str, label: str) -> Result:
+    t0 = time.perf_counter()
+    try:
+        value = fn(item, device)
+    except Exception as e:  # one item's failure must not stop the others
+        return Result(
+            index=index,
+            item=item,
+            device=label,
+            error_type=type(e).__name__,
+            error=str(e),
+            traceback=traceback.format_exc(),
+            seconds=time.perf_counter() - t0,
+        )
+    return Result(index=index, item=item, device=label, value=value, seconds=time.perf_counter() - t0)
+
+
+def _init_warp(device: str) -> None:
+    import warp as wp
+
+    # Workers stay quiet (no init banner or module-load lines per process); the parent reports.
+    if hasattr(wp, "LOG_WARNING"):
+        wp.config.log_level = wp.LOG_WARNING
+    wp.config.quiet = True
+    wp.init()
+    wp.get_device(device)  # fails here, once, if the device is absent
+
+
+def _pin_cuda(device: str) -> str:
+    """Restrict this (fresh) process to one GPU before CUDA initialises; returns the local device name."""
+    if not device.startswith("cuda"):
+        return device
+    index = int(device.partition(":")[2] or 0)
+    visible = os.environ.get("CUDA_VISIBLE_DEVICES")
+    if visible:  # cuda:N counts within the parent's visible devices
+        ids = [v.strip() for v in visible.split(",") if v.strip()]
+        if index >= len(ids):
+            raise RuntimeError(
+                f"{device}: only {len(ids)} device(s) visible (CUDA_VISIBLE_DEVICES={visible})"
+            )
+        os.environ["CUDA_VISIBLE_DEVICES"] = ids[index]
+    else:
+        os.environ["CUDA_VISIBLE_DEVICES"] = str(index)
+    return "cuda:0"
+
+
+# State of a pool worker process (set once by _pool_init, read by _pool_run).
+_WORKER: dict[str, Any] = {}
+
+
+def _pool_init(device_queue) -> None:
+    device = device_queue.get()
+    _WORKER["label"] = device
+    try:
+        _WORKER["device"] = _pin_cuda(device)
+        _init_warp(_WORKER["device"])
+    except Exception as e:  # reported with every item this worker takes, instead of breaking the pool
+        _WORKER["init_error"] = (type(e).__name__, f"worker for {device} failed to start: {e}")
+
+
+def _pool_run(fn: Callable, index: int, item: Any) -> Result:
+    if "init_error" in _WORKER:
+        kind, msg = _WORKER["init_error"]
+        return Result(index=index, item=item, device=_WORKER["label"], error_type=kind, error=msg)
+    return _call(fn, index, item, _WORKER["device"], _WORKER["label"])
+
+
+def _ray_run(fn: Callable, index: int, item: Any, use_gpu: bool) -> Result:
+    # Ray has set CUDA_VISIBLE_DEVICES to the task's GPU, so it is cuda:0 here.
+    device = "cuda:0" if use_gpu else "cpu"
+    label = "ray:cuda" if use_gpu else "ray:cpu"
+    try:
+        _init_warp(device)
+    except Exception as e:
+        return Result(index=index, item=item, device=label, error_type=type(e).__name__, error=str(e))
+    return _call(fn, index, item, device, label)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The three ways
+# ---------------------------------------------------------------------------------------------------------
+
+
+def _bar(n: int, progress: bool, desc: str):
+    from tqdm import tqdm
+
+    return tqdm(total=n, desc=desc, unit="scene", disable=not progress)
+
+
+def _in_process(fn, items, device, progress) -> list[Result]:
+    out = []
+    with _bar(len(items), progress, f"scenes on {device}") as bar:
+        for i, item in enumerate(items):
+            out.append(_call(fn, i, item, device, device))
+            bar.update()
+    return out
+
+
+def _process_pool(fn, items, devices, progress) -> list[Result]:
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    ctx = mp.get_context("spawn")
+    queue = ctx.Queue()
+    for d in devices:
+        queue.put(d)
+    out: list[Result | None] = [None] * len(items)
+    desc = f"scenes on {len(devices)} workers"
+    with (
+        ProcessPoolExecutor(len(devices), mp_context=ctx, initializer=_pool_init, initargs=(queue,)) as pool,
+        _bar(len(items), progress, desc) as bar,
+    ):
+        futures = {pool.submit(_pool_run, fn, i, item): i for i, item in enumerate(items)}
+        for fut in as_completed(futures):
+            i = futures[fut]
+            try:
+                out[i] = fut.result()
+            except Exception as e:  # a worker died (e.g. a crash in native code) or a result did not pickle
+                out[i] = Result(index=i, item=items[i], device="?", error_type=type(e).__name__, error=str(e))
+            bar.update()
+    return out  # type: ignore[return-value]
+
+
+def _ray(fn, items, devices, ray_address, progress) -> list[Result]:
+    try:
+        import ray
+    except ImportError:
+        raise RuntimeError("--ray needs Ray: pip install 'wbp[ray]'") from None
+    started = False
+    if not ray.is_initialized():
+        ray.init(address=None if ray_address == "local" else ray_address, log_to_driver=False)
+        started = True
+    try:
+        if devices:
+            use_gpu = any(d.startswith("cuda") for d in devices)
+        else:
+            use_gpu = ray.cluster_resources().get("GPU", 0) > 0
+        # max_calls=1 (Ray's default for GPU tasks, stated here): a fresh worker per GPU task, so Warp never
+        # keeps a context on a GPU that Ray has since given to another task.
+        resources = {"num_gpus": 1, "max_calls": 1} if use_gpu else {"num_cpus": 1}
+        task = ray.remote(**resources)(_ray_run)
+        refs = [task.remote(fn, i, item, use_gpu) for i, item in enumerate(items)]
+        index = {ref: i for i, ref in enumerate(refs)}
+        out: list[Result | None] = [None] * len(items)
+        pending = list(refs)
+        with _bar(len(items), progress, "scenes on ray") as bar:
+            while pending:
+                done, pending = ray.wait(pending, num_returns=1)
+                for ref in done:
+                    i = index[ref]
+                    try:
+                        out[i] = ray.get(ref)
+                    except Exception as e:  # the worker died or the task could not run
+                        out[i] = Result(
+                            index=i, item=items[i], device="ray", error_type=type(e).__name__, error=str(e)
+                        )
+                    bar.update()
+        return out  # type: ignore[return-value]
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def map_scenes(
+    fn: Callable[[Any, str], Any],
+    items: Sequence[Any],
+    devices: list[str] | None = None,
+    ray_address: str | None = None,
+    progress: bool = True,
+) -> list[Result]:
+    """Run ``fn(item, device)`` for every item, in process, one process per device, or as Ray tasks.
+
+    Args:
+        fn: A top-level (picklable) function of (item, Warp device); its return value must pickle.
+        items: Picklable work items (e.g. scene folder paths plus settings).
+        devices: Devices to spread the items over (``["cuda:0", "cuda:1"]``; the same device may appear
+            more than once for several workers on it). None or one device: run in this process (default
+            ``cuda:0`` when present, else ``cpu``). With ``ray_address``, only their kind counts (any CUDA
+            device: one GPU per task); None there means GPU tasks when the cluster has GPUs.
+        ray_address: Address of a running Ray cluster (``ray.init(address=...)``), ``"auto"``, or
+            ``"local"`` to start a local instance. None: no Ray.
+        progress: Show a progress bar over the items.
+
+    Returns:
+        One ``Result`` per item, in item order; failed items carry the exception (``Result.ok`` False).
+    """
+    items = list(items)
+    if ray_address is not None:
+        results = _ray(fn, items, devices, ray_address, progress)
+    elif devices is None or len(devices) <= 1:
+        if devices:
+            device = devices[0]
+        else:
+            import warp as wp
+
+            device = "cuda:0" if wp.is_cuda_available() else "cpu"
+        results = _in_process(fn, items, device, progress)
+    else:
+        results = _process_pool(fn, items, devices, progress)
+    for r in results:
+        if not r.ok:
+            log.warning("item %d (%s) failed on %s: %s", r.index, r.item, r.device, r.one_line())
+            if r.traceback:
+                log.debug("%s", r.traceback)
+    return results
+
+
+def summarize(results: Sequence[Result], seconds: float, name: Callable[[Any], str] = str) -> str:
+    """A short report: counts, the one-line error of each failure, total time and items per second.
+
+    Args:
+        results: What ``map_scenes`` returned.
+        seconds: Total wall time [s].
+        name: How to name an item in the failure lines.
+    """
+    ok = sum(r.ok for r in results)
+    failed = [r for r in results if not r.ok]
+    rate = len(results) / seconds if seconds > 0 else float("inf")
+    lines = [f"{ok} ok, {len(failed)} failed, {seconds:.1f} s, {rate:.2f} scenes/s"]
+    lines += [f"  failed: {name(r.item)}: {r.one_line()}" for r in failed]
+    return "\n".join(lines)
