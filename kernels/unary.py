@@ -314,7 +314,7 @@ def make_unary_kernel(use_depth: bool):
             d = wp.vec3((float(u) + 0.5 - cx) / fx, (float(v) + 0.5 - cy) / fy, 1.0)
             d_part = wp.transform_vector(inv, d)
             # Rays have unit camera z, so t is the camera depth; nothing of the part lies beyond t_max.
-            t_max = ray_box_far(origin, d_part, lo + wp.vec3(1.0e-3), hi - wp.vec3(1.0e-3))
+            t_max = ray_box_far(origin, d_part, lo, hi)
             if t_max < 0.0:
                 continue
             w = float(cell_w * cell_h)
