@@ -81,9 +81,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    import warp as wp
+    from wbp import quiet_warp
 
-    wp.config.quiet = True
+    quiet_warp()
     if args.command is None:
         parser.print_help()
         return 0

@@ -14,7 +14,8 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import warp as wp
+
+from wbp import quiet_warp
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
@@ -28,7 +29,7 @@ SEEDS = range(20, 25)
 
 
 def main(argv: list[str]) -> None:
-    wp.config.quiet = True
+    quiet_warp()
     variants = json.loads(argv[0]) if argv else {"default": {}}
     device = argv[1] if len(argv) > 1 else "cpu"
     frames = {(t, s): make_frame(t, seed=s, device=device) for t in TOOLS for s in SEEDS}

@@ -29,6 +29,7 @@ import numpy as np
 import trimesh
 import warp as wp
 
+from wbp import quiet_warp
 from wbp.geometry import matrix_to_pq
 from wbp.messages import DEFAULT_BLOCK_DIM, JointArrays, launch_messages
 from wbp.model import Joint, ObjectModel, Part
@@ -160,7 +161,7 @@ def main() -> None:
     )
     args = parser.parse_args()
 
-    wp.config.quiet = True
+    quiet_warp()
     wp.init()
     devices = (
         args.devices.split(",") if args.devices else ["cpu"] + (["cuda:0"] if wp.is_cuda_available() else [])

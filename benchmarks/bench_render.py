@@ -30,6 +30,7 @@ import numpy as np
 import trimesh
 import warp as wp
 
+from wbp import quiet_warp
 from wbp.render import Renderer, poses_to_warp
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -195,7 +196,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
 
-    wp.config.quiet = True
+    quiet_warp()
     if not args.warm_cache:
         # A private cache makes compile_s a real compile without clearing the cache other users share.
         wp.config.kernel_cache_dir = tempfile.mkdtemp(prefix="wbp_bench_render_")

@@ -23,6 +23,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import warp as wp  # noqa: E402
 
+from wbp import quiet_warp  # noqa: E402
 from wbp.synth import SynthConfig, generate_scene  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -47,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=3, help="timed calls after the first")
     parser.add_argument("--out", default=str(RESULTS / "synthetic_scene.png"))
     args = parser.parse_args(argv)
-    wp.config.quiet = True
+    quiet_warp()
     wp.init()
 
     config = SynthConfig(clutter="high", n_tools=8)

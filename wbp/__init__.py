@@ -4,4 +4,25 @@ from .types import Config, Frame, JointType, ModelError, Scene, SceneError, Scen
 
 __version__ = "0.1.0"
 
-__all__ = ["Config", "Frame", "JointType", "ModelError", "Scene", "SceneError", "SceneObject", "WbpError"]
+
+def quiet_warp() -> None:
+    """Silence Warp's start-up banner and module-load messages (warnings and errors still print)."""
+    import warp as wp
+
+    if hasattr(wp.config, "log_level"):
+        wp.config.log_level = wp.LOG_WARNING
+    else:  # warp < 1.20
+        wp.config.quiet = True
+
+
+__all__ = [
+    "quiet_warp",
+    "Config",
+    "Frame",
+    "JointType",
+    "ModelError",
+    "Scene",
+    "SceneError",
+    "SceneObject",
+    "WbpError",
+]

@@ -129,10 +129,10 @@ def _call(fn: Callable, index: int, item: Any, device: str, label: str) -> Resul
 def _init_warp(device: str) -> None:
     import warp as wp
 
+    from . import quiet_warp
+
     # Workers stay quiet (no init banner or module-load lines per process); the parent reports.
-    if hasattr(wp, "LOG_WARNING"):
-        wp.config.log_level = wp.LOG_WARNING
-    wp.config.quiet = True
+    quiet_warp()
     wp.init()
     wp.get_device(device)  # fails here, once, if the device is absent
 
