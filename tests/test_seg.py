@@ -1,0 +1,176 @@
+"""Tests of the learned part heatmaps (wbp.seg): network shapes, the soft Jaccard loss, training, weights."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from wbp.assets import TOOLS
+from wbp.seg import (
+    WEIGHTS_PATH,
+    DRNSeg,
+    augment,
+    iou_counts,
+    normalize_rgb,
+    scene_targets,
+    seg_classes,
+    seg_loss,
+    segment,
+    soft_jaccard_loss,
+)
+from wbp.synth import tool_model
+
+torch.set_num_threads(2)
+
+SHIPPED_MIN_MEAN_IOU = 0.25
+"""Mean IoU (threshold 0.5, parts present) the shipped weights must reach on the fixed test scene."""
+
+
+@pytest.mark.parametrize("size", [(120, 160), (75, 97)])
+def test_forward_full_resolution(size):
+    """The network returns one logit map per class at the input resolution (even and odd sizes)."""
+    torch.manual_seed(0)
+    model = DRNSeg(19, width_mult=0.125).eval()
+    with torch.no_grad():
+        out = model(torch.randn(2, 3, *size))
+    assert out.shape == (2, 19, *size)
+    assert torch.isfinite(out).all()
+
+
+def test_output_stride_and_dilations():
+    """Stages 5 and 6 keep output stride 8 with dilations 2 and 4 (DRN-D), features at 1/8 resolution."""
+    model = DRNSeg(19, width_mult=0.125).eval()
+    dil = [blk.conv1.dilation[0] for blk in model.stages[4]] + [
+        blk.conv1.dilation[0] for blk in model.stages[5]
+    ]
+    assert dil == [2, 2, 4, 4]
+    y = model.stem(torch.zeros(1, 3, 64, 96))
+    for stage in model.stages:
+        y = stage(y)
+    assert y.shape[-2:] == (8, 12)
+
+
+def test_soft_jaccard_hand_computed():
+    """The soft Jaccard loss equals the hand-computed value and ignores an absent class."""
+    p = torch.tensor([[[0.5, 1.0], [0.0, 0.25]], [[0.3, 0.3], [0.3, 0.3]]])[None]
+    y = torch.tensor([[[1.0, 1.0], [0.0, 0.0]], [[0.0, 0.0], [0.0, 0.0]]])[None]
+    # Class 0: sum(p*y) = 1.5, sum(p + y - p*y) = 1.75 + 2 - 1.5 = 2.25 -> 1 - 1.5/2.25 = 1/3; class 1 absent.
+    loss = soft_jaccard_loss(p, y, eps=0.0)
+    np.testing.assert_allclose(float(loss), 1.0 / 3.0, rtol=1e-6)
+    # A perfect prediction has zero loss, the complement has loss one.
+    np.testing.assert_allclose(float(soft_jaccard_loss(y, y, eps=0.0)), 0.0, atol=1e-7)
+    np.testing.assert_allclose(float(soft_jaccard_loss(1 - y, y, eps=0.0)), 1.0, atol=1e-7)
+
+
+def test_seg_loss_skips_background_in_jaccard(rng):
+    """seg_loss without BCE is the soft Jaccard of the sigmoid over channels 1.. only."""
+    logits = torch.from_numpy(rng.normal(size=(2, 4, 5, 6))).float()
+    target = torch.from_numpy(rng.random((2, 4, 5, 6)) > 0.7).float()
+    expected = soft_jaccard_loss(torch.sigmoid(logits[:, 1:]), target[:, 1:])
+    np.testing.assert_allclose(float(seg_loss(logits, target)), float(expected), rtol=1e-6)
+    bce = torch.nn.functional.binary_cross_entropy_with_logits(logits, target)
+    np.testing.assert_allclose(float(seg_loss(logits, target, 0.5)), float(expected + 0.5 * bce), rtol=1e-6)
+
+
+def test_optimizer_step_lowers_loss():
+    """A few Adam steps on a fixed batch lower the training loss."""
+    torch.manual_seed(0)
+    model = DRNSeg(19, width_mult=0.125)
+    x = torch.randn(2, 3, 48, 64)
+    y = torch.zeros(2, 19, 48, 64)
+    y[:, 3, 10:30, 10:40] = 1
+    y[:, 7, 30:45, 40:60] = 1
+    y[:, 0] = (y[:, 1:].amax(1) == 0).float()
+    opt = torch.optim.Adam(model.parameters(), lr=1e-2)
+    with torch.no_grad():
+        before = float(seg_loss(model(x), y, 1.0))
+    for _ in range(3):
+        loss = seg_loss(model(x), y, 1.0)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        after = float(seg_loss(model(x), y, 1.0))
+    assert after < before - 1e-3, (before, after)
+
+
+def test_class_list_matches_tool_parts():
+    """The classes are every tool's URDF parts, in TOOLS order (18 parts), each named <tool>_<part>."""
+    expected = [(t, p.name) for t in TOOLS for p in tool_model(t).parts]
+    assert seg_classes() == expected
+    assert len(expected) == 18
+    assert all(part.startswith(tool + "_") for tool, part in expected)
+
+
+def test_scene_targets_background_complements_parts(rng):
+    """Targets put each mask on its class channel; background is exactly where no part is."""
+    classes = seg_classes()
+    masks = {}
+    truth = np.zeros((len(classes), 6, 7), bool)
+    for k in rng.choice(len(classes), 4, replace=False):
+        obj, part = classes[k]
+        truth[k] = rng.random((6, 7)) > 0.6
+        masks.setdefault(obj, {})[part] = truth[k]
+    t = scene_targets(masks, (6, 7))
+    np.testing.assert_array_equal(t[1:], truth)
+    np.testing.assert_array_equal(t[0], ~truth.any(0))
+
+
+def test_augment_identity_and_shapes():
+    """With zoom 1, no rotation and no jitter, a crop of the frame's size is the frame or its mirror image."""
+    g = torch.Generator().manual_seed(3)
+    rgb = torch.rand(4, 3, 12, 16)
+    tgt = torch.zeros(4, 3, 12, 16)
+    tgt[:, 1, 2:6, 3:9] = 1
+    tgt[:, 0] = 1 - tgt[:, 1]
+    out_rgb, out_t = augment(rgb, tgt, (12, 16), g, zoom=(1.0, 1.0), max_angle=0.0, jitter=0.0)
+    assert out_rgb.shape == (4, 3, 12, 16) and out_t.shape == (4, 3, 12, 16)
+    for i in range(4):
+        matches = [torch.allclose(out_rgb[i], rgb[i].flip(d), atol=1e-5) for d in ([], [-1], [-2], [-2, -1])]
+        assert any(matches)
+        np.testing.assert_array_equal(out_t[i, 0].numpy(), 1 - out_t[i, 1:].amax(0).numpy())
+    small_rgb, small_t = augment(rgb, tgt, (8, 10), g)
+    assert small_rgb.shape == (4, 3, 8, 10) and small_t.shape == (4, 3, 8, 10)
+    assert 0.0 <= float(small_rgb.min()) and float(small_rgb.max()) <= 1.0
+
+
+def test_iou_counts_known():
+    """Thresholded intersection / union counts match a hand-made case."""
+    p = torch.tensor([[[[0.9, 0.9, 0.1, 0.1]]]])
+    y = torch.tensor([[[[1.0, 0.0, 1.0, 0.0]]]])
+    inter, union = iou_counts(p, y)
+    assert inter.tolist() == [1] and union.tolist() == [3]
+
+
+@pytest.mark.skipif(not WEIGHTS_PATH.is_file(), reason="no shipped segmentation weights")
+def test_shipped_weights_segment_scene():
+    """The shipped weights load and segment a fixed held-out synthetic scene above a stated mean IoU."""
+    from wbp.synth import SynthConfig, generate_scene
+
+    record = json.loads(WEIGHTS_PATH.with_suffix(".json").read_text())
+    w, h = record["frame_res"]
+    res = generate_scene(987654, SynthConfig(width=w, height=h, n_tools=4, clutter="none"), "cpu")
+    heat = segment(res.scene.frame.rgb)
+    assert set(heat) == set(TOOLS)
+    ious = []
+    for obj, parts in res.visible_masks.items():
+        for part, mask in parts.items():
+            hm = heat[obj][part]
+            assert hm.shape == (h, w) and hm.dtype == np.float32
+            assert 0.0 <= hm.min() and hm.max() <= 1.0
+            if mask.sum() >= 20:
+                pred = hm > 0.5
+                ious.append((pred & mask).sum() / (pred | mask).sum())
+    assert np.mean(ious) > SHIPPED_MIN_MEAN_IOU, ious
+    # Full input resolution out at another size too.
+    big = segment(np.ascontiguousarray(np.repeat(np.repeat(res.scene.frame.rgb, 2, 0), 2, 1)))
+    assert big["hammer"]["hammer_head"].shape == (2 * h, 2 * w)
+
+
+def test_normalize_rgb():
+    """Normalisation subtracts the ImageNet mean and divides by its std per channel."""
+    x = torch.full((1, 3, 2, 2), 0.5)
+    out = normalize_rgb(x)
+    expected = (0.5 - np.array([0.485, 0.456, 0.406])) / np.array([0.229, 0.224, 0.225])
+    np.testing.assert_allclose(out[0, :, 0, 0].numpy(), expected, rtol=1e-6)

@@ -1,0 +1,655 @@
+"""Learned part heatmaps: a DRN-D-22-style dilated residual network, trained on synthetic scenes.
+
+The network (``DRNSeg``) follows DRN-D-22 (Yu, Koltun and Funkhouser, "Dilated Residual Networks"): a
+7x7 stem and plain convolutions in the first stages (no max-pooling), residual basic blocks in stages 3-6,
+output stride 8 with dilations 2 and 4 in stages 5 and 6 instead of further striding, and two plain
+dilated convolutions (dilations 2, 1) at the end that remove gridding artefacts. A 1x1 convolution gives
+one logit per class and bilinear upsampling brings them to the input resolution. ``width_mult`` scales every
+channel count, so that a small model trains on a CPU. Classes are ``background`` followed by every part of
+every tool in ``wbp.assets.TOOLS`` (``seg_classes()``); each channel goes through its own sigmoid, so every
+part gets a heatmap in [0, 1] (the parts are not forced to compete).
+
+Training data is generated on the fly with ``wbp.synth`` (half the scenes cluttered), targets are the
+visible masks, and augmentation (crop / zoom, rotation, flips, colour jitter) runs as batched torch ops.
+The loss is the soft Jaccard loss over the part channels plus a binary cross-entropy term that is strong
+for the first epochs (warm-up) and weak afterwards. ``segment`` runs a trained model on an RGB image.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import functools
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+from tqdm import tqdm
+
+from .assets import TOOLS
+
+DRN_D_22_CHANNELS = (16, 32, 64, 128, 256, 512, 512, 512)
+"""Output channels of the eight DRN-D-22 stages at ``width_mult = 1``."""
+
+DRN_D_22_LAYERS = (1, 1, 2, 2, 2, 2, 1, 1)
+"""Convolutions (stages 1, 2, 7, 8) or basic blocks (stages 3-6) per DRN-D-22 stage."""
+
+BACKGROUND = "background"
+"""Name of class 0."""
+
+WEIGHTS_PATH = Path(__file__).resolve().parent / "assets" / "seg_weights.pt"
+"""The shipped weights (a small CPU-trained model); its training record lies next to it (``.json``)."""
+
+_MEAN = (0.485, 0.456, 0.406)
+_STD = (0.229, 0.224, 0.225)
+
+
+@functools.cache
+def _class_tuple() -> tuple[tuple[str, str], ...]:
+    from .synth import tool_model
+
+    return tuple((tool, part.name) for tool in TOOLS for part in tool_model(tool).parts)
+
+
+def seg_classes() -> list[tuple[str, str]]:
+    """The network's part classes in channel order 1..P: ``(tool, part)`` for every tool in ``TOOLS`` order
+    and its parts in URDF order (channel 0 is ``BACKGROUND``)."""
+    return list(_class_tuple())
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Network
+# ---------------------------------------------------------------------------------------------------------
+
+
+def _conv_bn_relu(c_in: int, c_out: int, k: int, stride: int = 1, dilation: int = 1) -> nn.Sequential:
+    pad = dilation * (k // 2)
+    return nn.Sequential(
+        nn.Conv2d(c_in, c_out, k, stride, pad, dilation=dilation, bias=False),
+        nn.BatchNorm2d(c_out),
+        nn.ReLU(inplace=True),
+    )
+
+
+class BasicBlock(nn.Module):
+    """Residual basic block (two 3x3 convolutions); a 1x1 projection where the shape changes."""
+
+    def __init__(self, c_in: int, c_out: int, stride: int = 1, dilation: int = 1) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(c_in, c_out, 3, stride, dilation, dilation=dilation, bias=False)
+        self.bn1 = nn.BatchNorm2d(c_out)
+        self.conv2 = nn.Conv2d(c_out, c_out, 3, 1, dilation, dilation=dilation, bias=False)
+        self.bn2 = nn.BatchNorm2d(c_out)
+        self.down = None
+        if stride != 1 or c_in != c_out:
+            self.down = nn.Sequential(nn.Conv2d(c_in, c_out, 1, stride, bias=False), nn.BatchNorm2d(c_out))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Apply the block to ``x`` (N, C_in, H, W)."""
+        y = F.relu(self.bn1(self.conv1(x)), inplace=True)
+        y = self.bn2(self.conv2(y))
+        return F.relu(y + (x if self.down is None else self.down(x)), inplace=True)
+
+
+class DRNSeg(nn.Module):
+    """DRN-D-22 segmentation network: logits (N, n_classes, H, W) at the input resolution."""
+
+    def __init__(self, n_classes: int, width_mult: float = 1.0) -> None:
+        """Build the network.
+
+        Args:
+            n_classes: Output channels (background + parts).
+            width_mult: Multiplier of every DRN-D-22 channel count (at least 4 channels per stage).
+        """
+        super().__init__()
+        self.n_classes = n_classes
+        self.width_mult = float(width_mult)
+        c = [max(4, int(round(ch * width_mult))) for ch in DRN_D_22_CHANNELS]
+        n = DRN_D_22_LAYERS
+        # Stages 1-2: plain convolutions; stage 2 strides to 1/2.
+        self.stem = _conv_bn_relu(3, c[0], 7)
+        stages: list[nn.Module] = [
+            nn.Sequential(*[_conv_bn_relu(c[0], c[0], 3) for _ in range(n[0])]),
+            nn.Sequential(
+                *[_conv_bn_relu(c[0] if i == 0 else c[1], c[1], 3, 2 if i == 0 else 1) for i in range(n[1])]
+            ),
+        ]
+        # Stages 3-6: residual blocks; strides to 1/4 and 1/8, then dilations 2 and 4 keep stride 8.
+        c_prev = c[1]
+        for s, (stride, dil) in zip(range(2, 6), ((2, 1), (2, 1), (1, 2), (1, 4)), strict=True):
+            blocks = [BasicBlock(c_prev, c[s], stride, dil)] + [
+                BasicBlock(c[s], c[s], 1, dil) for _ in range(n[s] - 1)
+            ]
+            stages.append(nn.Sequential(*blocks))
+            c_prev = c[s]
+        # Stages 7-8: plain dilated convolutions (2, then 1) without residuals, to undo gridding.
+        stages.append(
+            nn.Sequential(*[_conv_bn_relu(c_prev if i == 0 else c[6], c[6], 3, 1, 2) for i in range(n[6])])
+        )
+        stages.append(
+            nn.Sequential(*[_conv_bn_relu(c[6] if i == 0 else c[7], c[7], 3, 1, 1) for i in range(n[7])])
+        )
+        self.stages = nn.ModuleList(stages)
+        self.head = nn.Conv2d(c[7], n_classes, 1)
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d) and m is not self.head:
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+        # Start from "almost nothing is a part", as the data says, so the first steps do not flood the image.
+        nn.init.normal_(self.head.weight, std=1e-3)
+        nn.init.constant_(self.head.bias, -3.0)
+        with torch.no_grad():
+            self.head.bias[0] = 3.0
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Logits (N, n_classes, H, W) of a normalised image batch ``x`` (N, 3, H, W)."""
+        h, w = x.shape[-2:]
+        y = self.stem(x)
+        for stage in self.stages:
+            y = stage(y)
+        return F.interpolate(self.head(y), size=(h, w), mode="bilinear", align_corners=False)
+
+
+def normalize_rgb(rgb: torch.Tensor) -> torch.Tensor:
+    """Network input from RGB in [0, 1] (N, 3, H, W): subtract the ImageNet mean and divide by its std."""
+    mean = torch.tensor(_MEAN, device=rgb.device, dtype=rgb.dtype).view(1, 3, 1, 1)
+    std = torch.tensor(_STD, device=rgb.device, dtype=rgb.dtype).view(1, 3, 1, 1)
+    return (rgb - mean) / std
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Loss and metric
+# ---------------------------------------------------------------------------------------------------------
+
+
+def soft_jaccard_loss(probs: torch.Tensor, target: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
+    """Soft Jaccard (IoU) loss, averaged over the classes present in the batch.
+
+    Per class c, over the batch and all pixels: ``1 - sum(p*y) / (sum(p + y - p*y) + eps)``.
+
+    Args:
+        probs: Probabilities (N, C, H, W) in [0, 1].
+        target: Binary targets (N, C, H, W).
+        eps: Keeps the ratio finite.
+
+    Returns:
+        The mean loss over the classes with any target pixel (a scalar); 0 if no class is present.
+    """
+    dims = (0, 2, 3)
+    inter = (probs * target).sum(dims)
+    union = (probs + target - probs * target).sum(dims)
+    loss = 1.0 - inter / (union + eps)
+    present = target.sum(dims) > 0
+    if not bool(present.any()):
+        return probs.sum() * 0.0
+    return loss[present].mean()
+
+
+def seg_loss(logits: torch.Tensor, target: torch.Tensor, bce_weight: float = 0.0) -> torch.Tensor:
+    """Training loss: soft Jaccard over the part channels (1..) plus ``bce_weight`` x BCE over all channels.
+
+    Args:
+        logits: Network output (N, C, H, W); channel 0 is the background.
+        target: Binary targets (N, C, H, W).
+        bce_weight: Weight of the binary cross-entropy term (0 turns it off).
+
+    Returns:
+        The scalar loss.
+    """
+    loss = soft_jaccard_loss(torch.sigmoid(logits[:, 1:]), target[:, 1:])
+    if bce_weight > 0:
+        loss = loss + bce_weight * F.binary_cross_entropy_with_logits(logits, target)
+    return loss
+
+
+def iou_counts(
+    probs: torch.Tensor, target: torch.Tensor, threshold: float = 0.5
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-class intersection and union pixel counts of thresholded predictions, summed over the batch.
+
+    Args:
+        probs: Probabilities (N, C, H, W).
+        target: Binary targets (N, C, H, W).
+        threshold: A pixel belongs to a class where its probability is above this.
+
+    Returns:
+        ``(intersection, union)``, each (C,) int64; accumulate them over a data set, then divide.
+    """
+    pred = probs > threshold
+    gt = target > 0.5
+    inter = (pred & gt).sum((0, 2, 3)).cpu().numpy().astype(np.int64)
+    union = (pred | gt).sum((0, 2, 3)).cpu().numpy().astype(np.int64)
+    return inter, union
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Data
+# ---------------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class SegData:
+    """Synthetic frames and targets held in memory (uint8 to keep it small)."""
+
+    rgb: torch.Tensor
+    """Images (N, 3, H, W) uint8."""
+    target: torch.Tensor
+    """Targets (N, C, H, W) uint8 in {0, 1}: channel 0 background, then ``seg_classes()``."""
+    seeds: list[int]
+    """Scene seed of each frame."""
+
+
+def scene_targets(visible_masks: dict[str, dict[str, np.ndarray]], shape: tuple[int, int]) -> np.ndarray:
+    """Target stack (C, H, W) uint8 of a synthetic scene's visible masks: background, then every class.
+
+    Args:
+        visible_masks: ``SynthResult.visible_masks`` (object -> part -> (H, W) bool).
+        shape: (H, W) of the frame.
+
+    Returns:
+        Channel 0 is 1 where no part is seen; channel 1 + k is class k of ``seg_classes()``.
+    """
+    classes = seg_classes()
+    out = np.zeros((1 + len(classes), *shape), np.uint8)
+    for k, (obj, part) in enumerate(classes):
+        mask = visible_masks.get(obj, {}).get(part)
+        if mask is not None:
+            out[1 + k] = mask
+    out[0] = out[1:].max(axis=0) == 0
+    return out
+
+
+def make_scenes(
+    seeds: list[int], width: int, height: int, synth_device: str = "cpu", progress: bool = True
+) -> SegData:
+    """Generate synthetic frames (alternately uncluttered and cluttered, 2-8 tools) and their targets.
+
+    Args:
+        seeds: Scene seeds; seed s draws its clutter level and tool count from s itself.
+        width: Frame width [px] (the camera's K scales with it).
+        height: Frame height [px].
+        synth_device: Warp device to render on.
+        progress: Show a tqdm bar.
+
+    Returns:
+        The frames; a seed whose layout fails is skipped.
+    """
+    from .synth import SynthConfig, generate_scene
+
+    rgbs, targets, kept = [], [], []
+    for s in tqdm(seeds, desc="seg scenes", unit="scene", disable=not progress, file=sys.stderr):
+        rng = np.random.default_rng([int(s), 7])
+        cfg = SynthConfig(
+            width=width, height=height, clutter=("none", "high")[int(s) % 2], n_tools=int(rng.integers(2, 9))
+        )
+        try:
+            res = generate_scene(int(s), cfg, synth_device)
+        except ValueError:
+            continue
+        rgbs.append(res.scene.frame.rgb.transpose(2, 0, 1))
+        targets.append(scene_targets(res.visible_masks, (height, width)))
+        kept.append(int(s))
+    return SegData(torch.from_numpy(np.stack(rgbs)), torch.from_numpy(np.stack(targets)), kept)
+
+
+def augment(
+    rgb: torch.Tensor,
+    target: torch.Tensor,
+    out_size: tuple[int, int],
+    generator: torch.Generator,
+    zoom: tuple[float, float] = (0.75, 1.33),
+    max_angle: float = 30.0,
+    jitter: float = 0.2,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Random crop / zoom, rotation and flips (one affine warp per sample) and colour jitter.
+
+    Args:
+        rgb: Images (N, 3, H, W) in [0, 1], float.
+        target: Targets (N, C, H, W) in {0, 1}, float; channel 0 (background) is rebuilt after the warp.
+        out_size: (height, width) of the crops.
+        generator: Random source (on the CPU).
+        zoom: Range of the input pixels per output pixel (log-uniform).
+        max_angle: Largest rotation [deg].
+        jitter: Strength of the brightness, contrast, saturation and per-channel gain changes.
+
+    Returns:
+        ``(rgb, target)`` of shape (N, 3, h, w) and (N, C, h, w).
+    """
+    n, _, hi, wi = rgb.shape
+    ho, wo = out_size
+    dev = rgb.device
+
+    def u(lo: float, hi_: float) -> torch.Tensor:
+        return lo + (hi_ - lo) * torch.rand(n, generator=generator)
+
+    z = torch.exp(u(math.log(zoom[0]), math.log(zoom[1])))
+    a = torch.deg2rad(u(-max_angle, max_angle))
+    fx = torch.where(torch.rand(n, generator=generator) < 0.5, -1.0, 1.0)
+    fy = torch.where(torch.rand(n, generator=generator) < 0.5, -1.0, 1.0)
+    # Pixel-space map from output offsets (around the crop centre) to input offsets: zoom * rotate * flip.
+    m = torch.zeros(n, 2, 2)
+    m[:, 0, 0] = z * torch.cos(a) * fx
+    m[:, 0, 1] = -z * torch.sin(a) * fy
+    m[:, 1, 0] = z * torch.sin(a) * fx
+    m[:, 1, 1] = z * torch.cos(a) * fy
+    # Crop centre: anywhere that keeps the (unrotated) crop inside the frame where it fits.
+    tx = (wi - z * wo).clamp(min=0) / 2 * u(-1.0, 1.0)
+    ty = (hi - z * ho).clamp(min=0) / 2 * u(-1.0, 1.0)
+    theta = torch.zeros(n, 2, 3)
+    theta[:, 0, :2] = m[:, 0] * torch.tensor([wo / wi, ho / wi])
+    theta[:, 1, :2] = m[:, 1] * torch.tensor([wo / hi, ho / hi])
+    theta[:, 0, 2] = tx * 2 / wi
+    theta[:, 1, 2] = ty * 2 / hi
+    grid = F.affine_grid(theta.to(dev), [n, 3, ho, wo], align_corners=False)
+    rgb_out = F.grid_sample(rgb, grid, mode="bilinear", padding_mode="border", align_corners=False)
+    tgt = F.grid_sample(target[:, 1:], grid, mode="nearest", padding_mode="zeros", align_corners=False)
+    bg = (tgt.amax(1, keepdim=True) < 0.5).to(tgt.dtype)
+    tgt = torch.cat([bg, tgt], 1)
+
+    # Colour jitter: brightness, contrast, saturation, per-channel gain (white balance).
+    def v(shape: tuple[int, ...]) -> torch.Tensor:
+        return (1.0 + jitter * (2 * torch.rand(shape, generator=generator) - 1)).to(dev)
+
+    rgb_out = rgb_out * v((n, 1, 1, 1)) * v((n, 3, 1, 1))
+    mean = rgb_out.mean((1, 2, 3), keepdim=True)
+    rgb_out = (rgb_out - mean) * v((n, 1, 1, 1)) + mean
+    grey = rgb_out.mean(1, keepdim=True)
+    rgb_out = (rgb_out - grey) * v((n, 1, 1, 1)) + grey
+    return rgb_out.clamp(0.0, 1.0), tgt
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Training
+# ---------------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class TrainConfig:
+    """Settings of ``train_seg``."""
+
+    scenes: int = 300
+    """Synthetic scenes generated (90 % train, 10 % validation, split by seed)."""
+    epochs: int = 10
+    """Passes over the training scenes (each with fresh augmentation)."""
+    res: tuple[int, int] = (160, 120)
+    """(width, height) [px] of the training crops."""
+    frame_scale: float = 1.5
+    """Frames are rendered at ``frame_scale * res``; segment() resizes images to that size too."""
+    width_mult: float = 0.25
+    """Channel multiplier of DRN-D-22."""
+    batch: int = 8
+    """Crops per optimiser step."""
+    lr: float = 3e-3
+    """Peak Adam learning rate (cosine decay to 1 % of it)."""
+    weight_decay: float = 1e-4
+    """Adam weight decay."""
+    bce_weight: float = 1.0
+    """BCE weight during the warm-up epochs."""
+    bce_after: float = 0.1
+    """BCE weight after the warm-up (keeps the background channel trained)."""
+    warmup_epochs: int = 2
+    """Epochs with the strong BCE term."""
+    seed: int = 0
+    """Base seed: scene i has seed ``wbp.synth.scene_seed(seed, i)``; also seeds init and augmentation."""
+    device: str = "cpu"
+    """Torch device of the network."""
+    synth_device: str = "cpu"
+    """Warp device the scenes are rendered on."""
+    threads: int = 2
+    """torch.set_num_threads on the CPU."""
+
+
+def split_seeds(n_scenes: int, seed: int) -> tuple[list[int], list[int]]:
+    """Train and validation scene seeds: scene i with i % 10 == 9 validates, the others train."""
+    from .synth import scene_seed
+
+    seeds = [scene_seed(seed, i) for i in range(n_scenes)]
+    return [s for i, s in enumerate(seeds) if i % 10 != 9], [s for i, s in enumerate(seeds) if i % 10 == 9]
+
+
+def _frame_size(res: tuple[int, int], frame_scale: float) -> tuple[int, int]:
+    return int(round(res[0] * frame_scale)), int(round(res[1] * frame_scale))
+
+
+@torch.no_grad()
+def evaluate(model: DRNSeg, data: SegData, device: str, batch: int = 8) -> dict:
+    """Per-class and mean IoU (threshold 0.5) of the model on whole frames.
+
+    Args:
+        model: The network.
+        data: Frames and targets.
+        device: Torch device of the model.
+        batch: Frames per forward pass.
+
+    Returns:
+        ``{"per_class": {"tool/part": iou}, "mean_iou": float, "background_iou": float}``; the mean runs
+        over the part classes present in ``data`` (a class never seen is left out).
+    """
+    model.eval()
+    inter = np.zeros(model.n_classes, np.int64)
+    union = np.zeros(model.n_classes, np.int64)
+    present = np.zeros(model.n_classes, bool)
+    for i in range(0, len(data.seeds), batch):
+        x = normalize_rgb(data.rgb[i : i + batch].to(device).float() / 255.0)
+        y = data.target[i : i + batch].to(device).float()
+        a, b = iou_counts(torch.sigmoid(model(x)), y)
+        inter += a
+        union += b
+        present |= (y.sum((0, 2, 3)) > 0).cpu().numpy()
+    iou = inter / np.maximum(union, 1)
+    names = [f"{o}/{p}" for o, p in seg_classes()]
+    per_class = {n: float(iou[1 + k]) for k, n in enumerate(names) if present[1 + k]}
+    mean = float(np.mean(list(per_class.values()))) if per_class else 0.0
+    return {"per_class": per_class, "mean_iou": mean, "background_iou": float(iou[0])}
+
+
+def train_seg(cfg: TrainConfig, out: str | Path, command: str = "", progress: bool = True) -> dict:
+    """Generate scenes, train the network, save weights (fp16 state dict) and a JSON training record.
+
+    Args:
+        cfg: Training settings.
+        out: Weights file to write (``.pt``); the record goes next to it with suffix ``.json``.
+        command: The command line, stored in the record.
+        progress: Show tqdm bars and per-epoch lines on stderr.
+
+    Returns:
+        The training record (also written as JSON).
+    """
+    if cfg.device == "cpu" and cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    fw, fh = _frame_size(cfg.res, cfg.frame_scale)
+    train_seeds, val_seeds = split_seeds(cfg.scenes, cfg.seed)
+    train = make_scenes(train_seeds, fw, fh, cfg.synth_device, progress)
+    val = make_scenes(val_seeds, fw, fh, cfg.synth_device, progress)
+    n_classes = 1 + len(seg_classes())
+    model = DRNSeg(n_classes, cfg.width_mult).to(cfg.device)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    steps_per_epoch = max(1, len(train.seeds) // cfg.batch)
+    total = steps_per_epoch * cfg.epochs
+    sched = torch.optim.lr_scheduler.OneCycleLR(
+        opt, cfg.lr, total_steps=total, pct_start=0.1, final_div_factor=100
+    )
+    history = []
+    for epoch in range(cfg.epochs):
+        model.train()
+        bce = cfg.bce_weight if epoch < cfg.warmup_epochs else cfg.bce_after
+        perm = torch.randperm(len(train.seeds), generator=gen)
+        bar = tqdm(
+            range(steps_per_epoch),
+            desc=f"epoch {epoch + 1}/{cfg.epochs}",
+            disable=not progress,
+            file=sys.stderr,
+        )
+        losses = []
+        for step in bar:
+            idx = perm[step * cfg.batch : (step + 1) * cfg.batch]
+            rgb = train.rgb[idx].to(cfg.device).float() / 255.0
+            tgt = train.target[idx].to(cfg.device).float()
+            rgb, tgt = augment(rgb, tgt, (cfg.res[1], cfg.res[0]), gen)
+            loss = seg_loss(model(normalize_rgb(rgb)), tgt, bce)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+            losses.append(float(loss.detach()))
+            bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}")
+        metrics = evaluate(model, val, cfg.device)
+        history.append(
+            {"epoch": epoch + 1, "loss": float(np.mean(losses)), "val_mean_iou": metrics["mean_iou"]}
+        )
+        if progress:
+            print(
+                f"epoch {epoch + 1}: loss {np.mean(losses):.4f}  val mean IoU {metrics['mean_iou']:.3f}",
+                file=sys.stderr,
+            )
+    record = {
+        "command": command,
+        "seed": cfg.seed,
+        "scenes": {"generated": cfg.scenes, "train": len(train.seeds), "val": len(val.seeds)},
+        "train_res": list(cfg.res),
+        "frame_res": [fw, fh],
+        "width_mult": cfg.width_mult,
+        "epochs": cfg.epochs,
+        "device": cfg.device,
+        "classes": [BACKGROUND] + [f"{o}/{p}" for o, p in seg_classes()],
+        "val_per_class_iou": metrics["per_class"],
+        "val_mean_iou": metrics["mean_iou"],
+        "val_background_iou": metrics["background_iou"],
+        "history": history,
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(cfg).items()},
+    }
+    save_weights(model, out, record)
+    return record
+
+
+def save_weights(model: DRNSeg, path: str | Path, record: dict) -> None:
+    """Write the fp16 state dict with the class list and architecture (``path``) and ``record`` (``.json``).
+
+    Args:
+        model: The trained network.
+        path: Weights file.
+        record: Training record; needs ``frame_res`` (the image size ``segment`` resizes to).
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {k: (v.half() if v.is_floating_point() else v) for k, v in model.state_dict().items()}
+    payload = {
+        "arch": "drn_d_22",
+        "width_mult": model.width_mult,
+        "classes": [BACKGROUND] + [f"{o}/{p}" for o, p in seg_classes()],
+        "frame_res": list(record["frame_res"]),
+        "state_dict": {k: v.cpu() for k, v in state.items()},
+    }
+    torch.save(payload, path)
+    path.with_suffix(".json").write_text(json.dumps(record, indent=1))
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Inference
+# ---------------------------------------------------------------------------------------------------------
+
+
+@functools.lru_cache(maxsize=4)
+def load_weights(
+    path: str | Path | None = None, device: str = "cpu"
+) -> tuple[DRNSeg, list[tuple[str, str]], tuple[int, int]]:
+    """Load a saved network (cached per path and device).
+
+    Args:
+        path: Weights file; None takes the shipped ``WEIGHTS_PATH``.
+        device: Torch device.
+
+    Returns:
+        ``(model in eval mode, part classes (tool, part) of channels 1.., frame (width, height))``.
+
+    Raises:
+        FileNotFoundError: No weights file.
+        ValueError: The file is not a wbp segmentation checkpoint.
+    """
+    path = Path(path) if path is not None else WEIGHTS_PATH
+    if not path.is_file():
+        raise FileNotFoundError(f"no segmentation weights at {path} (train them with `wbp train-seg`)")
+    payload = torch.load(path, map_location="cpu", weights_only=True)
+    if not isinstance(payload, dict) or payload.get("arch") != "drn_d_22":
+        raise ValueError(f"{path} is not a wbp DRN-D-22 checkpoint")
+    classes = [tuple(c.split("/", 1)) for c in payload["classes"][1:]]
+    model = DRNSeg(1 + len(classes), payload["width_mult"])
+    model.load_state_dict(
+        {k: v.float() if v.is_floating_point() else v for k, v in payload["state_dict"].items()}
+    )
+    model.to(device).eval()
+    w, h = payload["frame_res"]
+    return model, classes, (int(w), int(h))
+
+
+@torch.no_grad()
+def segment(
+    rgb: np.ndarray,
+    weights: str | Path | None = None,
+    device: str = "cpu",
+    size: tuple[int, int] | None = None,
+) -> dict[str, dict[str, np.ndarray]]:
+    """Part heatmaps of an RGB image.
+
+    The image is resized to the frame size the network was trained at (objects then appear at the pixel
+    scale it learnt; the tools' apparent size follows the camera's focal length and distance), and the
+    heatmaps are resized back to the input resolution.
+
+    Args:
+        rgb: Image (H, W, 3) uint8.
+        weights: Weights file; None takes the shipped weights.
+        device: Torch device.
+        size: (width, height) to run the network at; None takes the training frame size.
+
+    Returns:
+        ``heatmaps[object][part]``: (H, W) float32 in [0, 1] for every part of every tool the network knows.
+
+    Raises:
+        ValueError: ``rgb`` is not an (H, W, 3) uint8 image.
+    """
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+        raise ValueError(f"rgb must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
+    model, classes, frame = load_weights(weights, device)
+    h, w = rgb.shape[:2]
+    run_w, run_h = size or frame
+    x = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1)[None].to(device).float() / 255.0
+    if (run_h, run_w) != (h, w):
+        x = F.interpolate(x, size=(run_h, run_w), mode="bilinear", align_corners=False, antialias=True)
+    probs = torch.sigmoid(model(normalize_rgb(x)))
+    if (run_h, run_w) != (h, w):
+        probs = F.interpolate(probs, size=(h, w), mode="bilinear", align_corners=False)
+    probs = probs[0].cpu().numpy().astype(np.float32)
+    out: dict[str, dict[str, np.ndarray]] = {}
+    for k, (obj, part) in enumerate(classes):
+        out.setdefault(obj, {})[part] = probs[1 + k]
+    return out
+
+
+__all__ = [
+    "BACKGROUND",
+    "DRNSeg",
+    "SegData",
+    "TrainConfig",
+    "WEIGHTS_PATH",
+    "augment",
+    "evaluate",
+    "iou_counts",
+    "load_weights",
+    "make_scenes",
+    "normalize_rgb",
+    "save_weights",
+    "scene_targets",
+    "seg_classes",
+    "seg_loss",
+    "segment",
+    "soft_jaccard_loss",
+    "split_seeds",
+    "train_seg",
+]
