@@ -196,15 +196,15 @@ class Solver:
         self.capture_s: float | None = None
 
     def _initialise(self, pixels: PixelProposals, fallback: np.ndarray) -> None:
-        """Draw the initial particles; with ``init_oversample`` > 1, draw that many times more, score them by
-        the unary and keep n_cap of them by systematic resampling (a wider first look at SO(3), where N
-        uniform orientations are sparse). Runs once; its buffers are freed afterwards."""
+        """Draw the initial particles; with ``init_oversample`` > 1, draw that many times more (at most
+        ``init_max``), score them by the unary and keep n_cap of them by systematic resampling (a wider first
+        look at SO(3), where N uniform orientations are sparse). Runs once; its buffers are then freed.
+        """
         cfg, dev, P = self.config, self.device, self.n_parts
-        factor = max(1, int(cfg.init_oversample))
-        if factor == 1:
+        n_init = max(self.n_cap, min(max(1, int(cfg.init_oversample)) * self.n_cap, int(cfg.init_max)))
+        if n_init == self.n_cap:
             init_particles(self.poses, self.seed, pixels, self.joints, fallback, 0.05, self.aug_buffers, dev)
             return
-        n_init = factor * self.n_cap
         poses = wp.zeros((P, n_init), dtype=wp.transform, device=dev)
         log_unary = wp.zeros((P, n_init), dtype=float, device=dev)
         stats = wp.zeros((P, n_init), dtype=wp.vec4, device=dev)

@@ -116,6 +116,8 @@ class Config:
     init_oversample: int = 10
     """Draw this many times n_capacity initial particles, score them by the unary, keep n_capacity by
     resampling (1 = the paper's initialisation)."""
+    init_max: int = 30_000
+    """Cap on the initial draw per part with init_oversample (large N needs no oversampling)."""
 
     def __post_init__(self) -> None:
         if self.n_particles < 1:
