@@ -6,7 +6,9 @@ when present, else primitives. Each part sits at a random pose 0.4-0.6 m in fron
 through trimesh when available). Particles are that pose moved by 1 cm / 0.2 rad, as in a belief that has
 begun to converge. The first launch (kernel compile; a cache load with --warm-cache) is timed apart from the
 median of the repeats; on CUDA the launch is captured in a graph (as the solver runs it) and timed with CUDA
-events. Rays are those the kernel casts (box cells, counted on the host with the kernel's box/stride rule).
+events. Rays are the cells the kernel scans (counted on the host with a replica of the kernel's box and stride
+rule); the cells whose ray misses the part's bounding box skip the BVH, so the time follows the rays that
+land on the part more than this count.
 
 Rows go to benchmarks/results/unary.json, replacing earlier rows of the same device:
 {"device", "device_name", "n_parts", "n_particles", "max_rays", "block_dim", "median_ms", "compile_s",
@@ -136,15 +138,37 @@ def pixel_boxes(
     return extents[0], extents[1]
 
 
+def box_image_areas(poses: np.ndarray, bboxes: np.ndarray) -> np.ndarray:
+    """Approximate image area [px²] of each particle's part box (NumPy replica of ``box_image_area``)."""
+    h = 0.5 * (bboxes[:, 1] - bboxes[:, 0])  # (p, 3)
+    c = np.einsum("pnij,pj->pni", poses[..., :3, :3], 0.5 * (bboxes[:, 0] + bboxes[:, 1])) + poses[..., :3, 3]
+    dist = np.linalg.norm(c, axis=-1)
+    cos = np.abs(np.einsum("pnji,pnj->pni", poses[..., :3, :3], c / dist[..., None]))  # |axis_i . view|
+    faces = np.stack([h[:, 1] * h[:, 2], h[:, 0] * h[:, 2], h[:, 0] * h[:, 1]], axis=-1)[:, None]
+    z = np.maximum(c[..., 2], 1e-3)
+    return np.where(c[..., 2] > 1e-3, K[0, 0] * K[1, 1] * 4 * (faces * cos).sum(-1) * dist / z**3, 1e30)
+
+
 def count_rays(
     poses: np.ndarray, centers: np.ndarray, radii: np.ndarray, bboxes: np.ndarray, max_rays: int
 ) -> int:
-    """Rays the kernel casts: the cells of each particle's pixel box, with per-axis strides."""
+    """Rays the kernel casts: the cells of each particle's pixel box (NumPy replica of ``ray_strides``);
+    those that miss the part's box skip the BVH."""
     bw, bh = pixel_boxes(poses, centers, radii, bboxes)
     if max_rays <= 0:
         return int((bw * bh).sum())
-    kx = np.maximum(1, np.ceil(bw / max_rays))
-    ky = np.maximum(1, np.ceil(bh / max_rays))
+    s2 = float(max_rays * max_rays)
+    area = box_image_areas(poses, bboxes)
+    k = np.maximum(np.ceil(np.minimum(np.sqrt(area / s2), np.maximum(bw, bh))), 1)
+    kx = np.minimum(k, np.maximum(1, np.ceil(bw / max_rays)))
+    ky = np.minimum(k, np.maximum(1, np.ceil(bh / max_rays)))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ky = np.where(kx < ky, np.maximum(ky, np.ceil(np.minimum(area / (s2 * kx), bh))), ky)
+        kx = np.where(ky < kx, np.maximum(kx, np.ceil(np.minimum(area / (s2 * ky), bw))), kx)
+    kx = np.maximum(kx, np.ceil(bw / (4 * max_rays)))
+    ky = np.maximum(ky, np.ceil(bh / (4 * max_rays)))
+    capped = (bw > max_rays) | (bh > max_rays)
+    kx, ky = np.where(capped, np.maximum(kx, 1), 1), np.where(capped, np.maximum(ky, 1), 1)
     return int((np.ceil(bw / kx) * np.ceil(bh / ky)).sum())
 
 

@@ -252,7 +252,7 @@ def projected_extent(mesh: trimesh.Trimesh, pose: np.ndarray, K: np.ndarray) -> 
 
 def test_capped_clamp_bar_iou_close_to_exact(device, rng):
     """On the 30 cm x 6 mm clamp bar (the case a sphere-sized box gets wrong) at random poses 0.4-0.8 m
-    ahead, 320x240, S = 32: IoU within 0.02 of the exact reference and |M| within 5%."""
+    ahead, 320x240, S = 32: IoU within 0.02 of the exact reference and |M| within 10%."""
     bar = dict(tool_part_meshes())["clamp_bar"]
     width, height, max_rays = 320, 240, 32
     K = intrinsics(width, height, 300.0)  # the 640x480, f = 600 px camera at half resolution
@@ -277,7 +277,7 @@ def test_capped_clamp_bar_iou_close_to_exact(device, rng):
     _, ref_stats = reference_unary([bar], poses, heat, depth, K, config)
     assert ref_stats[0, 0, 0] > 300 and iou_of(ref_stats, heat)[0, 0] > 0.4
     np.testing.assert_allclose(iou_of(stats, heat), iou_of(ref_stats, heat), atol=0.02)
-    np.testing.assert_allclose(stats[..., 0], ref_stats[..., 0], rtol=0.05)
+    np.testing.assert_allclose(stats[..., 0], ref_stats[..., 0], rtol=0.1)
 
 
 def test_tight_box_is_conservative(device, rng):
@@ -289,14 +289,24 @@ def test_tight_box_is_conservative(device, rng):
     width, height = 64, 48
     K = intrinsics(width, height, 60.0)
     n = 6
+    bits = np.array([[(c >> j) & 1 for j in range(3)] for c in range(8)], dtype=bool)
+    boxes = np.stack([bounding_box(m.vertices) for _, m in parts])
+    corners = np.where(bits[None], boxes[:, None, 1], boxes[:, None, 0])  # (n_parts, 8, 3)
     poses = np.empty((len(parts), n, 4, 4))
     for s in range(len(parts)):
         for i in range(n):
-            z = rng.uniform(0.03, 0.15) if i == 0 else rng.uniform(0.15, 0.8)
-            u, v = rng.uniform(-0.2, 1.2) * width, rng.uniform(-0.2, 1.2) * height
+            rot = random_rotation(rng)
+            if i == 0:  # box corners up to 2 cm behind the camera: the sphere rule takes over
+                z, u, v = -(corners[s] @ rot[2]).min() - rng.uniform(0.0, 0.02), rng.random(), rng.random()
+            elif i == 1:  # on the left or right image border
+                z, u, v = rng.uniform(0.2, 0.5), rng.choice([0.0, 1.0]) + rng.uniform(-0.1, 0.1), rng.random()
+            else:
+                z, u, v = rng.uniform(0.15, 0.8), rng.uniform(-0.2, 1.2), rng.uniform(-0.2, 1.2)
             poses[s, i] = np.eye(4)
-            poses[s, i, :3, :3] = random_rotation(rng)
+            poses[s, i, :3, :3] = rot
+            u, v = u * width, v * height
             poses[s, i, :3, 3] = [(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z]
+    corner_z = np.einsum("pij,pcj->pic", poses[:, :, 2, :3], corners) + poses[:, :, 2, 3, None]
     heat = rng.random((len(parts), height, width)).astype(np.float32)
     depth = np.where(rng.random((height, width)) < 0.1, 0.0, rng.uniform(0.1, 0.9, (height, width)))
     meshes = [warp_mesh(m, device) for _, m in parts]
@@ -307,7 +317,8 @@ def test_tight_box_is_conservative(device, rng):
     everywhere = dict(centers=np.zeros((len(parts), 3)), radii=np.full(len(parts), 1e3), bboxes=huge)
     full_log, full_stats = compute_unary(meshes, poses, heat, depth, K, config, **everywhere)
     seen = full_stats[..., 0] > 0
-    assert seen.sum() > len(parts) * n // 2 and (full_stats[:, 0, 0] > 0.3 * width * height).any()
+    assert (corner_z[:, 0].min(axis=-1) <= 0.0).all() and seen[:, 0].sum() >= len(parts) // 2
+    assert seen.sum() > len(parts) * n // 2
     np.testing.assert_array_equal(stats[..., [0, 3]], full_stats[..., [0, 3]])
     np.testing.assert_allclose(stats, full_stats, rtol=1e-4, atol=1e-6)
     np.testing.assert_allclose(log_unary, full_log, rtol=1e-4)

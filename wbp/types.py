@@ -71,7 +71,8 @@ class Config:
     iou_floor: float = 1e-4
     """IoU below this is clamped to it before the log, so empty overlaps stay finite."""
     max_rays: int = 32
-    """S: at most S x S rays are cast per particle (a per-particle pixel stride); 0 casts every pixel."""
+    """S: about S x S rays fall on the part's projected box per particle (per-particle pixel strides), with at
+    most (4 S)^2 cells scanned; a box within S x S pixels, or S = 0, casts every pixel (exact)."""
 
     # Pairwise.
     sigma_t: float = 0.01
