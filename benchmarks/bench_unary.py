@@ -37,9 +37,9 @@ import numpy as np
 import trimesh
 import warp as wp
 
-from wbp.geometry import matrix_to_pq
+from wbp.geometry import bounding_box, bounding_sphere, matrix_to_pq
 from wbp.types import Config
-from wbp.unary import bounding_box, bounding_sphere, launch_unary
+from wbp.unary import launch_unary
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 TOOLS = ROOT / "wbp" / "assets" / "tools"

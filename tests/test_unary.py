@@ -9,10 +9,11 @@ import warp as wp
 from reference import raycast_reference
 
 from wbp.assets import TOOLS, tool_urdf
+from wbp.geometry import bounding_box, bounding_sphere
 from wbp.io import load_object
 from wbp.model import axis_angle_matrix
 from wbp.types import Config
-from wbp.unary import bounding_box, bounding_sphere, compute_unary, launch_unary
+from wbp.unary import compute_unary, launch_unary
 
 
 def random_primitive(rng: np.random.Generator) -> trimesh.Trimesh:

@@ -103,3 +103,24 @@ def pq_to_matrix(pq: np.ndarray) -> np.ndarray:
     m[..., :3, 3] = pq[..., :3]
     m[..., 3, 3] = 1.0
     return m
+
+
+def bounding_box(points: np.ndarray) -> np.ndarray:
+    """Axis-aligned bounding box of a point set: the min and max corners, shape (2, 3), float64."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    return np.stack([points.min(axis=0), points.max(axis=0)])
+
+
+def bounding_sphere(points: np.ndarray) -> tuple[np.ndarray, float]:
+    """A sphere containing every point, centred on the bounding-box centre (not the minimal sphere).
+
+    Args:
+        points: Points, shape (n, 3), n >= 1.
+
+    Returns:
+        The centre, shape (3,), float64, and the radius (the farthest point's distance from it).
+    """
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    lo, hi = bounding_box(points)
+    centre = 0.5 * (lo + hi)
+    return centre, float(np.linalg.norm(points - centre, axis=1).max())

@@ -17,7 +17,7 @@ import warp as wp
 
 from wbp.kernels.render import make_render_kernel
 
-from .geometry import matrix_to_pq
+from .geometry import bounding_sphere, matrix_to_pq
 
 
 @dataclasses.dataclass
@@ -31,20 +31,6 @@ class RenderResult:
     normal: np.ndarray
     """Camera-frame unit normal of the face hit, flipped to face the camera, shape (H, W, 3), float32; 0 where
     no mesh is hit."""
-
-
-def bounding_sphere(vertices: np.ndarray) -> tuple[np.ndarray, float]:
-    """A sphere containing every vertex: centred on the bounding-box centre (not the minimal sphere).
-
-    Args:
-        vertices: Points, shape (n, 3), n >= 1.
-
-    Returns:
-        The centre, shape (3,), float64, and the radius [same units as the points].
-    """
-    v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
-    centre = 0.5 * (v.min(axis=0) + v.max(axis=0))
-    return centre, float(np.linalg.norm(v - centre, axis=1).max())
 
 
 def build_warp_mesh(mesh: trimesh.Trimesh, device: str | wp.context.Device) -> wp.Mesh:

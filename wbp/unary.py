@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from wbp.geometry import matrix_to_pq
+from wbp.geometry import bounding_box, bounding_sphere, matrix_to_pq
 from wbp.kernels.unary import make_unary_kernel
 from wbp.types import Config
 
@@ -116,33 +116,6 @@ def launch_unary(
         block_dim=block_dim,
         device=device,
     )
-
-
-def bounding_sphere(points: np.ndarray) -> tuple[np.ndarray, float]:
-    """Bounding sphere of a point set: the centre of its axis-aligned box and the farthest point's distance.
-
-    Args:
-        points: Points, shape (n, 3).
-
-    Returns:
-        (centre, radius): centre shape (3,), radius >= the distance of every point from it.
-    """
-    points = np.asarray(points, dtype=np.float64)
-    centre = 0.5 * (points.min(axis=0) + points.max(axis=0))
-    return centre, float(np.linalg.norm(points - centre, axis=1).max())
-
-
-def bounding_box(points: np.ndarray) -> np.ndarray:
-    """Axis-aligned bounding box of a point set.
-
-    Args:
-        points: Points, shape (n, 3).
-
-    Returns:
-        The min and max corners, shape (2, 3).
-    """
-    points = np.asarray(points, dtype=np.float64)
-    return np.stack([points.min(axis=0), points.max(axis=0)])
 
 
 def compute_unary(

@@ -13,6 +13,7 @@ import trimesh
 import yourdfpy
 from lxml import etree
 
+from ..geometry import bounding_box, bounding_sphere
 from ..model import Joint, ObjectModel, Part
 from ..types import JointType, ModelError
 
@@ -365,14 +366,12 @@ def _make_part(name: str, mesh: trimesh.Trimesh, n_points: int, rng: np.random.G
     if not mesh.area > 0:
         raise ModelError(f"{path}: the geometry of link {name!r} has zero surface area")
     points, _ = trimesh.sample.sample_surface(mesh, n_points, seed=rng)
-    lo, hi = mesh.vertices.min(axis=0), mesh.vertices.max(axis=0)
-    center = 0.5 * (lo + hi)
-    radius = float(np.linalg.norm(mesh.vertices - center, axis=1).max())
+    center, radius = bounding_sphere(mesh.vertices)
     return Part(
         name=name,
         mesh=mesh,
         points=np.asarray(points, dtype=np.float64),
         center=center,
         radius=radius,
-        bbox=np.stack([lo, hi]),
+        bbox=bounding_box(mesh.vertices),
     )
