@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import pathlib
-import platform
 import statistics
 import time
 
@@ -30,6 +29,7 @@ import trimesh
 import warp as wp
 
 from wbp import quiet_warp
+from wbp.benchutil import device_name
 from wbp.geometry import matrix_to_pq
 from wbp.messages import DEFAULT_BLOCK_DIM, JointArrays, launch_messages
 from wbp.model import Joint, ObjectModel, Part
@@ -124,7 +124,7 @@ def bench(
     dev = wp.get_device(device)
     return {
         "device": dev.alias,
-        "device_name": dev.name if dev.is_cuda else cpu_name(),
+        "device_name": device_name(dev),
         "method": method if not tiled else f"tiled{DEFAULT_BLOCK_DIM}",
         "n_msgs": joints.n_msgs,
         "n_particles": n,
@@ -133,17 +133,6 @@ def bench(
         "compile_s": round(compile_s, 4),
         "repeats": repeats,
     }
-
-
-def cpu_name() -> str:
-    """CPU model name from /proc/cpuinfo (Linux), else the platform's processor string."""
-    try:
-        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "cpu"
 
 
 def main() -> None:

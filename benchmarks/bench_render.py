@@ -18,9 +18,7 @@ Usage: python benchmarks/bench_render.py [--devices cpu,cuda:0] [--repeats N] [-
 from __future__ import annotations
 
 import argparse
-import json
 import pathlib
-import platform
 import statistics
 import sys
 import tempfile
@@ -31,6 +29,7 @@ import trimesh
 import warp as wp
 
 from wbp import quiet_warp
+from wbp.benchutil import device_name, merge_rows
 from wbp.render import Renderer, poses_to_warp
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -109,19 +108,6 @@ def build_scene(rng: np.random.Generator) -> tuple[list[trimesh.Trimesh], np.nda
     return meshes, np.stack(poses), source
 
 
-def device_name(device: wp.context.Device) -> str:
-    """Human-readable name of a Warp device."""
-    if device.is_cuda:
-        return device.name
-    try:
-        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine() or "cpu"
-
-
 def time_call(fn, device: wp.context.Device, repeats: int) -> tuple[float, float]:
     """Seconds of the first call and median milliseconds of ``repeats`` further calls."""
     t0 = time.perf_counter()
@@ -172,15 +158,6 @@ def bench_device(
     return rows
 
 
-def write_rows(rows: list[dict]) -> None:
-    """Merge rows into the results file, replacing earlier rows of the same devices."""
-    old = json.loads(RESULTS.read_text()) if RESULTS.exists() else []
-    devices = {r["device"] for r in rows}
-    merged = [r for r in old if r.get("device") not in devices] + rows
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps(merged, indent=2) + "\n")
-
-
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark; returns the exit status."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -212,7 +189,7 @@ def main(argv: list[str] | None = None) -> int:
         device = wp.get_device(name)
         repeats = args.repeats or (10 if device.is_cpu else 100)
         rows += bench_device(device, meshes, poses, repeats)
-    write_rows(rows)
+    merge_rows(RESULTS, rows)
 
     header = ("device", "name", "bench", "size", "meshes", "median ms", "first s")
     print("{:<10} {:<28} {:<22} {:>8} {:>6} {:>10} {:>8}".format(*header))

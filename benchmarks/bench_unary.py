@@ -25,9 +25,7 @@ Usage: python benchmarks/bench_unary.py [--device cpu|cuda:0] [--particles 300,3
 from __future__ import annotations
 
 import argparse
-import json
 import pathlib
-import platform
 import statistics
 import sys
 import tempfile
@@ -37,6 +35,7 @@ import numpy as np
 import trimesh
 import warp as wp
 
+from wbp.benchutil import device_name, merge_rows
 from wbp.geometry import bounding_box, bounding_sphere, matrix_to_pq
 from wbp.types import Config
 from wbp.unary import launch_unary
@@ -172,19 +171,6 @@ def count_rays(
     return int((np.ceil(bw / kx) * np.ceil(bh / ky)).sum())
 
 
-def device_name(device: wp.context.Device) -> str:
-    """Human-readable name of a Warp device."""
-    if device.is_cuda:
-        return device.name
-    try:
-        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine() or "cpu"
-
-
 def time_launch(launch, device: wp.context.Device, repeats: int) -> tuple[float, float]:
     """Seconds of the first launch (compile included) and the median milliseconds of ``repeats`` more."""
     t0 = time.perf_counter()
@@ -276,15 +262,6 @@ def bench(
     }
 
 
-def write_rows(rows: list[dict]) -> None:
-    """Merge rows into the results file, replacing earlier rows of the same devices."""
-    old = json.loads(RESULTS.read_text()) if RESULTS.exists() else []
-    devices = {r["device"] for r in rows}
-    merged = [r for r in old if r.get("device") not in devices] + rows
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps(merged, indent=2) + "\n")
-
-
 def ints(text: str) -> list[int]:
     """Comma-separated integers."""
     return [int(t) for t in text.split(",") if t]
@@ -352,7 +329,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"{row['rays_per_particle']:>14.1f} {row['rays_per_s'] / 1e6:>9.2f} "
                 f"{row['particles_per_s']:>12.0f}"
             )
-    write_rows(rows)
+    merge_rows(RESULTS, rows)
     print(f"wrote {RESULTS.relative_to(ROOT)}")
     return 0
 
