@@ -1,4 +1,4 @@
-"""The ``wbp`` console script: ``wbp demo``, ``wbp localize``, ``wbp synth``, ``wbp bench``.
+"""The ``wbp`` console script: demo, localize, synth, eval, bench, train-seg.
 
 Bad input (a malformed scene folder, URDF or mesh) raises ``wbp.WbpError``; the CLI prints it on one line
 and exits with code 2, without a traceback.
