@@ -9,6 +9,7 @@ import warp as wp
 from wbp import metrics
 from wbp.assets import tool_urdf
 from wbp.io import load_object
+from wbp.model import axis_angle_matrix
 from wbp.render import Renderer
 from wbp.solver import Solver
 from wbp.types import Config, Frame
@@ -17,22 +18,14 @@ W, H = 160, 120
 K = np.array([[131.25, 0.0, 80.0], [0.0, 131.25, 60.0], [0.0, 0.0, 1.0]])
 
 
-def _rot_x(a):
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
-
-
-def _rot_z(a):
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
-
-
 def make_frame(tool: str, seed: int, device: str):
     """A clean uncluttered frame of one tool: heatmaps are the part masks, depth the rendered depth."""
     rng = np.random.default_rng(seed)
     model = load_object(tool_urdf(tool))
     base = np.eye(4)
-    base[:3, :3] = _rot_x(np.deg2rad(rng.uniform(40, 60))) @ _rot_z(rng.uniform(-np.pi, np.pi))
+    base[:3, :3] = axis_angle_matrix([1, 0, 0], np.deg2rad(rng.uniform(40, 60))) @ axis_angle_matrix(
+        [0, 0, 1], rng.uniform(-np.pi, np.pi)
+    )
     base[:3, 3] = [rng.uniform(-0.03, 0.03), rng.uniform(-0.03, 0.03), rng.uniform(0.6, 0.8)]
     q = model.random_joint_values(rng)
     gt = model.part_poses(base, q)

@@ -210,25 +210,7 @@ class Solver:
         stats = wp.zeros((P, n_init), dtype=wp.vec4, device=dev)
         provenance = AugmentBuffers.allocate(P, n_init, dev)
         init_particles(poses, self.seed, pixels, self.joints, fallback, 0.05, provenance, dev)
-        fx, fy, cx, cy = self.intrinsics
-        launch_unary(
-            self.mesh_ids,
-            self.part_center,
-            self.part_radius,
-            self.part_bbox,
-            poses,
-            self.heatmaps,
-            self.heat_total,
-            self.depth,
-            fx,
-            fy,
-            cx,
-            cy,
-            cfg,
-            log_unary,
-            stats,
-            device=dev,
-        )
+        self._unary(poses, log_unary, stats)
         res = ResampleBuffers.allocate(P, n_init, self.n_cap, dev)
         resample(poses, log_unary, self.seed, res, self.poses, dev)
 
@@ -250,14 +232,14 @@ class Solver:
                 self.device,
             )
 
-    def _stage_unary(self) -> None:
+    def _unary(self, poses: wp.array2d, log_unary_out: wp.array2d, stats_out: wp.array2d) -> None:
         fx, fy, cx, cy = self.intrinsics
         launch_unary(
             self.mesh_ids,
             self.part_center,
             self.part_radius,
             self.part_bbox,
-            self.poses,
+            poses,
             self.heatmaps,
             self.heat_total,
             self.depth,
@@ -266,10 +248,13 @@ class Solver:
             cx,
             cy,
             self.config,
-            self.log_unary,
-            self.unary_stats,
+            log_unary_out,
+            stats_out,
             device=self.device,
         )
+
+    def _stage_unary(self) -> None:
+        self._unary(self.poses, self.log_unary, self.unary_stats)
 
     def _stage_messages(self) -> None:
         cfg = self.config
@@ -300,11 +285,18 @@ class Solver:
         advance_iteration(self.iteration_dev, dev)
         advance_seed_on(self.seed, dev)
 
+    def _stages(self) -> dict[str, Callable[[], None]]:
+        """The stages of one iteration, in order, by their names in ``STAGES``."""
+        return {
+            "augment": self._stage_augment,
+            "unary": self._stage_unary,
+            "messages": self._stage_messages,
+            "resample": self._stage_resample,
+        }
+
     def _launch_step(self) -> None:
-        self._stage_augment()
-        self._stage_unary()
-        self._stage_messages()
-        self._stage_resample()
+        for stage in self._stages().values():
+            stage()
 
     def step(self) -> None:
         """One NBP iteration, asynchronous on the device (replays the captured CUDA graph on CUDA)."""
@@ -325,12 +317,7 @@ class Solver:
 
         Stages run eagerly (no graph), so on CUDA their sum includes launch gaps that the graph removes.
         """
-        stages = {
-            "augment": self._stage_augment,
-            "unary": self._stage_unary,
-            "messages": self._stage_messages,
-            "resample": self._stage_resample,
-        }
+        stages = self._stages()
         out = {}
         dev = wp.get_device(self.device)
         if dev.is_cuda:
