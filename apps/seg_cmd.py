@@ -46,6 +46,12 @@ def add_train_seg_parser(subparsers: argparse._SubParsersAction) -> argparse.Arg
     p.add_argument("--lr", type=float, default=3e-3, help="peak learning rate (default: 3e-3)")
     p.add_argument("--seed", type=int, default=0, help="base seed (default: 0)")
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default: 2)")
+    p.add_argument(
+        "--workers", type=int, default=0, help="processes generating scenes (default: 0, this one)"
+    )
+    p.add_argument(
+        "--max-minutes", type=float, default=0.0, help="fit the epochs to this budget [min] (0: none)"
+    )
     p.add_argument("--synth-device", default="cpu", help="Warp device to render scenes on (default: cpu)")
     p.set_defaults(func=run_train_seg)
     return p
@@ -90,6 +96,8 @@ def run_train_seg(args: argparse.Namespace) -> int:
         device=args.device,
         synth_device=args.synth_device,
         threads=args.threads,
+        workers=args.workers,
+        max_minutes=args.max_minutes,
     )
     start = time.perf_counter()
     command = "wbp " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else "wbp train-seg"

@@ -22,7 +22,9 @@ import datetime
 import functools
 import json
 import math
+import multiprocessing
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -242,6 +244,11 @@ class SegData:
     seeds: list[int]
     """Scene seed of each frame."""
 
+    def subset(self, seeds: set[int]) -> SegData:
+        """The frames whose seed is in ``seeds``, in this order."""
+        idx = [i for i, s in enumerate(self.seeds) if s in seeds]
+        return SegData(self.rgb[idx], self.target[idx], [self.seeds[i] for i in idx])
+
 
 def scene_targets(visible_masks: dict[str, dict[str, np.ndarray]], shape: tuple[int, int]) -> np.ndarray:
     """Target stack (C, H, W) uint8 of a synthetic scene's visible masks: background, then every class.
@@ -263,8 +270,37 @@ def scene_targets(visible_masks: dict[str, dict[str, np.ndarray]], shape: tuple[
     return out
 
 
+def _scene_sample(args: tuple[int, int, int, str]) -> tuple[int, np.ndarray, np.ndarray] | None:
+    """One frame: ``(seed, rgb (3, H, W) uint8, targets (C, H, W) bool)``; None if its layout fails."""
+    from .synth import SynthConfig, generate_scene
+
+    s, width, height, synth_device = args
+    rng = np.random.default_rng([int(s), 7])
+    cfg = SynthConfig(
+        width=width, height=height, clutter=("none", "high")[int(s) % 2], n_tools=int(rng.integers(2, 9))
+    )
+    try:
+        res = generate_scene(int(s), cfg, synth_device)
+    except ValueError:
+        return None
+    return int(s), res.scene.frame.rgb.transpose(2, 0, 1), scene_targets(res.visible_masks, (height, width))
+
+
+def _init_scene_worker() -> None:
+    """Pool initialiser: quiet Warp, one torch thread (the workers render, they do not train)."""
+    from . import quiet_warp
+
+    quiet_warp()
+    torch.set_num_threads(1)
+
+
 def make_scenes(
-    seeds: list[int], width: int, height: int, synth_device: str = "cpu", progress: bool = True
+    seeds: list[int],
+    width: int,
+    height: int,
+    synth_device: str = "cpu",
+    progress: bool = True,
+    workers: int = 0,
 ) -> SegData:
     """Generate synthetic frames (alternately uncluttered and cluttered, 2-8 tools) and their targets.
 
@@ -274,26 +310,28 @@ def make_scenes(
         height: Frame height [px].
         synth_device: Warp device to render on.
         progress: Show a tqdm bar.
+        workers: Processes generating scenes (spawned, each with its own Warp runtime); 0 or 1 generates
+            in this process. The frames do not depend on it.
 
     Returns:
-        The frames; a seed whose layout fails is skipped.
+        The frames, in seed order; a seed whose layout fails is skipped.
     """
-    from .synth import SynthConfig, generate_scene
-
-    rgbs, targets, kept = [], [], []
-    for s in tqdm(seeds, desc="seg scenes", unit="scene", disable=not progress, file=sys.stderr):
-        rng = np.random.default_rng([int(s), 7])
-        cfg = SynthConfig(
-            width=width, height=height, clutter=("none", "high")[int(s) % 2], n_tools=int(rng.integers(2, 9))
-        )
-        try:
-            res = generate_scene(int(s), cfg, synth_device)
-        except ValueError:
-            continue
-        rgbs.append(res.scene.frame.rgb.transpose(2, 0, 1))
-        targets.append(scene_targets(res.visible_masks, (height, width)))
-        kept.append(int(s))
-    return SegData(torch.from_numpy(np.stack(rgbs)), torch.from_numpy(np.stack(targets)), kept)
+    jobs = [(int(s), width, height, synth_device) for s in seeds]
+    bar = dict(total=len(jobs), desc="seg scenes", unit="scene", disable=not progress, file=sys.stderr)
+    if workers > 1 and len(jobs) > 1:
+        ctx = multiprocessing.get_context("spawn")
+        with ctx.Pool(workers, initializer=_init_scene_worker) as pool:
+            samples = list(tqdm(pool.imap(_scene_sample, jobs, chunksize=8), **bar))
+    else:
+        samples = [_scene_sample(j) for j in tqdm(jobs, **bar)]
+    samples = [x for x in samples if x is not None]
+    if not samples:
+        raise ValueError(f"no scene of the {len(jobs)} seeds could be laid out")
+    return SegData(
+        torch.from_numpy(np.stack([x[1] for x in samples])),
+        torch.from_numpy(np.stack([x[2] for x in samples])),
+        [x[0] for x in samples],
+    )
 
 
 def augment(
@@ -401,6 +439,10 @@ class TrainConfig:
     """Warp device the scenes are rendered on."""
     threads: int = 2
     """torch.set_num_threads on the CPU."""
+    workers: int = 0
+    """Processes generating the scenes (0: this process)."""
+    max_minutes: float = 0.0
+    """Wall-clock budget [min] for the whole run (0: none): no epoch starts that would end past it."""
 
 
 def split_seeds(n_scenes: int, seed: int) -> tuple[list[int], list[int]]:
@@ -463,31 +505,34 @@ def train_seg(cfg: TrainConfig, out: str | Path, command: str = "", progress: bo
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
+    start = time.perf_counter()
     fw, fh = _frame_size(cfg.res, cfg.frame_scale)
     train_seeds, val_seeds = split_seeds(cfg.scenes, cfg.seed)
-    train = make_scenes(train_seeds, fw, fh, cfg.synth_device, progress)
-    val = make_scenes(val_seeds, fw, fh, cfg.synth_device, progress)
+    frames = make_scenes(train_seeds + val_seeds, fw, fh, cfg.synth_device, progress, cfg.workers)
+    train, val = frames.subset(set(train_seeds)), frames.subset(set(val_seeds))
+    synth_s = time.perf_counter() - start
     n_classes = 1 + len(seg_classes())
     model = DRNSeg(n_classes, cfg.width_mult).to(cfg.device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps_per_epoch = max(1, len(train.seeds) // cfg.batch)
-    total = steps_per_epoch * cfg.epochs
-    sched = torch.optim.lr_scheduler.OneCycleLR(
-        opt, cfg.lr, total_steps=total, pct_start=0.1, final_div_factor=100
-    )
-    history = []
-    for epoch in range(cfg.epochs):
+    epochs = cfg.epochs
+    budget_s = 60.0 * cfg.max_minutes
+    history: list[dict] = []
+    record: dict = {}
+    step_count = 0
+    epoch = 0
+    while epoch < epochs:
+        epoch_start = time.perf_counter()
         model.train()
         bce = cfg.bce_weight if epoch < cfg.warmup_epochs else cfg.bce_after
         perm = torch.randperm(len(train.seeds), generator=gen)
         bar = tqdm(
-            range(steps_per_epoch),
-            desc=f"epoch {epoch + 1}/{cfg.epochs}",
-            disable=not progress,
-            file=sys.stderr,
+            range(steps_per_epoch), desc=f"epoch {epoch + 1}/{epochs}", disable=not progress, file=sys.stderr
         )
         losses = []
         for step in bar:
+            for group in opt.param_groups:
+                group["lr"] = one_cycle_lr(cfg.lr, step_count / (steps_per_epoch * epochs))
             idx = perm[step * cfg.batch : (step + 1) * cfg.batch]
             rgb = train.rgb[idx].to(cfg.device).float() / 255.0
             tgt = train.target[idx].to(cfg.device).float()
@@ -496,37 +541,80 @@ def train_seg(cfg: TrainConfig, out: str | Path, command: str = "", progress: bo
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-            sched.step()
+            step_count += 1
             losses.append(float(loss.detach()))
             bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}")
         metrics = evaluate(model, val, cfg.device)
+        epoch += 1
+        seconds = time.perf_counter() - epoch_start
         history.append(
-            {"epoch": epoch + 1, "loss": float(np.mean(losses)), "val_mean_iou": metrics["mean_iou"]}
+            {
+                "epoch": epoch,
+                "loss": float(np.mean(losses)),
+                "val_mean_iou": metrics["mean_iou"],
+                "seconds": seconds,
+            }
         )
         if progress:
             print(
-                f"epoch {epoch + 1}: loss {np.mean(losses):.4f}  val mean IoU {metrics['mean_iou']:.3f}",
+                f"epoch {epoch}/{epochs}: loss {np.mean(losses):.4f}  "
+                f"val mean IoU {metrics['mean_iou']:.3f}  ({seconds:.0f} s)",
                 file=sys.stderr,
             )
-    record = {
-        "command": command,
-        "seed": cfg.seed,
-        "scenes": {"generated": cfg.scenes, "train": len(train.seeds), "val": len(val.seeds)},
-        "train_res": list(cfg.res),
-        "frame_res": [fw, fh],
-        "width_mult": cfg.width_mult,
-        "epochs": cfg.epochs,
-        "device": cfg.device,
-        "classes": [BACKGROUND] + [f"{o}/{p}" for o, p in seg_classes()],
-        "val_per_class_iou": metrics["per_class"],
-        "val_mean_iou": metrics["mean_iou"],
-        "val_background_iou": metrics["background_iou"],
-        "history": history,
-        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(cfg).items()},
-    }
-    save_weights(model, out, record)
+        if budget_s > 0 and epoch == 1:
+            # Fit the run to the budget now that an epoch's cost is known; the schedule stretches over it.
+            fit = epoch + int(max(0.0, budget_s - (time.perf_counter() - start)) // seconds)
+            if fit < epochs:
+                print(
+                    f"wbp train-seg: {epochs} epochs do not fit {cfg.max_minutes:g} min: running {fit}",
+                    file=sys.stderr,
+                )
+                epochs = max(fit, epoch)
+        record = {
+            "command": command,
+            "seed": cfg.seed,
+            "scenes": {"generated": cfg.scenes, "train": len(train.seeds), "val": len(val.seeds)},
+            "train_res": list(cfg.res),
+            "frame_res": [fw, fh],
+            "width_mult": cfg.width_mult,
+            "epochs": epochs,
+            "epochs_asked": cfg.epochs,
+            "device": cfg.device,
+            "device_name": torch.cuda.get_device_name(cfg.device) if cfg.device.startswith("cuda") else "cpu",
+            "synth_s": synth_s,
+            "train_s": time.perf_counter() - start - synth_s,
+            "classes": [BACKGROUND] + [f"{o}/{p}" for o, p in seg_classes()],
+            "val_per_class_iou": metrics["per_class"],
+            "val_mean_iou": metrics["mean_iou"],
+            "val_background_iou": metrics["background_iou"],
+            "history": history,
+            "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+            "config": {
+                k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(cfg).items()
+            },
+        }
+        save_weights(model, out, record)  # after every epoch: a run cut short keeps its last epoch
     return record
+
+
+def one_cycle_lr(peak: float, progress: float, warmup: float = 0.1, final_div: float = 100.0) -> float:
+    """Learning rate at ``progress`` in [0, 1]: linear warm-up to ``peak``, cosine decay to peak/final_div.
+
+    Args:
+        peak: Peak learning rate.
+        progress: Fraction of the run's optimiser steps already taken.
+        warmup: Fraction of the run spent warming up (from peak/25).
+        final_div: The last rate is ``peak / final_div``.
+
+    Returns:
+        The learning rate.
+    """
+    progress = min(max(progress, 0.0), 1.0)
+    if progress < warmup:
+        return peak * (0.04 + 0.96 * progress / warmup)
+    t = (progress - warmup) / (1.0 - warmup)
+    low = peak / final_div
+    return low + 0.5 * (peak - low) * (1.0 + math.cos(math.pi * t))
 
 
 def save_weights(model: DRNSeg, path: str | Path, record: dict) -> None:
@@ -644,6 +732,7 @@ __all__ = [
     "load_weights",
     "make_scenes",
     "normalize_rgb",
+    "one_cycle_lr",
     "save_weights",
     "scene_targets",
     "seg_classes",
