@@ -714,6 +714,9 @@ def main(argv: list[str] | None = None) -> int:
         "warmup": warmup,
     }
     rows: list[dict] = []
+    out = pathlib.Path(args.out)
+    partial = out.with_suffix(".partial.json")
+    plot = _plot_module()
     for obj in objects:
         t0 = time.perf_counter()
         models, frame, names = build_scene(obj, args.width, args.height, args.seed, str(device))
@@ -773,12 +776,12 @@ def main(argv: list[str] | None = None) -> int:
                     rows.append({**peer_head, **peer, "iterations": peer["repeats"], "ratio": ratio})
                     agree = f"agrees {peer['agree']} (max IoU diff {peer['max_iou_diff']:.4f})"
                     print(f"    peer {peer['median_ms']:.1f} ms ({ratio}x wbp's unary); {agree}")
+            plot.write_rows(rows, partial, merge=False)  # a run cut short keeps the N it finished
             del solver
             gc.collect()
 
-    out = pathlib.Path(args.out)
-    plot = _plot_module()
     merged = plot.write_rows(rows, out, merge=args.merge)
+    partial.unlink(missing_ok=True)
     print(f"wrote {len(rows)} rows to {out}")
     if not args.no_plot:
         png = out.with_suffix(".png")

@@ -1,20 +1,46 @@
 #!/usr/bin/env bash
-# Everything wbp owes the GPU, in one device call (after .gpu/1 stash and .gpu/2 unpack, see the brief):
-#   export PYTHONPATH=/tmp/site && bash benchmarks/gpu_run.sh
-# Installs the checkout into /tmp/site (no index), runs the kernel/solver tests on cuda:0, the demo with the
-# paper's settings and the benchmarks, and leaves logs and JSON under $OUT.
+# wbp's GPU work, in device calls of at most 10 minutes (after the .gpu/1 stash and .gpu/2 unpack of the brief):
+#   export PYTHONPATH=/tmp/site && bash benchmarks/gpu_run.sh core       # tests on cuda:0, demo, benchmarks
+#   export PYTHONPATH=/tmp/site && bash benchmarks/gpu_run.sh eval-seg   # full eval + seg training, together
+# Installs the checkout into /tmp/site (no index) and packs logs and results into $OUT/<stage>.tgz (a device
+# call returns at most 8 files); the seg weights come back beside it. Unpack here with
+#   tar xzf /work/.device/.../core.tgz -C benchmarks/results/gpu
 set -uo pipefail
+stage="${1:-core}"
 OUT="${OUT:-/tmp/wbp-out}"; mkdir -p "$OUT"
+res="/tmp/wbp-res/$stage"; rm -rf "$res"; mkdir -p "$res"
 export PYTHONUNBUFFERED=1
 python3 -m pip install -q --no-deps --no-build-isolation --no-index --upgrade --target /tmp/site . || exit 1
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
-WBP_TEST_DEVICES=cuda:0 python3 -P -m pytest -q -p no:cacheprovider tests/test_render.py tests/test_unary.py \
-  tests/test_pairwise.py tests/test_messages.py tests/test_resample.py tests/test_augment.py tests/test_solver.py \
-  2>&1 | tee "$OUT/pytest_cuda.log" | tail -15
-python3 -P -m wbp.apps.cli demo --device cuda:0 --profile --no-trace --json "$OUT/demo.json" 2>&1 | tee "$OUT/demo.log"
-python3 -P benchmarks/bench_unary.py --device cuda:0 2>&1 | tail -12
-python3 -P benchmarks/bench_messages.py --devices cuda:0 2>&1 | tail -12
-python3 -P benchmarks/bench_render.py --devices cuda:0 2>&1 | tail -6
-python3 -P benchmarks/bench_iteration.py --device cuda:0 2>&1 | tail -30
-cp benchmarks/results/*.json benchmarks/results/*.png "$OUT"/ 2>/dev/null
-ls -la "$OUT"
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$res/gpu.txt"
+pack() { tar czf "$OUT/$stage.tgz" --exclude="*.pt" -C "$res" . && ls -la "$OUT"; }
+trap pack EXIT
+
+case "$stage" in
+core)
+  WBP_TEST_DEVICES=cuda:0 timeout 200 python3 -P -m pytest -q -p no:cacheprovider tests/test_render.py \
+    tests/test_unary.py tests/test_pairwise.py tests/test_messages.py tests/test_resample.py tests/test_augment.py \
+    tests/test_solver.py 2>&1 | tee "$res/pytest_cuda.log" | tail -25
+  timeout 60 python3 -P -m wbp.apps.cli demo --device cuda:0 --profile --no-trace --json "$res/demo.json" 2>&1 \
+    | tee "$res/demo.log"
+  timeout 170 python3 -P benchmarks/bench_iteration.py --device cuda:0 --budget 40 --merge --no-plot 2>&1 \
+    | tee "$res/bench_iteration.log" | tail -40
+  timeout 35 python3 -P benchmarks/bench_unary.py --device cuda:0 2>&1 | tee "$res/bench_unary.log" | tail -12
+  timeout 35 python3 -P benchmarks/bench_messages.py --devices cuda:0 2>&1 | tee "$res/bench_messages.log" | tail -12
+  timeout 25 python3 -P benchmarks/bench_render.py --devices cuda:0 2>&1 | tee "$res/bench_render.log" | tail -6
+  cp benchmarks/results/*.json "$res"/
+  ;;
+eval-seg)
+  mkdir -p "$res/eval" "$res/seg"
+  # Training and evaluation share the GPU; the eval's timings are not what it measures.
+  ( python3 -P -m wbp.apps.cli train-seg --device cuda --synth-device cuda:0 --workers 8 --scenes 5000 \
+      --epochs 30 --width-mult 0.5 --batch 16 --max-minutes "${SEG_MINUTES:-7.5}" --out "$res/seg/seg_weights.pt" \
+      >"$res/seg/train.log" 2>&1; cp "$res/seg/seg_weights.pt" "$OUT/" 2>/dev/null ) &
+  timeout "${EVAL_SECONDS:-520}" python3 -P -m wbp.apps.cli eval --out "$res/eval" --device cuda:0 \
+    --devices cuda:0,cuda:0,cuda:0,cuda:0 --cache /tmp/wbp-cache 2>&1 | tee "$res/eval/eval.log" | tail -30
+  wait
+  tail -5 "$res/seg/train.log"
+  ;;
+*)
+  echo "unknown stage $stage (core | eval-seg)" >&2; exit 2
+  ;;
+esac

@@ -58,10 +58,13 @@ def test_parse_devices_and_cuda_pinning(monkeypatch):
 
 
 def test_two_workers_order_and_failure_capture():
-    """Two spawned workers share the items; results come back in item order; a raising item is captured."""
+    """Two spawned workers share the items; results come back in item order (and each to on_result as it
+    arrives); a raising item is captured."""
     items = [3, 1, -2, 4, 2, 5]
-    results = map_scenes(_probe, items, ["cpu", "cpu"], progress=False)
+    seen = []
+    results = map_scenes(_probe, items, ["cpu", "cpu"], progress=False, on_result=seen.append)
     assert [r.index for r in results] == list(range(len(items)))
+    assert sorted(r.index for r in seen) == list(range(len(items)))  # each result, failures too, once
     assert [r.item for r in results] == items
     bad = results[2]
     assert not bad.ok and bad.error_type == "ValueError" and "negative item -2" in bad.error

@@ -80,6 +80,7 @@ def test_cli_smoke_eval(tmp_path):
     assert main(args) == 0
     for f in ("table1.md", "table1.json", "table2.md", "table2.json", "pass_rate.png", "results.jsonl"):
         assert (out / f).stat().st_size > 0, f
+    assert not (out / "results.partial.jsonl").exists()  # removed once the run completes
     t1 = json.loads((out / "table1.json").read_text())
     assert set(t1) == {"device", "settings", "methods"} and set(t1["methods"]) == {"DRN+ICP", "Parts-PF"}
     rows = [json.loads(x) for x in (out / "results.jsonl").read_text().splitlines()]

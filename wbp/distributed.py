@@ -198,16 +198,17 @@ def _bar(n: int, progress: bool, desc: str):
     return tqdm(total=n, desc=desc, unit="scene", disable=not progress)
 
 
-def _in_process(fn, items, device, progress) -> list[Result]:
+def _in_process(fn, items, device, progress, on_result) -> list[Result]:
     out = []
     with _bar(len(items), progress, f"scenes on {device}") as bar:
         for i, item in enumerate(items):
             out.append(_call(fn, i, item, device, device))
+            on_result(out[-1])
             bar.update()
     return out
 
 
-def _process_pool(fn, items, devices, progress) -> list[Result]:
+def _process_pool(fn, items, devices, progress, on_result) -> list[Result]:
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
@@ -228,11 +229,12 @@ def _process_pool(fn, items, devices, progress) -> list[Result]:
                 out[i] = fut.result()
             except Exception as e:  # a worker died (e.g. a crash in native code) or a result did not pickle
                 out[i] = Result(index=i, item=items[i], device="?", error_type=type(e).__name__, error=str(e))
+            on_result(out[i])
             bar.update()
     return out  # type: ignore[return-value]
 
 
-def _ray(fn, items, devices, ray_address, progress) -> list[Result]:
+def _ray(fn, items, devices, ray_address, progress, on_result) -> list[Result]:
     try:
         import ray
     except ImportError:
@@ -265,6 +267,7 @@ def _ray(fn, items, devices, ray_address, progress) -> list[Result]:
                         out[i] = Result(
                             index=i, item=items[i], device="ray", error_type=type(e).__name__, error=str(e)
                         )
+                    on_result(out[i])
                     bar.update()
         return out  # type: ignore[return-value]
     finally:
@@ -278,6 +281,7 @@ def map_scenes(
     devices: list[str] | None = None,
     ray_address: str | None = None,
     progress: bool = True,
+    on_result: Callable[[Result], None] | None = None,
 ) -> list[Result]:
     """Run ``fn(item, device)`` for every item, in process, one process per device, or as Ray tasks.
 
@@ -291,13 +295,16 @@ def map_scenes(
         ray_address: Address of a running Ray cluster (``ray.init(address=...)``), ``"auto"``, or
             ``"local"`` to start a local instance. None: no Ray.
         progress: Show a progress bar over the items.
+        on_result: Called in this process with each ``Result`` as it arrives (completion order), e.g. to
+            save partial output of a long run.
 
     Returns:
         One ``Result`` per item, in item order; failed items carry the exception (``Result.ok`` False).
     """
     items = list(items)
+    on_result = on_result or (lambda r: None)
     if ray_address is not None:
-        results = _ray(fn, items, devices, ray_address, progress)
+        results = _ray(fn, items, devices, ray_address, progress, on_result)
     elif devices is None or len(devices) <= 1:
         if devices:
             device = devices[0]
@@ -305,9 +312,9 @@ def map_scenes(
             import warp as wp
 
             device = "cuda:0" if wp.is_cuda_available() else "cpu"
-        results = _in_process(fn, items, device, progress)
+        results = _in_process(fn, items, device, progress, on_result)
     else:
-        results = _process_pool(fn, items, devices, progress)
+        results = _process_pool(fn, items, devices, progress, on_result)
     for r in results:
         if not r.ok:
             log.warning("item %d (%s) failed on %s: %s", r.index, r.item, r.device, r.one_line())

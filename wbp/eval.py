@@ -615,6 +615,8 @@ def run_eval(
     {split: {"add_cm": [mean, std], "adds_cm": [mean, std], "n"}}}}), ``table2.md``, ``table2.json``
     ({"device", "classes": {class: {method: fraction under 4 cm}}, "screwdriver_adds_cm",
     "screwdriver_adds_pass"}), ``pass_rate.png`` and ``results.jsonl`` (one row per method and instance).
+    While it runs, ``results.partial.jsonl`` collects the rows of each scene as it finishes (completion
+    order); it is removed once ``results.jsonl`` is written, and kept when a scene failed.
 
     The per-scene work (``eval_scene``) goes through ``wbp.distributed.map_scenes``; rows are merged in
     scene order, so the tables do not depend on how the scenes were spread.
@@ -652,7 +654,17 @@ def run_eval(
     excluded = sum(len(s.excluded) for s in scenes)
     sett.update({"scenes": len(scenes), "excluded_instances": excluded})
     jobs = [SceneJob(scene=bs, methods=list(methods), settings=settings) for bs in scenes]
-    results = map_scenes(eval_scene, jobs, devices or [device], ray_address, progress=progress)
+    partial = out / "results.partial.jsonl"
+    partial.write_text("")
+
+    def save(result) -> None:  # rows as scenes finish: a run cut short keeps what it measured
+        if result.ok:
+            with open(partial, "a") as f:
+                f.writelines(json.dumps(row) + "\n" for row in result.value)
+
+    results = map_scenes(
+        eval_scene, jobs, devices or [device], ray_address, progress=progress, on_result=save
+    )
     failed = [r for r in results if not r.ok]
     if failed:
         lines = [f"{r.item.scene.name} on {r.device}: {r.one_line()}" for r in failed]
@@ -662,6 +674,7 @@ def run_eval(
     with open(out / "results.jsonl", "w") as f:
         for row in rows:
             f.write(json.dumps(row) + "\n")
+    partial.unlink()
     t1 = table1(rows, methods)
     t2 = table2(rows, methods)
     (out / "table1.json").write_text(json.dumps({"device": dev, "settings": sett, "methods": t1}, indent=1))
