@@ -24,6 +24,11 @@ def _add_run_options(p: argparse.ArgumentParser, *, device_default: str | None =
         help="solver variant (ablation switches)",
     )
     p.add_argument("--profile", action="store_true", help="print the per-stage time of an iteration")
+    p.add_argument(
+        "--seg-weights",
+        default=None,
+        help="segmentation weights for learned heatmaps (default: the shipped wbp/assets/seg_weights.pt)",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -38,12 +43,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="demo.rrd", help="Rerun trace to write (default: demo.rrd)")
     p.add_argument("--no-trace", action="store_true", help="do not write a Rerun trace")
     p.add_argument("--json", default=None, help="also write the error rows and timings to this JSON file")
+    p.add_argument(
+        "--heatmaps",
+        choices=["simulated", "learned"],
+        default="simulated",
+        help="simulated (the synthetic sensor's) or learned (the segmentation network on the RGB image)",
+    )
 
     p = sub.add_parser("localize", help="localise the objects of a scene folder, write OUT/estimate.json")
     p.add_argument("scene", help="scene folder (DESIGN.md format), or a folder of scene folders (batch)")
     p.add_argument("--out", required=True, help="output folder (batch: OUT/<scene>/estimate.json)")
     _add_run_options(p)
     p.add_argument("--trace", action="store_true", help="write OUT/trace.rrd (Rerun)")
+    p.add_argument(
+        "--heatmaps",
+        choices=["auto", "learned"],
+        default="auto",
+        help="auto: the folder's heatmaps, the segmentation network for objects without; learned: the "
+        "network for every object",
+    )
     from wbp.distributed import add_scaleout_options
 
     add_scaleout_options(p)

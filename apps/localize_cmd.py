@@ -88,6 +88,10 @@ class LocalizeJob:
     """Iterations; None: the default of the device."""
     trace: bool = False
     """Also write ``trace.rrd``."""
+    heatmaps: str = "auto"
+    """``fill_heatmaps`` mode: "auto" or "learned"."""
+    seg_weights: str | None = None
+    """Segmentation weights for learned heatmaps; None: the shipped ones."""
 
 
 def localize_job(job: LocalizeJob, device: str) -> dict:
@@ -102,12 +106,12 @@ def localize_job(job: LocalizeJob, device: str) -> dict:
         ``error_rows`` when the scene has ground truth.
 
     Raises:
-        SceneError: The scene folder is malformed or has no heatmaps.
+        SceneError: The scene folder is malformed, or it lacks heatmaps that the network cannot give.
     """
     scene = read_scene(job.scene)
     models = load_scene_models(scene)
     validate_scene(scene, models, job.scene)
-    _require_heatmaps(scene, job.scene)
+    scene = fill_heatmaps(scene, models, job.scene, job.heatmaps, job.seg_weights, device, quiet=True)
     config = _config(job, device)
     out = Path(job.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -122,13 +126,59 @@ def localize_job(job: LocalizeJob, device: str) -> dict:
     }
 
 
-def _require_heatmaps(scene, folder) -> None:
-    missing = [o.name for o in scene.objects if o.name not in scene.frame.heatmaps]
-    if missing:
+def fill_heatmaps(
+    scene, models, folder, heatmaps: str, weights: str | None, device: str, quiet: bool = False
+):
+    """The scene with learned heatmaps (``wbp.seg``) for its objects that have none (``heatmaps="auto"``) or
+    for every object (``"learned"``).
+
+    Args:
+        scene: The scene read from ``folder``.
+        models: Its object models by instance name.
+        folder: The scene folder (for messages).
+        heatmaps: ``"auto"`` or ``"learned"``.
+        weights: Segmentation weights file; None takes the shipped ones.
+        device: Warp device; the network runs on the matching CUDA device when torch sees it, else the CPU.
+        quiet: Do not print which objects got learned heatmaps.
+
+    Returns:
+        The scene, its frame's heatmaps completed.
+
+    Raises:
+        SceneError: Heatmaps are needed but there are no weights, or an object is a tool the network does not
+            know.
+    """
+    if heatmaps == "learned":
+        todo = [o.name for o in scene.objects]
+    else:
+        todo = [o.name for o in scene.objects if o.name not in scene.frame.heatmaps]
+    if not todo:
+        return scene
+    from wbp.seg import WEIGHTS_PATH, learned_heatmaps, torch_device
+
+    where = Path(weights) if weights else WEIGHTS_PATH
+    why = (
+        f"{Path(folder) / 'heatmaps'}: no heatmaps for {', '.join(todo)}"
+        if heatmaps == "auto"
+        else str(folder)
+    )
+    tdev = torch_device(device)
+    try:
+        heat = learned_heatmaps(scene.frame.rgb, {n: models[n] for n in todo}, weights, tdev)
+    except FileNotFoundError:
         raise SceneError(
-            f"{Path(folder) / 'heatmaps'}: no heatmaps for {', '.join(missing)}; there is no "
-            "segmentation network yet, so a scene folder must carry heatmaps/<object>/<part>.png"
+            f"{why}, and no segmentation weights at {where} to compute them (train them with "
+            "`wbp train-seg`, or give heatmaps/<object>/<part>.png)"
+        ) from None
+    except ValueError as e:
+        raise SceneError(f"{why}: {e}") from None
+    if not quiet:
+        print(
+            f"heatmaps: {', '.join(todo)} from the segmentation network ({where.name}, {tdev})",
+            file=sys.stderr,
         )
+    frame = dataclasses.replace(scene.frame, heatmaps={**scene.frame.heatmaps, **heat})
+    return dataclasses.replace(scene, frame=frame)
 
 
 def _devices(args: argparse.Namespace) -> list[str] | None:
@@ -169,6 +219,8 @@ def run_localize_batch(args: argparse.Namespace) -> int:
             particles=args.particles,
             iterations=args.iterations,
             trace=args.trace,
+            heatmaps=args.heatmaps,
+            seg_weights=args.seg_weights,
         )
         for s in _batch_scenes(folder)
     ]
@@ -211,7 +263,7 @@ def run_localize(args: argparse.Namespace) -> int:
     scene = read_scene(args.scene)
     models = load_scene_models(scene)
     validate_scene(scene, models, args.scene)
-    _require_heatmaps(scene, args.scene)
+    scene = fill_heatmaps(scene, models, args.scene, args.heatmaps, args.seg_weights, device)
     config = _config(args, device)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -238,6 +290,8 @@ def run_demo(args: argparse.Namespace) -> int:
     scene = synth.scene
     print(f"synthesised a cluttered scene of {len(scene.objects)} tools in {time.perf_counter() - t0:.1f} s")
     models = {o.name: tool_model(o.name) for o in scene.objects}
+    if args.heatmaps == "learned":
+        scene = fill_heatmaps(scene, models, "the demo scene", "learned", args.seg_weights, device)
     trace = None if args.no_trace else Path(args.out)
     result = localize(
         scene,

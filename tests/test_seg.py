@@ -1,6 +1,8 @@
 """Tests of the learned part heatmaps (wbp.seg): network shapes, the soft Jaccard loss, training, weights."""
 
 import json
+import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,9 +14,11 @@ from wbp.seg import (
     DRNSeg,
     augment,
     iou_counts,
+    learned_heatmaps,
     make_scenes,
     normalize_rgb,
     one_cycle_lr,
+    save_weights,
     scene_targets,
     seg_classes,
     seg_loss,
@@ -197,3 +201,113 @@ def test_one_cycle_lr_shape():
     assert peak == 10
     assert np.all(np.diff(lr[: peak + 1]) >= 0)
     assert np.all(np.diff(lr[peak:]) <= 0)
+
+
+@pytest.fixture(scope="module")
+def tiny_weights(tmp_path_factory):
+    """An untrained narrow network as a checkpoint (frame 64x48), its head random so that channels differ."""
+    torch.manual_seed(0)
+    model = DRNSeg(1 + len(seg_classes()), 0.125)
+    with torch.no_grad():
+        model.head.weight.normal_(0.0, 0.5)
+        model.head.bias.normal_(0.0, 1.0)
+    path = tmp_path_factory.mktemp("weights") / "tiny.pt"
+    save_weights(model.eval(), path, {"frame_res": [64, 48]})
+    return path
+
+
+def test_learned_heatmaps_map_instances_to_classes(tiny_weights, rng):
+    """Each object instance gets the network's channel of (its URDF robot name, part), in class order."""
+    from wbp.seg import load_weights
+
+    rgb = rng.integers(0, 256, (48, 64, 3), dtype=np.uint8)
+    clamp, hammer = tool_model("clamp"), tool_model("hammer")
+    heat = learned_heatmaps(rgb, {"left": clamp, "right": clamp, "h": hammer}, tiny_weights)
+    assert set(heat) == {"left", "right", "h"}
+    assert set(heat["h"]) == {p.name for p in hammer.parts}
+    model, _, _ = load_weights(tiny_weights)
+    x = torch.from_numpy(rgb).permute(2, 0, 1)[None].float() / 255.0
+    with torch.no_grad():
+        probs = torch.sigmoid(model(normalize_rgb(x)))[0].numpy()
+    index = {c: k for k, c in enumerate(seg_classes())}
+    for obj, m in (("left", clamp), ("right", clamp), ("h", hammer)):
+        for part in m.parts:
+            np.testing.assert_allclose(heat[obj][part.name], probs[1 + index[(m.name, part.name)]], atol=1e-6)
+    channels = [heat["left"][p.name] for p in clamp.parts]
+    assert not np.allclose(channels[0], channels[1])  # the mapping is not one channel for all
+
+
+def test_learned_heatmaps_unknown_tool(tiny_weights):
+    """An object the network has no classes for is refused with a message naming it and the known tools."""
+    from wbp.io import load_object
+
+    model = load_object(Path(__file__).parent / "data" / "articulated.urdf")
+    with pytest.raises(
+        ValueError,
+        match=r"object 'thing' \(URDF robot 'fixture_tool'\).*no class for part.*tools boxcutter, clamp",
+    ):
+        learned_heatmaps(np.zeros((48, 64, 3), np.uint8), {"thing": model}, tiny_weights)
+
+
+@pytest.fixture(scope="module")
+def scene_without_heatmaps(tmp_path_factory):
+    """A small synthetic scene folder (two tools, 160x120) with its heatmaps folder removed."""
+    from wbp.apps.cli import main
+
+    out = tmp_path_factory.mktemp("noheat")
+    args = ["synth", "--out", str(out), "--scenes", "1", "--clutter", "none", "--tools", "2", "--seed", "3"]
+    assert main([*args, "--width", "160", "--height", "120", "--device", "cpu"]) == 0
+    folder = next(p for p in out.iterdir() if (p / "camera.json").exists())
+    shutil.rmtree(folder / "heatmaps")
+    return folder
+
+
+def test_localize_uses_network_without_heatmaps(scene_without_heatmaps, tiny_weights, tmp_path, capsys):
+    """`wbp localize` without heatmaps segments the RGB image; with no weights it stops with exit 2."""
+    from wbp.apps.cli import main
+
+    run = [
+        "localize",
+        str(scene_without_heatmaps),
+        "--device",
+        "cpu",
+        "--particles",
+        "20",
+        "--iterations",
+        "2",
+    ]
+    assert main([*run, "--out", str(tmp_path / "a"), "--seg-weights", str(tiny_weights)]) == 0
+    err = capsys.readouterr().err
+    assert "from the segmentation network (tiny.pt, cpu)" in err
+    from wbp.io import read_scene
+
+    names = {o.name for o in read_scene(scene_without_heatmaps).objects}
+    assert set(json.loads((tmp_path / "a" / "estimate.json").read_text())) == names
+    missing = tmp_path / "missing.pt"
+    assert main([*run, "--out", str(tmp_path / "b"), "--seg-weights", str(missing)]) == 2
+    err = capsys.readouterr().err
+    assert "no heatmaps for" in err and f"no segmentation weights at {missing}" in err
+
+
+def test_fill_heatmaps_modes(scene_without_heatmaps, tiny_weights):
+    """auto keeps an object's own heatmaps and fills the others; learned replaces every object's."""
+    from wbp.apps.localize_cmd import fill_heatmaps
+    from wbp.io import load_scene_models, read_scene
+
+    scene = read_scene(scene_without_heatmaps)
+    models = load_scene_models(scene)
+    first, second = (o.name for o in scene.objects)
+    own = {p.name: np.full((120, 160), 0.25, np.float32) for p in models[first].parts}
+    scene.frame.heatmaps = {first: own}
+    net = learned_heatmaps(scene.frame.rgb, models, tiny_weights)
+    auto = fill_heatmaps(scene, models, "f", "auto", str(tiny_weights), "cpu", quiet=True).frame.heatmaps
+    assert auto[first] is own
+    for part, h in net[second].items():
+        np.testing.assert_array_equal(auto[second][part], h)
+    learned = fill_heatmaps(
+        scene, models, "f", "learned", str(tiny_weights), "cpu", quiet=True
+    ).frame.heatmaps
+    for obj in (first, second):
+        for part, h in net[obj].items():
+            np.testing.assert_array_equal(learned[obj][part], h)
+    assert scene.frame.heatmaps == {first: own}  # the input scene is not changed

@@ -25,6 +25,7 @@ import math
 import multiprocessing
 import sys
 import time
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -34,6 +35,7 @@ from torch import nn
 from tqdm import tqdm
 
 from .assets import TOOLS
+from .model import ObjectModel
 
 DRN_D_22_CHANNELS = (16, 32, 64, 128, 256, 512, 512, 512)
 """Output channels of the eight DRN-D-22 stages at ``width_mult = 1``."""
@@ -720,6 +722,51 @@ def segment(
     return out
 
 
+def torch_device(warp_device: str) -> str:
+    """The torch device to segment on next to a Warp device: ``cuda:i`` where torch sees it, else ``cpu``."""
+    if str(warp_device).startswith("cuda") and torch.cuda.is_available():
+        return str(warp_device) if ":" in str(warp_device) else "cuda:0"
+    return "cpu"
+
+
+def learned_heatmaps(
+    rgb: np.ndarray,
+    models: Mapping[str, ObjectModel],
+    weights: str | Path | None = None,
+    device: str = "cpu",
+) -> dict[str, dict[str, np.ndarray]]:
+    """Part heatmaps of the scene's objects from the network, keyed like ``Frame.heatmaps``.
+
+    Every instance of a tool gets its class's heatmaps: the network labels parts, not instances (the
+    solver's pairwise terms keep instances apart).
+
+    Args:
+        rgb: Image (H, W, 3) uint8.
+        models: Object instance name -> its model (the URDF robot name is the tool class).
+        weights: Weights file; None takes the shipped ``WEIGHTS_PATH``.
+        device: Torch device.
+
+    Returns:
+        ``heatmaps[object][part]``: (H, W) float32 in [0, 1] for every part of every given object.
+
+    Raises:
+        FileNotFoundError: No weights file.
+        ValueError: An object is not one of the tools the network was trained on, or ``rgb`` is malformed.
+    """
+    _, classes, _ = load_weights(weights, device)
+    known = {(t, p) for t, p in classes}
+    for name, model in models.items():
+        lacking = [p.name for p in model.parts if (model.name, p.name) not in known]
+        if lacking:
+            tools = sorted({t for t, _ in classes})
+            raise ValueError(
+                f"object {name!r} (URDF robot {model.name!r}): the segmentation network has no class for "
+                f"part(s) {', '.join(lacking)}; it knows the tools {', '.join(tools)}"
+            )
+    heat = segment(rgb, weights, device) if models else {}
+    return {name: {p.name: heat[model.name][p.name] for p in model.parts} for name, model in models.items()}
+
+
 __all__ = [
     "BACKGROUND",
     "DRNSeg",
@@ -729,6 +776,7 @@ __all__ = [
     "augment",
     "evaluate",
     "iou_counts",
+    "learned_heatmaps",
     "load_weights",
     "make_scenes",
     "normalize_rgb",
@@ -740,5 +788,6 @@ __all__ = [
     "segment",
     "soft_jaccard_loss",
     "split_seeds",
+    "torch_device",
     "train_seg",
 ]
