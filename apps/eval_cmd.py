@@ -36,6 +36,15 @@ def add_eval_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
     p.add_argument("--seed", type=int, default=0, help="solver / proposal seed (scenes are fixed)")
     p.add_argument("--cache", default=None, help="scene cache folder (default: $WBP_CACHE or ~/.cache/wbp)")
     p.add_argument("--quality", type=float, default=0.5, help="heatmap quality in [0, 1] (default: 0.5)")
+    p.add_argument(
+        "--heatmaps",
+        choices=["simulated", "learned"],
+        default="simulated",
+        help="the scenes' simulated heatmaps, or the segmentation network's on the RGB image",
+    )
+    p.add_argument(
+        "--seg-weights", default=None, help="network weights for --heatmaps learned (default: shipped)"
+    )
     p.add_argument("--width", type=int, default=640, help="image width [px] (default: 640)")
     p.add_argument("--height", type=int, default=480, help="image height [px] (default: 480)")
     p.add_argument("--icp-points", type=int, default=1000, help="ICP points per part (default: 1000)")
@@ -97,6 +106,12 @@ def run_eval_cmd(args: argparse.Namespace) -> int:
     device = args.device or (devices[0] if devices else default_device())
     cache = args.cache or os.environ.get("WBP_CACHE") or str(Path.home() / ".cache" / "wbp")
     progress = not args.quiet
+    if args.heatmaps == "learned":
+        from wbp.seg import WEIGHTS_PATH
+
+        weights = Path(args.seg_weights) if args.seg_weights else WEIGHTS_PATH
+        if not weights.is_file():
+            raise WbpError(f"--heatmaps learned: no segmentation weights at {weights} (see `wbp train-seg`)")
     scenes = benchmark_scenes(cache, u, c, args.quality, args.width, args.height, device, progress)
     settings = EvalSettings(
         particles=args.particles,
@@ -105,6 +120,8 @@ def run_eval_cmd(args: argparse.Namespace) -> int:
         quality=args.quality,
         icp_points=args.icp_points,
         icp_iterations=args.icp_iterations,
+        heatmaps=args.heatmaps,
+        seg_weights=args.seg_weights,
     )
     start = time.perf_counter()
     result = run_eval(
@@ -115,7 +132,8 @@ def run_eval_cmd(args: argparse.Namespace) -> int:
     n_inst = sum(1 for r in result["rows"] if r["method"] == methods[0])
     print(
         f"wbp eval: {len(scenes)} scenes ({u} uncluttered, {c} cluttered), {n_inst} instances "
-        f"({result['excluded']} with no visible part left out), heatmap quality {args.quality}, "
+        f"({result['excluded']} with no visible part left out), heatmaps {args.heatmaps}"
+        f"{'' if args.heatmaps == 'learned' else f' (quality {args.quality})'}, "
         f"{where}, {seconds:.1f} s ({len(scenes) / seconds:.2f} scenes/s)"
     )
     for m, splits in result["table1"].items():

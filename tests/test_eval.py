@@ -95,3 +95,30 @@ def test_cli_smoke_eval(tmp_path):
     assert {"device", "classes"} <= set(t2)
     assert all(set(v) == {"DRN+ICP", "Parts-PF"} for v in t2["classes"].values())
     assert (out / "pass_rate.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_cli_eval_learned_heatmaps(tmp_path):
+    """`wbp eval --heatmaps learned` uses the network's heatmaps and says so; without weights it stops."""
+    import torch
+
+    from wbp.seg import DRNSeg, save_weights, seg_classes
+
+    torch.manual_seed(0)
+    weights = tmp_path / "tiny.pt"
+    save_weights(DRNSeg(1 + len(seg_classes()), 0.125).eval(), weights, {"frame_res": [80, 60]})
+    out = tmp_path / "out"
+    args = ["eval", "--out", str(out), "--scenes", "1", "--methods", "Parts-PF", "--particles", "10"]
+    args += ["--iterations", "2", "--width", "160", "--height", "120", "--cache", str(tmp_path / "c")]
+    args += ["--device", "cpu", "--quiet", "--heatmaps", "learned"]
+    assert main([*args, "--seg-weights", str(tmp_path / "none.pt")]) == 2
+    assert not (tmp_path / "c").exists()  # refused before any scene was generated
+    assert main([*args, "--seg-weights", str(weights)]) == 0
+    t1 = json.loads((out / "table1.json").read_text())
+    assert t1["settings"]["heatmaps"] == "learned" and t1["settings"]["seg_weights"] == str(weights)
+    assert f"Heatmaps: learned (wbp.seg, weights {weights})" in (out / "table1.md").read_text()
+    sim = tmp_path / "sim"
+    assert main([*args[:-2], "--out", str(sim)]) == 0  # the same run on the simulated heatmaps differs
+    adds = [
+        [json.loads(x)["add"] for x in (d / "results.jsonl").read_text().splitlines()] for d in (out, sim)
+    ]
+    assert len(adds[0]) == len(adds[1]) > 0 and adds[0] != adds[1]

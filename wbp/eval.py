@@ -7,7 +7,8 @@
   20 x 3 + 17 x 8 = 196 object instances, as in the paper. Seeds are fixed (``BENCH_SEED``); scenes are
   generated on demand into a cache folder with a ``manifest.json``. Instances with no visible part (every
   visible fraction 0 in ``synth.json``) are left out and counted. Heatmaps are the simulated ones of
-  ``wbp.synth_sensor`` at ``SynthConfig.quality`` (default 0.5).
+  ``wbp.synth_sensor`` at ``SynthConfig.quality`` (default 0.5), or the segmentation network's
+  (``EvalSettings.heatmaps = "learned"``, ``wbp eval --heatmaps learned``).
 - Methods (``EVAL_METHODS``): the solver variants of ``wbp.localize.METHODS`` through ``method_config``,
   plus two ICP methods. DRN+ICP: per part, 20 proposals at the centroid of the heatmap-masked depth with
   uniformly random orientations, each refined by point-to-plane ICP (``wbp.icp``), the best fitness (inlier
@@ -97,6 +98,11 @@ class EvalSettings:
     """A part with fewer masked-depth points counts as having no heat (ICP methods)."""
     quality: float = 0.5
     """Heatmap quality of the benchmark scenes (recorded in the outputs)."""
+    heatmaps: str = "simulated"
+    """"simulated": the scenes' own (``wbp.synth_sensor``); "learned": the segmentation network's
+    (``wbp.seg.learned_heatmaps`` on each scene's RGB image)."""
+    seg_weights: str | None = None
+    """Weights of the network for learned heatmaps; None: the shipped ones."""
 
     def solver_config(self, method: str) -> Config:
         """The solver configuration of a solver method under these settings."""
@@ -488,7 +494,10 @@ def table2(rows: Sequence[dict], methods: Sequence[str]) -> dict:
 
 def _header(title: str, device: str, settings: dict) -> list[str]:
     s = ", ".join(f"{k}={v}" for k, v in settings.items())
-    heat = f"Heatmaps: simulated (wbp.synth_sensor), quality {settings.get('quality')}"
+    if settings.get("heatmaps") == "learned":
+        heat = f"Heatmaps: learned (wbp.seg, weights {settings.get('seg_weights') or 'shipped'})"
+    else:
+        heat = f"Heatmaps: simulated (wbp.synth_sensor), quality {settings.get('quality')}"
     return [f"# {title}", "", f"Device: {device}", "", heat, "", f"Settings: {s}", ""]
 
 
@@ -575,6 +584,11 @@ def eval_scene(job: SceneJob, device: str) -> list[dict]:
     """
     bs = job.scene
     scene, models = bs.load()
+    if job.settings.heatmaps == "learned":
+        from .seg import learned_heatmaps, torch_device
+
+        heat = learned_heatmaps(scene.frame.rgb, models, job.settings.seg_weights, torch_device(device))
+        scene = dataclasses.replace(scene, frame=dataclasses.replace(scene.frame, heatmaps=heat))
     cache: dict = {}
     rows = []
     for m in job.methods:
