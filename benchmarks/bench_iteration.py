@@ -367,6 +367,9 @@ class Open3DUnary:
                     .numpy()
                 )
                 hit = np.isfinite(t)
+                if cfg.use_depth and cfg.occlusion_margin > 0:  # hidden behind an observed surface
+                    z = self.depth[v, u]
+                    hit &= ~((z > 0) & (z < t - np.float32(cfg.occlusion_margin)))
                 pid, u, v, w, t = pid[hit], u[hit], v[hit], w[hit].astype(np.float64), t[hit]
                 z_heat = self.heat[s, v, u].astype(np.float64)
                 z_obs = self.depth[v, u].astype(np.float64)
@@ -385,11 +388,12 @@ def iou_and_depth(stats: np.ndarray, heat_total: np.ndarray, config: Config) -> 
     Args:
         stats: Per-particle sums (..., n_parts, n, 4): |M|, |M∩Z|, depth error sum, overlap.
         heat_total: |Z| of each part's heatmap, shape (n_parts,).
-        config: Supplies depth_max_error.
+        config: Supplies iou_eps and depth_max_error.
     """
     stats = np.asarray(stats, np.float64)
-    union = stats[..., 0] + np.asarray(heat_total, np.float64)[:, None] - stats[..., 1]
-    iou = np.where(union > 0, stats[..., 1] / np.where(union > 0, union, 1.0), 0.0)
+    eps = float(config.iou_eps)
+    union = stats[..., 0] + np.asarray(heat_total, np.float64)[:, None] - stats[..., 1] + eps
+    iou = np.where(union > 0, (stats[..., 1] + eps) / np.where(union > 0, union, 1.0), 0.0)
     overlap = stats[..., 3]
     err = np.where(overlap > 0, stats[..., 2] / np.where(overlap > 0, overlap, 1.0), config.depth_max_error)
     return iou, err

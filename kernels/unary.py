@@ -3,7 +3,7 @@
 For particle pose X (camera-from-part) of part s the unary compares the part's mask M, rendered at X, with the
 part heatmap Z_s, and the rendered depth with the observed depth (DESIGN.md, "Unary"):
 
-    IoU            = |M∩Z| / (|M| + |Z| - |M∩Z|)          (0 when the denominator is 0)
+    IoU            = (|M∩Z| + eps) / (|M| + |Z| - |M∩Z| + eps)          (0 when the denominator is 0)
     log phi_rgb    = log(max(IoU, iou_floor))
     mean_err       = err / overlap if overlap > 0 else depth_max_error
     log phi_depth  = -mean_err / depth_sigma
@@ -11,7 +11,9 @@ part heatmap Z_s, and the rendered depth with the observed depth (DESIGN.md, "Un
 
 with |M| the mask area, |M∩Z| the heat under the mask, and err / overlap the summed |rendered - observed|
 depth and the pixel count over the pixels of M whose heat exceeds ``heat_threshold`` and whose depth is
-observed (> 0). |Z| (``heat_total``) is precomputed once per frame.
+observed (> 0). |Z| (``heat_total``) is precomputed once per frame; eps is ``iou_eps``. With depth and
+``occlusion_margin`` > 0, M is the visible mask: a rendered pixel whose observed depth is more than the
+margin in front of the rendered surface is occluded there and counts in none of the sums.
 
 Design:
 
@@ -263,6 +265,8 @@ def make_unary_kernel(use_depth: bool):
         rgb_weight: float,
         depth_weight: float,
         iou_floor: float,
+        iou_eps: float,
+        occlusion_margin: float,
         # Data out:
         log_unary_out: wp.array2d(dtype=float),
         stats_out: wp.array2d(dtype=wp.vec4),
@@ -321,13 +325,15 @@ def make_unary_kernel(use_depth: bool):
             if wp.static(use_depth):
                 q = wp.mesh_query_ray(mesh, origin, d_part, t_max)
                 if q.result:
-                    z_heat = heatmaps[s, v, u]
-                    area += w
-                    heat += w * z_heat
                     z_obs = depth[v, u]
-                    if z_heat > heat_threshold and z_obs > 0.0:
-                        overlap += w
-                        err += w * wp.abs(q.t - z_obs)
+                    # A surface observed in front of the part by more than the margin hides it here.
+                    if occlusion_margin <= 0.0 or z_obs <= 0.0 or z_obs >= q.t - occlusion_margin:
+                        z_heat = heatmaps[s, v, u]
+                        area += w
+                        heat += w * z_heat
+                        if z_heat > heat_threshold and z_obs > 0.0:
+                            overlap += w
+                            err += w * wp.abs(q.t - z_obs)
             else:
                 if wp.mesh_query_ray_anyhit(mesh, origin, d_part, t_max):
                     area += w
@@ -336,10 +342,10 @@ def make_unary_kernel(use_depth: bool):
         # Cooperative: every lane reaches the reduction (no early return above).
         sums = wp.tile_sum(wp.tile(wp.vec4(area, heat, err, overlap), preserve_type=True))[0]
         if lane == 0:
-            union = sums[0] + heat_total[s] - sums[1]
+            union = sums[0] + heat_total[s] - sums[1] + iou_eps
             iou = float(0.0)
             if union > 0.0:
-                iou = sums[1] / union
+                iou = (sums[1] + iou_eps) / union
             log_u = rgb_weight * wp.log(wp.max(iou, iou_floor))
             if wp.static(use_depth):
                 mean_err = depth_max_error

@@ -311,3 +311,17 @@ def test_fill_heatmaps_modes(scene_without_heatmaps, tiny_weights):
         for part, h in net[obj].items():
             np.testing.assert_array_equal(learned[obj][part], h)
     assert scene.frame.heatmaps == {first: own}  # the input scene is not changed
+
+
+def test_train_seg_budget_and_record(tmp_path):
+    """A run whose budget one epoch already exceeds stops after that epoch; its weights and record are saved."""
+    from wbp.seg import TrainConfig, load_weights, train_seg
+
+    cfg = TrainConfig(scenes=10, epochs=4, res=(64, 48), width_mult=0.125, batch=4, max_minutes=1e-4)
+    record = train_seg(cfg, tmp_path / "w.pt", command="test", progress=False)
+    assert record["epochs"] == 1 and record["epochs_asked"] == 4 and len(record["history"]) == 1
+    assert record["scenes"]["train"] + record["scenes"]["val"] <= 10 and record["frame_res"] == [96, 72]
+    saved = json.loads((tmp_path / "w.json").read_text())
+    assert saved["history"] == record["history"] and saved["command"] == "test"
+    model, classes, frame = load_weights(tmp_path / "w.pt")
+    assert frame == (96, 72) and len(classes) == len(seg_classes()) and model.width_mult == 0.125

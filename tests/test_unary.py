@@ -1,5 +1,6 @@
 """The unary kernel against a float64 full-image reference (trimesh ray casting), exact and capped."""
 
+import dataclasses
 import functools
 
 import numpy as np
@@ -110,13 +111,15 @@ def reference_unary(meshes, poses, heatmaps, depth, K, config):
         for i in range(n):
             z_render, label = raycast_reference([meshes[s]], [poses[s, i]], K, width, height)
             mask = label == 0
+            if config.use_depth and config.occlusion_margin > 0:  # observed surface in front: hidden
+                mask &= ~((z_obs > 0) & (z_obs < z_render - config.occlusion_margin))
             both = mask & (heatmaps[s] > np.float32(config.heat_threshold)) & (depth > 0)
             area, inter = mask.sum(), heat[mask].sum()
             err = np.abs(z_render - z_obs)[both].sum() if config.use_depth else 0.0
             overlap = both.sum() if config.use_depth else 0.0
             stats[s, i] = area, inter, err, overlap
-            union = area + heat_total - inter
-            iou = inter / union if union > 0 else 0.0
+            union = area + heat_total - inter + config.iou_eps
+            iou = (inter + config.iou_eps) / union if union > 0 else 0.0
             log_unary[s, i] = config.rgb_weight * np.log(max(iou, config.iou_floor))
             if config.use_depth:
                 mean_err = err / overlap if overlap > 0 else config.depth_max_error
@@ -200,6 +203,34 @@ def test_no_rays_empty_heat_missing_depth(device, rng):
     np.testing.assert_allclose(stats, ref_stats, rtol=1e-4, atol=1e-6)
     np.testing.assert_allclose(log_unary[1], floor_log, rtol=1e-6)
     np.testing.assert_allclose(log_unary, ref_log, rtol=1e-4)
+
+
+def test_occlusion_and_smoothing_match_reference(device, rng):
+    """With an occluder in the observed depth, occlusion_margin and iou_eps match the float64 reference; a
+    particle hidden behind the occluder with an empty heatmap scores IoU (0 + eps) / (0 + eps) = 1."""
+    width, height = 80, 60
+    K = intrinsics(width, height, 90.0)
+    meshes = [random_primitive(rng) for _ in range(2)]
+    truth = [pose_ahead(rng, K, width, height, (0.5, 0.7)) for _ in meshes]
+    depth, heat = observation(rng, meshes, truth, K, width, height)
+    heat[1] = 0.0  # part 1: nothing detected (hidden, say)
+    wall = np.zeros_like(depth)
+    wall[:, : width // 2] = 0.3  # a surface 0.3 m away over the left half hides what lies behind it
+    depth = np.where(wall > 0, wall, depth).astype(np.float32)
+    hidden = truth[1].copy()
+    hidden[:3, 3] = np.linalg.inv(K) @ np.array([width / 4, height / 2, 1.0]) * 0.8
+    poses = np.stack([[truth[0], perturb(rng, truth[0], 0.01, 0.2), hidden], [truth[1], hidden, hidden]])
+    config = Config(max_rays=0, occlusion_margin=0.02, iou_eps=3.0, rgb_weight=0.7, depth_weight=1.3)
+    log_unary, stats = compute_unary([warp_mesh(m, device) for m in meshes], poses, heat, depth, K, config)
+    ref_log, ref_stats = reference_unary(meshes, poses, heat, depth, K, config)
+    no_occlusion = dataclasses.replace(config, occlusion_margin=0.0)
+    plain, _ = reference_unary(meshes, poses, heat, depth, K, no_occlusion)
+    np.testing.assert_allclose(stats, ref_stats, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(log_unary, ref_log, rtol=1e-4, atol=1e-5)
+    np.testing.assert_array_equal(stats[1, 1:, 0], 0.0)  # entirely behind the wall: nothing visible
+    expected = -1.3 * config.depth_max_error / config.depth_sigma  # log IoU = log 1, max depth error
+    np.testing.assert_allclose(log_unary[1, 1:], expected, rtol=1e-6)
+    assert np.all(plain[1, 1:] < expected - 1.0)  # without occlusion the same particles score far lower
 
 
 def test_block_dim_invariant_and_deterministic(device, rng):

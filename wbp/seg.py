@@ -444,7 +444,8 @@ class TrainConfig:
     workers: int = 0
     """Processes generating the scenes (0: this process)."""
     max_minutes: float = 0.0
-    """Wall-clock budget [min] for the whole run (0: none): no epoch starts that would end past it."""
+    """Wall-clock budget [min] for the whole run (0: none): after every epoch the epoch count shrinks so that
+    the run ends within it (no epoch starts that would end past it at the recent epochs' pace)."""
 
 
 def split_seeds(n_scenes: int, seed: int) -> tuple[list[int], list[int]]:
@@ -563,9 +564,11 @@ def train_seg(cfg: TrainConfig, out: str | Path, command: str = "", progress: bo
                 f"val mean IoU {metrics['mean_iou']:.3f}  ({seconds:.0f} s)",
                 file=sys.stderr,
             )
-        if budget_s > 0 and epoch == 1:
-            # Fit the run to the budget now that an epoch's cost is known; the schedule stretches over it.
-            fit = epoch + int(max(0.0, budget_s - (time.perf_counter() - start)) // seconds)
+        if budget_s > 0:
+            # Fit the run to the budget from the epochs' cost so far (the slowest of the last three, as the
+            # host may be shared); the learning-rate schedule follows the new length.
+            slowest = max(h["seconds"] for h in history[-3:])
+            fit = epoch + int(max(0.0, budget_s - (time.perf_counter() - start)) // slowest)
             if fit < epochs:
                 print(
                     f"wbp train-seg: {epochs} epochs do not fit {cfg.max_minutes:g} min: running {fit}",

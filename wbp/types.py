@@ -70,6 +70,12 @@ class Config:
     """Heatmap value above which a pixel's depth belongs to the part's masked depth observation."""
     iou_floor: float = 1e-4
     """IoU below this is clamped to it before the log, so empty overlaps stay finite."""
+    iou_eps: float = 0.0
+    """Smoothing [px] of the soft IoU, (|M∩Z| + eps) / (|M ∪ Z| + eps): with eps > 0 a part that renders
+    nothing visible where its heatmap is empty scores 1 (0 gives the plain IoU)."""
+    occlusion_margin: float = 0.0
+    """With depth: a rendered pixel whose observed depth lies more than this [m] in front of the rendered
+    surface is taken as occluded and left out of |M|, |M∩Z| and the depth error (0 turns it off)."""
     max_rays: int = 32
     """S: about S x S rays fall on the part's projected box per particle (per-particle pixel strides), with at
     most (4 S)^2 cells scanned; a box within S x S pixels, or S = 0, casts every pixel (exact)."""

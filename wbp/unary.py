@@ -64,7 +64,7 @@ def launch_unary(
         cx: Principal point x [px] (pixel (u, v) has its centre at (u + 0.5, v + 0.5)).
         cy: Principal point y [px].
         config: Supplies max_rays, heat_threshold, depth_max_error, depth_sigma, rgb_weight, depth_weight,
-            iou_floor and use_depth.
+            iou_floor, iou_eps, occlusion_margin and use_depth.
         log_unary_out: Log unary of each particle, shape (n_parts, n_cap), float.
         stats_out: Per particle (|M|, |M∩Z|, depth error sum [m px], overlap count) in pixel units, shape
             (n_parts, n_cap), vec4; the depth sums are 0 without ``use_depth``.
@@ -111,6 +111,8 @@ def launch_unary(
             float(config.rgb_weight),
             float(config.depth_weight),
             float(config.iou_floor),
+            float(config.iou_eps),
+            float(config.occlusion_margin) if config.use_depth else 0.0,
         ],
         outputs=[log_unary_out, stats_out],
         block_dim=block_dim,
