@@ -314,7 +314,7 @@ def test_fill_heatmaps_modes(scene_without_heatmaps, tiny_weights):
 
 
 def test_train_seg_budget_and_record(tmp_path):
-    """A run whose budget one epoch already exceeds stops after that epoch; its weights and record are saved."""
+    """A run whose budget one epoch exceeds stops after that epoch; its weights and record are saved."""
     from wbp.seg import TrainConfig, load_weights, train_seg
 
     cfg = TrainConfig(scenes=10, epochs=4, res=(64, 48), width_mult=0.125, batch=4, max_minutes=1e-4)
