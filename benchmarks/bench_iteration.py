@@ -391,8 +391,9 @@ def iou_and_depth(stats: np.ndarray, heat_total: np.ndarray, config: Config) -> 
         config: Supplies iou_eps and depth_max_error.
     """
     stats = np.asarray(stats, np.float64)
-    eps = float(config.iou_eps)
-    union = stats[..., 0] + np.asarray(heat_total, np.float64)[:, None] - stats[..., 1] + eps
+    total = np.asarray(heat_total, np.float64)[:, None]
+    eps = np.where(total < config.iou_eps, float(config.iou_eps), 0.0)  # undetected parts only
+    union = stats[..., 0] + total - stats[..., 1] + eps
     iou = np.where(union > 0, (stats[..., 1] + eps) / np.where(union > 0, union, 1.0), 0.0)
     overlap = stats[..., 3]
     err = np.where(overlap > 0, stats[..., 2] / np.where(overlap > 0, overlap, 1.0), config.depth_max_error)

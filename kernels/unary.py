@@ -11,7 +11,9 @@ part heatmap Z_s, and the rendered depth with the observed depth (DESIGN.md, "Un
 
 with |M| the mask area, |M∩Z| the heat under the mask, and err / overlap the summed |rendered - observed|
 depth and the pixel count over the pixels of M whose heat exceeds ``heat_threshold`` and whose depth is
-observed (> 0). |Z| (``heat_total``) is precomputed once per frame; eps is ``iou_eps``. With depth and
+observed (> 0). |Z| (``heat_total``) is precomputed once per frame. eps is ``iou_eps`` for a part whose
+|Z| is below ``iou_eps`` (undetected: IoU = eps / (|M| + eps), 1 when nothing of it is visible) and 0 for
+the others. With depth and
 ``occlusion_margin`` > 0, M is the visible mask: a rendered pixel whose observed depth is more than the
 margin in front of the rendered surface is occluded there and counts in none of the sums.
 
@@ -342,10 +344,13 @@ def make_unary_kernel(use_depth: bool):
         # Cooperative: every lane reaches the reduction (no early return above).
         sums = wp.tile_sum(wp.tile(wp.vec4(area, heat, err, overlap), preserve_type=True))[0]
         if lane == 0:
-            union = sums[0] + heat_total[s] - sums[1] + iou_eps
+            eps = float(0.0)
+            if heat_total[s] < iou_eps:  # undetected part: it scores best where nothing of it is visible
+                eps = iou_eps
+            union = sums[0] + heat_total[s] - sums[1] + eps
             iou = float(0.0)
             if union > 0.0:
-                iou = (sums[1] + iou_eps) / union
+                iou = (sums[1] + eps) / union
             log_u = rgb_weight * wp.log(wp.max(iou, iou_floor))
             if wp.static(use_depth):
                 mean_err = depth_max_error

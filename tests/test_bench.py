@@ -144,9 +144,10 @@ def test_ray_box_known_cases():
     assert boxes["kx"][0, 0] == boxes["ky"][0, 0] == k
 
 
-@pytest.mark.parametrize("max_rays", [8, 32])
-def test_peer_unary_matches_wbp(rng, max_rays):
-    """The Open3D peer's IoU, depth error and log unary match wbp's kernel on clamp particles near and far."""
+@pytest.mark.parametrize(("max_rays", "occlusion"), [(8, 0.0), (32, 0.0), (32, 0.01)])
+def test_peer_unary_matches_wbp(rng, max_rays, occlusion):
+    """The Open3D peer's IoU, depth error and log unary match wbp's kernel on clamp particles near and far
+    (also with the occlusion-aware mask and the undetected-part IoU)."""
     pytest.importorskip("open3d")
     from wbp.render import build_warp_mesh
     from wbp.synth import SynthConfig, generate_scene, tool_model
@@ -160,7 +161,8 @@ def test_peer_unary_matches_wbp(rng, max_rays):
     n = 12
     poses = np.repeat(gt[:, None], n, axis=1)
     poses[..., :3, 3] += rng.normal(size=poses[..., :3, 3].shape) * np.linspace(0.0, 0.05, n)[None, :, None]
-    config = Config(max_rays=max_rays)
+    heat[-1] = 0.0  # one part undetected (iou_eps applies to it)
+    config = Config(max_rays=max_rays, occlusion_margin=occlusion, iou_eps=5.0 if occlusion else 0.0)
     centers = np.array([p.center for p in parts])
     radii = np.array([p.radius for p in parts])
     bboxes = np.stack([p.bbox for p in parts])
@@ -177,6 +179,9 @@ def test_peer_unary_matches_wbp(rng, max_rays):
     np.testing.assert_allclose(iou_p, iou_w, atol=bench.IOU_TOL)
     np.testing.assert_allclose(err_p, err_w, atol=1e-3 * bench.DEPTH_TOL_MM)
     np.testing.assert_allclose(peer_out[0], wbp_out[0], atol=0.1)
+    if occlusion:  # some particles were really hidden in part: the comparison covers the occlusion test
+        plain = compute_unary(meshes, poses, heat, frame.depth, frame.K, Config(max_rays=max_rays), **kw)
+        assert np.any(plain[1][..., 0] > wbp_out[1][..., 0])
 
 
 def test_wbp_bench_command_line():

@@ -118,8 +118,9 @@ def reference_unary(meshes, poses, heatmaps, depth, K, config):
             err = np.abs(z_render - z_obs)[both].sum() if config.use_depth else 0.0
             overlap = both.sum() if config.use_depth else 0.0
             stats[s, i] = area, inter, err, overlap
-            union = area + heat_total - inter + config.iou_eps
-            iou = (inter + config.iou_eps) / union if union > 0 else 0.0
+            eps = config.iou_eps if heat_total < config.iou_eps else 0.0
+            union = area + heat_total - inter + eps
+            iou = (inter + eps) / union if union > 0 else 0.0
             log_unary[s, i] = config.rgb_weight * np.log(max(iou, config.iou_floor))
             if config.use_depth:
                 mean_err = err / overlap if overlap > 0 else config.depth_max_error
@@ -207,7 +208,8 @@ def test_no_rays_empty_heat_missing_depth(device, rng):
 
 def test_occlusion_and_smoothing_match_reference(device, rng):
     """With an occluder in the observed depth, occlusion_margin and iou_eps match the float64 reference; a
-    particle hidden behind the occluder with an empty heatmap scores IoU (0 + eps) / (0 + eps) = 1."""
+    particle hidden behind the occluder scores IoU (0 + eps) / (0 + eps) = 1 for an undetected part (empty
+    heatmap) and the floor for a detected one."""
     width, height = 80, 60
     K = intrinsics(width, height, 90.0)
     meshes = [random_primitive(rng) for _ in range(2)]
@@ -230,6 +232,9 @@ def test_occlusion_and_smoothing_match_reference(device, rng):
     np.testing.assert_array_equal(stats[1, 1:, 0], 0.0)  # entirely behind the wall: nothing visible
     expected = -1.3 * config.depth_max_error / config.depth_sigma  # log IoU = log 1, max depth error
     np.testing.assert_allclose(log_unary[1, 1:], expected, rtol=1e-6)
+    # Part 0 has heat: eps does not apply, and hiding it scores the floor.
+    assert stats[0, 2, 0] == 0.0
+    np.testing.assert_allclose(log_unary[0, 2], 0.7 * np.log(config.iou_floor) + expected, rtol=1e-6)
     assert np.all(plain[1, 1:] < expected - 1.0)  # without occlusion the same particles score far lower
 
 

@@ -71,8 +71,9 @@ class Config:
     iou_floor: float = 1e-4
     """IoU below this is clamped to it before the log, so empty overlaps stay finite."""
     iou_eps: float = 0.0
-    """Smoothing [px] of the soft IoU, (|M∩Z| + eps) / (|M ∪ Z| + eps): with eps > 0 a part that renders
-    nothing visible where its heatmap is empty scores 1 (0 gives the plain IoU)."""
+    """Undetected parts [px]: a part whose heatmap sums to less than this scores IoU = eps / (|M| + eps)
+    with eps = iou_eps, 1 where nothing of it is visible, lower the more of it shows (0: the plain IoU, which
+    is 0 for every pose of such a part). Parts with more heat keep the plain IoU."""
     occlusion_margin: float = 0.0
     """With depth: a rendered pixel whose observed depth lies more than this [m] in front of the rendered
     surface is taken as occluded and left out of |M|, |M∩Z| and the depth error (0 turns it off)."""
