@@ -2,6 +2,7 @@
 # wbp's GPU work, in device calls of at most 10 minutes (after the .gpu/1 stash and .gpu/2 unpack of the brief):
 #   export PYTHONPATH=/tmp/site && bash benchmarks/gpu_run.sh core       # tests on cuda:0, demo, benchmarks
 #   export PYTHONPATH=/tmp/site && bash benchmarks/gpu_run.sh eval-seg   # full eval + seg training, together
+#   export PYTHONPATH=/tmp/site && bash benchmarks/gpu_run.sh eval-learned   # the tables on learned heatmaps
 # Installs the checkout into /tmp/site (no index) and packs logs and results into $OUT/<stage>.tgz (a device
 # call returns at most 8 files); the seg weights come back beside it. Unpack here with
 #   tar xzf /work/.device/.../core.tgz -C benchmarks/results/gpu
@@ -40,7 +41,16 @@ eval-seg)
   wait
   tail -5 "$res/seg/train.log"
   ;;
+eval-learned)
+  # Tables I and II on the network's heatmaps (weights from eval-seg, carried back in as SEG_WEIGHTS).
+  mkdir -p "$res/eval_learned"
+  timeout "${EVAL_SECONDS:-540}" python3 -P -m wbp.apps.cli eval --out "$res/eval_learned" --device cuda:0 \
+    --devices cuda:0,cuda:0,cuda:0,cuda:0 --cache /tmp/wbp-cache --heatmaps learned \
+    --seg-weights "${SEG_WEIGHTS:-wbp/assets/seg_weights.pt}" 2>&1 | tee "$res/eval_learned/eval.log" | tail -30
+  python3 -P benchmarks/bench_seg.py --weights "${SEG_WEIGHTS:-wbp/assets/seg_weights.pt}" --device cuda \
+    --synth-device cuda:0 --workers 8 --scenes 200 --out "$res/seg_iou" 2>&1 | tail -5
+  ;;
 *)
-  echo "unknown stage $stage (core | eval-seg)" >&2; exit 2
+  echo "unknown stage $stage (core | eval-seg | eval-learned)" >&2; exit 2
   ;;
 esac
