@@ -504,8 +504,11 @@ def train_seg(cfg: TrainConfig, out: str | Path, command: str = "", progress: bo
     Returns:
         The training record (also written as JSON).
     """
-    if cfg.device == "cpu" and cfg.threads > 0:
-        torch.set_num_threads(cfg.threads)
+    if cfg.device == "cpu":
+        if cfg.threads > 0:
+            torch.set_num_threads(cfg.threads)
+        # Denormal floats appear as the weights settle and slow CPU steps down several times over.
+        torch.set_flush_denormal(True)
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     start = time.perf_counter()
