@@ -25,6 +25,13 @@ def _add_run_options(p: argparse.ArgumentParser, *, device_default: str | None =
     )
     p.add_argument("--profile", action="store_true", help="print the per-stage time of an iteration")
     p.add_argument(
+        "--config",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="set a wbp.Config field after the method's settings, e.g. occlusion_margin=0.03 (repeatable)",
+    )
+    p.add_argument(
         "--seg-weights",
         default=None,
         help="segmentation weights for learned heatmaps (default: the shipped wbp/assets/seg_weights.pt)",

@@ -43,6 +43,13 @@ def add_eval_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
         help="the scenes' simulated heatmaps, or the segmentation network's on the RGB image",
     )
     p.add_argument(
+        "--config",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="set a wbp.Config field of the solver methods, e.g. occlusion_margin=0.03 (repeatable)",
+    )
+    p.add_argument(
         "--seg-weights", default=None, help="network weights for --heatmaps learned (default: shipped)"
     )
     p.add_argument("--width", type=int, default=640, help="image width [px] (default: 640)")
@@ -112,7 +119,6 @@ def run_eval_cmd(args: argparse.Namespace) -> int:
         weights = Path(args.seg_weights) if args.seg_weights else WEIGHTS_PATH
         if not weights.is_file():
             raise WbpError(f"--heatmaps learned: no segmentation weights at {weights} (see `wbp train-seg`)")
-    scenes = benchmark_scenes(cache, u, c, args.quality, args.width, args.height, device, progress)
     settings = EvalSettings(
         particles=args.particles,
         iterations=args.iterations,
@@ -122,7 +128,10 @@ def run_eval_cmd(args: argparse.Namespace) -> int:
         icp_iterations=args.icp_iterations,
         heatmaps=args.heatmaps,
         seg_weights=args.seg_weights,
+        config=tuple(args.config),
     )
+    settings.solver_config("MP+RGB-D")  # a bad --config stops here, before any scene is generated
+    scenes = benchmark_scenes(cache, u, c, args.quality, args.width, args.height, device, progress)
     start = time.perf_counter()
     result = run_eval(
         methods, scenes, device, settings, args.out, progress=progress, devices=devices, ray_address=args.ray

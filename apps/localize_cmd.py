@@ -32,7 +32,7 @@ def _config(args: argparse.Namespace | LocalizeJob, device: str) -> Config:
         base = dataclasses.replace(base, n_particles=args.particles)
     if args.iterations is not None:
         base = dataclasses.replace(base, n_iterations=args.iterations)
-    return method_config(args.method, base)
+    return method_config(args.method, base).with_overrides(args.config)
 
 
 def _device(args: argparse.Namespace) -> str:
@@ -92,6 +92,8 @@ class LocalizeJob:
     """``fill_heatmaps`` mode: "auto" or "learned"."""
     seg_weights: str | None = None
     """Segmentation weights for learned heatmaps; None: the shipped ones."""
+    config: tuple[str, ...] = ()
+    """``--config NAME=VALUE`` overrides of the solver settings."""
 
 
 def localize_job(job: LocalizeJob, device: str) -> dict:
@@ -221,6 +223,7 @@ def run_localize_batch(args: argparse.Namespace) -> int:
             trace=args.trace,
             heatmaps=args.heatmaps,
             seg_weights=args.seg_weights,
+            config=tuple(args.config),
         )
         for s in _batch_scenes(folder)
     ]

@@ -8,6 +8,7 @@ import pytest
 
 from wbp.apps.cli import main
 from wbp.io import read_estimate, read_scene, write_scene
+from wbp.types import Config, WbpError
 
 
 @pytest.fixture(scope="module")
@@ -110,3 +111,41 @@ def test_localize_trace_records_real_solver(scene_dir, tmp_path):
             for c in entities[f"metrics/{obj.name}/{part}/add_m"]:
                 iterations |= set(c.to_record_batch().column("iteration").to_pylist())
     assert iterations == {0, 1, 2, 3}
+
+
+def test_config_overrides_parse_and_refuse():
+    """--config NAME=VALUE parses by field type; unknown names, bad and out-of-range values are refused."""
+    base = Config()
+    cfg = base.with_overrides(["occlusion_margin=0.03", "use_depth=false", "max_rays = 8", "seed=4"])
+    assert (cfg.occlusion_margin, cfg.use_depth, cfg.max_rays, cfg.seed) == (0.03, False, 8, 4)
+    assert base.with_overrides([]) == base and base.occlusion_margin == Config().occlusion_margin
+    for bad, message in [
+        ("occlusion", "expected NAME=VALUE"),
+        ("no_such=1", "Config has no field 'no_such'"),
+        ("use_depth=maybe", "bool value expected"),
+        ("max_rays=1.5", "int value expected"),
+        ("n_particles=0", "n_particles must be >= 1"),
+    ]:
+        with pytest.raises(WbpError, match=message):
+            base.with_overrides([bad])
+
+
+def test_eval_bad_config_stops_before_scenes(tmp_path, capsys):
+    """`wbp eval --config` with an unknown field exits 2 with one line, before generating any scene."""
+    args = ["eval", "--out", str(tmp_path / "o"), "--scenes", "1", "--cache", str(tmp_path / "c")]
+    assert main([*args, "--device", "cpu", "--config", "occlusion_margn=0.03"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "Config has no field 'occlusion_margn'" in err[0]
+    assert not (tmp_path / "c").exists()
+
+
+def test_localize_config_applies_after_method():
+    """`wbp localize --method MP+RGB --config ...` sets the fields after the method's own settings."""
+    from wbp.apps.cli import build_parser
+    from wbp.apps.localize_cmd import _config
+
+    argv = ["localize", "s", "--out", "o", "--method", "MP+RGB", "--config", "use_depth=true"]
+    args = build_parser().parse_args([*argv, "--config", "occlusion_margin=0.04"])
+    cfg = _config(args, "cpu")
+    assert cfg.use_depth and cfg.occlusion_margin == 0.04 and cfg.max_rays == 16  # CPU default kept
+    assert not _config(build_parser().parse_args(argv[:6]), "cpu").use_depth

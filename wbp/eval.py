@@ -103,13 +103,15 @@ class EvalSettings:
     (``wbp.seg.learned_heatmaps`` on each scene's RGB image)."""
     seg_weights: str | None = None
     """Weights of the network for learned heatmaps; None: the shipped ones."""
+    config: tuple[str, ...] = ()
+    """``NAME=VALUE`` solver overrides, applied after the method's settings (``Config.with_overrides``)."""
 
     def solver_config(self, method: str) -> Config:
         """The solver configuration of a solver method under these settings."""
         base = Config(n_particles=self.particles, seed=self.seed, max_rays=self.max_rays)
         if self.iterations is not None:
             base = dataclasses.replace(base, n_iterations=self.iterations)
-        return method_config(method, base)
+        return method_config(method, base).with_overrides(self.config)
 
 
 @dataclasses.dataclass

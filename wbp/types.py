@@ -146,6 +146,42 @@ class Config:
             return self.n_particles
         return max(self.n_particles, int(round(self.alpha * self.n_particles)))
 
+    def with_overrides(self, items: list[str] | tuple[str, ...]) -> Config:
+        """A copy with fields set from ``"name=value"`` strings (the CLI's ``--config``).
+
+        Values parse as the field's type: ``true``/``false`` (or 1/0) for booleans, ints, floats.
+
+        Raises:
+            WbpError: An item is not ``name=value``, names no Config field, or its value does not parse or
+                is out of range.
+        """
+        fields = {f.name: f for f in dataclasses.fields(self)}
+        changes: dict[str, object] = {}
+        for item in items:
+            name, sep, text = str(item).partition("=")
+            name, text = name.strip(), text.strip()
+            if not sep or not name:
+                raise WbpError(f"--config {item!r}: expected NAME=VALUE")
+            if name not in fields:
+                raise WbpError(
+                    f"--config {item!r}: Config has no field {name!r}; fields: {', '.join(fields)}"
+                )
+            kind = type(getattr(self, name))
+            try:
+                if kind is bool:
+                    if text.lower() not in ("true", "false", "1", "0"):
+                        raise ValueError("expected true or false")
+                    value: object = text.lower() in ("true", "1")
+                else:
+                    value = kind(text)
+            except ValueError as e:
+                raise WbpError(f"--config {item!r}: {kind.__name__} value expected ({e})") from None
+            changes[name] = value
+        try:
+            return dataclasses.replace(self, **changes)
+        except ValueError as e:
+            raise WbpError(f"--config: {e}") from None
+
     def aug_fractions(self, iteration: int) -> tuple[float, float, float]:
         """Fractions (unary, pairwise, random) of the augmented particles at an iteration (paper schedule)."""
         pair = min(self.aug_pair_max, self.aug_pair_step * (iteration // max(1, self.aug_pair_every)))
