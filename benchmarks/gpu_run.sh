@@ -3,6 +3,7 @@
 #   export PYTHONPATH=/tmp/site && bash benchmarks/gpu_run.sh core       # tests on cuda:0, demo, benchmarks
 #   export PYTHONPATH=/tmp/site && bash benchmarks/gpu_run.sh eval-seg   # full eval + seg training, together
 #   export PYTHONPATH=/tmp/site && bash benchmarks/gpu_run.sh eval-learned   # the tables on learned heatmaps
+#   export PYTHONPATH=/tmp/site && bash benchmarks/gpu_run.sh ablation       # unary variants, three seeds
 # Installs the checkout into /tmp/site (no index) and packs logs and results into $OUT/<stage>.tgz (a device
 # call returns at most 8 files); the seg weights come back beside it. Unpack here with
 #   tar xzf /work/.device/.../core.tgz -C benchmarks/results/gpu
@@ -50,7 +51,18 @@ eval-learned)
   python3 -P benchmarks/bench_seg.py --weights "${SEG_WEIGHTS:-wbp/assets/seg_weights.pt}" --device cuda \
     --synth-device cuda:0 --workers 8 --scenes 200 --out "$res/seg_iou" 2>&1 | tail -5
   ;;
+ablation)
+  # MP+RGB-D on the full benchmark, three solver seeds, with and without the occlusion-aware unary
+  # (benchmarks/ACCURACY.md: the CPU sample could not separate them).
+  for seed in 0 1 2; do
+    for v in "plain:occlusion_margin=0" "occ3:occlusion_margin=0.03" "occ3u:occlusion_margin=0.03 iou_eps=5"; do
+      name="${v%%:*}"; cfgs=""; for c in ${v#*:}; do cfgs="$cfgs --config $c"; done
+      timeout 170 python3 -P -m wbp.apps.cli eval --out "$res/ablation_${name}_s$seed" --methods MP+RGB-D \
+        --device cuda:0 --cache /tmp/wbp-cache --seed "$seed" --quiet $cfgs 2>&1 | tail -3
+    done
+  done
+  ;;
 *)
-  echo "unknown stage $stage (core | eval-seg | eval-learned)" >&2; exit 2
+  echo "unknown stage $stage (core | eval-seg | eval-learned | ablation)" >&2; exit 2
   ;;
 esac
