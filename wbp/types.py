@@ -74,9 +74,10 @@ class Config:
     """Undetected parts [px]: a part whose heatmap sums to less than this scores IoU = eps / (|M| + eps)
     with eps = iou_eps, 1 where nothing of it is visible, lower the more of it shows (0: the plain IoU, which
     is 0 for every pose of such a part). Parts with more heat keep the plain IoU."""
-    occlusion_margin: float = 0.0
+    occlusion_margin: float = 0.03
     """With depth: a rendered pixel whose observed depth lies more than this [m] in front of the rendered
-    surface is taken as occluded and left out of |M|, |M∩Z| and the depth error (0 turns it off)."""
+    surface is taken as occluded and left out of |M|, |M∩Z| and the depth error (0: the paper's unary,
+    which compares the whole rendered mask; benchmarks/ACCURACY.md has the measurement)."""
     max_rays: int = 32
     """S: about S x S rays fall on the part's projected box per particle (per-particle pixel strides), with at
     most (4 S)^2 cells scanned; a box within S x S pixels, or S = 0, casts every pixel (exact)."""
