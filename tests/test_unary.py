@@ -152,7 +152,8 @@ def test_exact_matches_reference(device, rng, max_rays, use_depth):
     config = Config(max_rays=max_rays, use_depth=use_depth, rgb_weight=0.7, depth_weight=1.3)
     log_unary, stats = compute_unary([warp_mesh(m, device) for m in meshes], poses, heat, depth, K, config)
     ref_log, ref_stats = reference_unary(meshes, poses, heat, depth, K, config)
-    assert ref_stats[..., 0].min() > 10 and (not use_depth or ref_stats[..., 3].sum() > 50)
+    # Most particles are seen (with the occlusion-aware default some may be hidden by the other parts).
+    assert (ref_stats[..., 0] > 10).mean() > 0.5 and (not use_depth or ref_stats[..., 3].sum() > 50)
     np.testing.assert_allclose(stats, ref_stats, rtol=1e-4, atol=1e-6)
     np.testing.assert_allclose(log_unary, ref_log, rtol=1e-4, atol=1e-5)
 
