@@ -162,6 +162,8 @@ def test_peer_unary_matches_wbp(rng, max_rays, occlusion):
     poses = np.repeat(gt[:, None], n, axis=1)
     poses[..., :3, 3] += rng.normal(size=poses[..., :3, 3].shape) * np.linspace(0.0, 0.05, n)[None, :, None]
     heat[-1] = 0.0  # one part undetected (iou_eps applies to it)
+    t = gt[:, :3, 3]  # the last particle of each part 4 cm farther along its ray: behind the observed surface
+    poses[:, -1, :3, 3] = t * (1.0 + 0.04 / np.linalg.norm(t, axis=1, keepdims=True))
     config = Config(max_rays=max_rays, occlusion_margin=occlusion, iou_eps=5.0 if occlusion else 0.0)
     centers = np.array([p.center for p in parts])
     radii = np.array([p.radius for p in parts])

@@ -149,13 +149,27 @@ def test_exact_matches_reference(device, rng, max_rays, use_depth):
     truth = [pose_ahead(rng, K, width, height, (0.3, 0.8)) for _ in meshes]
     depth, heat = observation(rng, meshes, truth, K, width, height)
     poses = np.stack([[truth[s]] + [perturb(rng, truth[s], 0.01, 0.2) for _ in range(3)] for s in range(3)])
-    config = Config(max_rays=max_rays, use_depth=use_depth, rgb_weight=0.7, depth_weight=1.3)
+    # Occlusion off: on smooth surfaces its depth comparison can flip a pixel between float32 and float64
+    # (test_occlusion_and_smoothing_match_reference checks it against a sharp occluder).
+    config = Config(
+        max_rays=max_rays, use_depth=use_depth, rgb_weight=0.7, depth_weight=1.3, occlusion_margin=0
+    )
     log_unary, stats = compute_unary([warp_mesh(m, device) for m in meshes], poses, heat, depth, K, config)
     ref_log, ref_stats = reference_unary(meshes, poses, heat, depth, K, config)
-    # Most particles are seen (with the occlusion-aware default some may be hidden by the other parts).
-    assert (ref_stats[..., 0] > 10).mean() > 0.5 and (not use_depth or ref_stats[..., 3].sum() > 50)
-    np.testing.assert_allclose(stats, ref_stats, rtol=1e-4, atol=1e-6)
-    np.testing.assert_allclose(log_unary, ref_log, rtol=1e-4, atol=1e-5)
+    assert ref_stats[..., 0].min() > 10 and (not use_depth or ref_stats[..., 3].sum() > 50)
+    assert_sums_match(stats, ref_stats, log_unary, ref_log)
+
+
+def assert_sums_match(stats, ref_stats, log_unary, ref_log):
+    """Per-particle sums and log unary equal the reference, except that at most one particle may differ by
+    one grazing ray (a ray through a triangle edge that Warp and trimesh decide differently): |M| by 1 px."""
+    close = np.isclose(stats, ref_stats, rtol=1e-4, atol=1e-6).all(axis=-1)
+    close &= np.isclose(log_unary, ref_log, rtol=1e-4, atol=1e-5)
+    bad = np.argwhere(~close)
+    assert len(bad) <= 1, f"{len(bad)} particles differ: {bad.tolist()}"
+    for s, i in bad:
+        assert abs(stats[s, i, 0] - ref_stats[s, i, 0]) <= 1.0, (stats[s, i], ref_stats[s, i])
+        assert abs(stats[s, i, 1] - ref_stats[s, i, 1]) <= 1.0, (stats[s, i], ref_stats[s, i])
 
 
 def test_capped_iou_close_to_exact(device, rng):
