@@ -29,8 +29,10 @@ from wbp.synth import tool_model
 
 torch.set_num_threads(2)
 
-SHIPPED_MIN_MEAN_IOU = 0.25
-"""Mean IoU (threshold 0.5, parts present) the shipped weights must reach on the fixed test scene."""
+SHIPPED_MIN_MEAN_IOU = 0.35
+"""Mean IoU (threshold 0.5, parts of 20 px or more) the shipped weights must reach on the fixed test scene.
+The shipped CPU-trained weights give 0.47 there (0.31 over 40 held-out scenes, benchmarks/results/seg_iou.md);
+an untrained network gives about 0."""
 
 
 @pytest.mark.parametrize("size", [(120, 160), (75, 97)])
