@@ -13,9 +13,9 @@ with |M| the mask area, |M∩Z| the heat under the mask, and err / overlap the s
 depth and the pixel count over the pixels of M whose heat exceeds ``heat_threshold`` and whose depth is
 observed (> 0). |Z| (``heat_total``) is precomputed once per frame. eps is ``iou_eps`` for a part whose
 |Z| is below ``iou_eps`` (undetected: IoU = eps / (|M| + eps), 1 when nothing of it is visible) and 0 for
-the others. With depth and
-``occlusion_margin`` > 0, M is the visible mask: a rendered pixel whose observed depth is more than the
-margin in front of the rendered surface is occluded there and counts in none of the sums.
+the others. With depth and ``occlusion_margin`` > 0, M is the visible mask: a rendered pixel whose observed
+depth is more than the margin in front of the rendered surface is occluded there and counts in none of the
+sums.
 
 Design:
 
