@@ -1,9 +1,10 @@
 """Per-part IoU of segmentation weights on held-out synthetic scenes (seeds the training never saw).
 
 The test scenes come from base seed ``--seed`` (training uses ``TrainConfig.seed``, 0 by default),
-uncluttered or cluttered by seed parity, with 2-8 tools, rendered at the weights' training frame size. IoU is
-taken at threshold 0.5, with intersections and unions summed over all scenes of a split; the mean runs over
-the part classes present in the split. Writes ``<out>.json`` and ``<out>.md``.
+uncluttered or cluttered by seed parity (``wbp.seg.scene_clutter``), with 2-8 tools, rendered at the
+weights' training frame size. IoU is taken at threshold 0.5, with intersections and unions summed over all
+scenes of a split; the mean runs over the part classes present in the split. Writes ``<out>.json`` and
+``<out>.md``.
 
 Usage: python benchmarks/bench_seg.py [--weights wbp/assets/seg_weights.pt] [--scenes 40] [--seed 1000]
 """
@@ -19,7 +20,7 @@ import time
 import torch
 
 from wbp import quiet_warp
-from wbp.seg import WEIGHTS_PATH, evaluate, load_weights, make_scenes, split_seeds
+from wbp.seg import WEIGHTS_PATH, evaluate, load_weights, make_scenes, scene_clutter, split_seeds
 from wbp.synth import scene_seed
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -54,8 +55,8 @@ def main(argv: list[str] | None = None) -> int:
     data = make_scenes(seeds, w, h, args.synth_device, progress=sys.stderr.isatty(), workers=args.workers)
     splits = {
         "all": data,
-        "uncluttered": data.subset({s for s in data.seeds if s % 2 == 0}),
-        "cluttered": data.subset({s for s in data.seeds if s % 2 == 1}),
+        "uncluttered": data.subset({s for s in data.seeds if scene_clutter(s) == "none"}),
+        "cluttered": data.subset({s for s in data.seeds if scene_clutter(s) == "high"}),
     }
     result = {
         "weights": str(weights.name),

@@ -272,15 +272,18 @@ def scene_targets(visible_masks: dict[str, dict[str, np.ndarray]], shape: tuple[
     return out
 
 
+def scene_clutter(seed: int) -> str:
+    """Clutter level ``make_scenes`` gives the scene of ``seed``: "none" for even seeds, "high" for odd."""
+    return ("none", "high")[int(seed) % 2]
+
+
 def _scene_sample(args: tuple[int, int, int, str]) -> tuple[int, np.ndarray, np.ndarray] | None:
     """One frame: ``(seed, rgb (3, H, W) uint8, targets (C, H, W) bool)``; None if its layout fails."""
     from .synth import SynthConfig, generate_scene
 
     s, width, height, synth_device = args
     rng = np.random.default_rng([int(s), 7])
-    cfg = SynthConfig(
-        width=width, height=height, clutter=("none", "high")[int(s) % 2], n_tools=int(rng.integers(2, 9))
-    )
+    cfg = SynthConfig(width=width, height=height, clutter=scene_clutter(s), n_tools=int(rng.integers(2, 9)))
     try:
         res = generate_scene(int(s), cfg, synth_device)
     except ValueError:
@@ -304,7 +307,7 @@ def make_scenes(
     progress: bool = True,
     workers: int = 0,
 ) -> SegData:
-    """Generate synthetic frames (alternately uncluttered and cluttered, 2-8 tools) and their targets.
+    """Generate synthetic frames (uncluttered or cluttered by ``scene_clutter``, 2-8 tools) and their targets.
 
     Args:
         seeds: Scene seeds; seed s draws its clutter level and tool count from s itself.
@@ -760,7 +763,7 @@ def learned_heatmaps(
         ValueError: An object is not one of the tools the network was trained on, or ``rgb`` is malformed.
     """
     _, classes, _ = load_weights(weights, device)
-    known = {(t, p) for t, p in classes}
+    known = set(classes)
     for name, model in models.items():
         lacking = [p.name for p in model.parts if (model.name, p.name) not in known]
         if lacking:
@@ -788,6 +791,7 @@ __all__ = [
     "normalize_rgb",
     "one_cycle_lr",
     "save_weights",
+    "scene_clutter",
     "scene_targets",
     "seg_classes",
     "seg_loss",
