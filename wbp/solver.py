@@ -25,6 +25,7 @@ from .geometry import matrix_to_pq, pq_to_matrix
 from .kernels.common import advance_seed
 from .messages import JointArrays, launch_joint_state, launch_messages, launch_reweight
 from .model import ObjectModel
+from .object_flip import ObjectFlipBuffers, object_flip
 from .render import build_warp_mesh
 from .resample import (
     AugmentBuffers,
@@ -178,6 +179,9 @@ class Solver:
         self.aug_buffers = AugmentBuffers.allocate(P, n_cap, dev)
         self.joint_log_psi = wp.zeros(max(1, self.joints.n_joints), dtype=float, device=dev)
         self.joint_q = wp.zeros(max(1, self.joints.n_joints), dtype=float, device=dev)
+        self.flip_buffers = None
+        if cfg.use_messages and cfg.object_flip_every > 0:
+            self.flip_buffers = ObjectFlipBuffers.allocate(self.part_object, dev)
 
         # Initialisation (paper): positions from high-heat pixels at their depth, orientations uniform; a part
         # without heat gets poses through a joint from a neighbour with heat.
@@ -285,6 +289,22 @@ class Solver:
         advance_iteration(self.iteration_dev, dev)
         advance_seed_on(self.seed, dev)
 
+    def _flip_due(self, iteration: int) -> bool:
+        """Whether object flips follow iteration ``iteration`` (1-based; every object_flip_every)."""
+        return self.flip_buffers is not None and iteration % self.config.object_flip_every == 0
+
+    def _object_flip(self) -> None:
+        object_flip(
+            self.res.best_pose,
+            self.part_center,
+            self.poses,
+            self.n_keep,
+            self._unary,
+            self.config.object_flip_margin,
+            self.flip_buffers,
+            self.device,
+        )
+
     def _stages(self) -> dict[str, Callable[[], None]]:
         """The stages of one iteration, in order, by their names in ``STAGES``."""
         return {
@@ -311,13 +331,24 @@ class Solver:
         else:
             self._launch_step()
         self.iteration += 1
+        if self._flip_due(self.iteration):  # a few launches every object_flip_every iterations, off the graph
+            self._object_flip()
 
     def step_profiled(self) -> dict[str, float]:
         """One iteration run stage by stage with device timing; returns milliseconds per stage and in total.
 
-        Stages run eagerly (no graph), so on CUDA their sum includes launch gaps that the graph removes.
+        Stages run eagerly (no graph), so on CUDA their sum includes launch gaps that the graph removes. On
+        the iterations followed by object flips, "resample" includes them.
         """
         stages = self._stages()
+        if self._flip_due(self.iteration + 1):
+            resample = stages["resample"]
+
+            def resample_and_flip() -> None:
+                resample()
+                self._object_flip()
+
+            stages["resample"] = resample_and_flip
         out = {}
         dev = wp.get_device(self.device)
         if dev.is_cuda:

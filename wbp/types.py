@@ -103,6 +103,14 @@ class Config:
     """Probability per particle and iteration of a mirror move: a turn by pi about a random part axis
     (0 = the paper's diffusion only)."""
 
+    object_flip_every: int = 10
+    """Every this many iterations, turn each object as a whole by pi where that explains the image better: the
+    candidate turns of its estimate (wbp.kernels.object_flip) are scored by the summed unary of its parts and
+    the best, if it beats the estimate by more than object_flip_margin, is applied to all of the object's
+    particles (0 = off, the paper's; off without messages, i.e. for Parts-PF)."""
+    object_flip_margin: float = 0.0
+    """Summed log phi by which a candidate turn must beat the estimate to be taken."""
+
     # Augmentation (paper: alpha = 1.5, 5% unary, pairwise share +10% every 5 iterations up to 90%).
     alpha: float = 1.5
     """Augmented particle set size as a multiple of N."""
@@ -135,6 +143,8 @@ class Config:
             raise ValueError(f"n_iterations must be >= 0, got {self.n_iterations}")
         if self.alpha < 1.0:
             raise ValueError(f"alpha must be >= 1, got {self.alpha}")
+        if self.object_flip_every < 0:
+            raise ValueError(f"object_flip_every must be >= 0, got {self.object_flip_every}")
         if self.max_rays < 0:
             raise ValueError(f"max_rays must be >= 0, got {self.max_rays}")
         if self.sigma_t <= 0 or self.sigma_r <= 0 or self.depth_sigma <= 0:

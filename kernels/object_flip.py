@@ -1,0 +1,144 @@
+"""Object flip kernels: whole-object turns by pi, tested on the estimate, applied to every particle.
+
+A tool that lies turned over about one of its axes often explains the image almost as well as the right
+pose, and per-part moves cannot reach it: a part turned alone no longer fits its neighbours, so the messages
+kill it before it can prove itself. An object flip turns *every* part of an object by the same rigid motion
+T (pi about an axis through a pivot), which leaves every joint as compatible as it was, so only the unary
+decides. Candidates per object: pi about each of the three axes of part q's frame, with the pivot at part
+q's bounding-sphere centre, at part q's frame origin (where its joint sits for a pliers half) or at the
+object's centre (the mean of its parts' centres, about the root part's axes), for every part q.
+
+Candidate j of an object with n parts (``n_candidates(n) = 1 + 3 (2 n + 1)``): j = 0 is the estimate
+itself; for j >= 1, pivot v = (j - 1) // 3 and axis k = (j - 1) % 3, with v < n the centre of local part
+v, n <= v < 2 n the origin of local part v - n, v = 2 n the object centre.
+
+Layout: ``best_pose`` (n_parts,) is the estimate (maximum-weight particle) of every global part,
+``part_object`` (n_parts,) its object, ``object_start`` / ``object_count`` (n_objects,) the global index of
+each object's first part and its part count; candidate poses are (n_parts, n_cand) with n_cand the largest
+object's candidate count (columns past an object's own count repeat the estimate).
+"""
+
+import warp as wp
+
+
+@wp.func
+def pi_turn(axis: wp.vec3, pivot: wp.vec3) -> wp.transform:
+    """The turn by pi about the unit ``axis`` through ``pivot``: x -> R x + pivot - R pivot."""
+    q = wp.quat_from_axis_angle(axis, wp.pi)
+    return wp.transform(pivot - wp.quat_rotate(q, pivot), q)
+
+
+@wp.func
+def candidate_turn(
+    best_pose: wp.array(dtype=wp.transform),
+    part_center: wp.array(dtype=wp.vec3),
+    start: int,
+    count: int,
+    j: int,
+) -> wp.transform:
+    """The rigid motion of candidate j >= 1 of the object whose parts are start .. start + count - 1."""
+    v = (j - 1) // 3
+    k = (j - 1) - 3 * v
+    e = wp.vec3(0.0)
+    e[k] = 1.0
+    if v < 2 * count:
+        local = v
+        if v >= count:
+            local = v - count
+        x = best_pose[start + local]
+        pivot = wp.transform_get_translation(x)
+        if v < count:
+            pivot = wp.transform_point(x, part_center[start + local])
+        return pi_turn(wp.quat_rotate(wp.transform_get_rotation(x), e), pivot)
+    centre = wp.vec3(0.0)
+    for i in range(count):
+        centre = centre + wp.transform_point(best_pose[start + i], part_center[start + i])
+    centre = centre / float(count)
+    return pi_turn(wp.quat_rotate(wp.transform_get_rotation(best_pose[start]), e), centre)
+
+
+@wp.kernel
+def flip_candidates(
+    # Data in:
+    best_pose: wp.array(dtype=wp.transform),
+    part_center: wp.array(dtype=wp.vec3),
+    part_object: wp.array(dtype=int),
+    object_start: wp.array(dtype=int),
+    object_count: wp.array(dtype=int),
+    # Data out:
+    cand_pose_out: wp.array2d(dtype=wp.transform),
+):
+    """Pose of global part p under candidate j of its object (the estimate where j is 0 or past the object's
+    candidates). Launch (n_parts, n_cand)."""
+    p, j = wp.tid()
+    o = part_object[p]
+    n = object_count[o]
+    x = best_pose[p]
+    if j == 0 or j >= 1 + 3 * (2 * n + 1):
+        cand_pose_out[p, j] = x
+        return
+    t = candidate_turn(best_pose, part_center, object_start[o], n, j)
+    cand_pose_out[p, j] = wp.transform_multiply(t, x)
+
+
+@wp.kernel
+def flip_choose(
+    # Data in:
+    cand_log_unary: wp.array2d(dtype=float),
+    best_pose: wp.array(dtype=wp.transform),
+    part_center: wp.array(dtype=wp.vec3),
+    object_start: wp.array(dtype=int),
+    object_count: wp.array(dtype=int),
+    margin: float,
+    # Data out:
+    flip_out: wp.array(dtype=wp.transform),
+    flip_on_out: wp.array(dtype=int),
+    flip_gain_out: wp.array(dtype=float),
+):
+    """Per object, the candidate with the highest summed log unary over its parts (first on ties); it is
+    taken (flip_on = 1, flip = its motion) only if it beats the estimate by more than ``margin``. The pairwise
+    terms are the same for every candidate (one rigid motion for all parts), so they need no comparing.
+    Launch (n_objects,)."""
+    o = wp.tid()
+    start = object_start[o]
+    n = object_count[o]
+    n_cand = 1 + 3 * (2 * n + 1)
+    base = float(0.0)
+    for i in range(n):
+        base = base + cand_log_unary[start + i, 0]
+    best = base
+    arg = int(0)
+    for j in range(1, n_cand):
+        s = float(0.0)
+        for i in range(n):
+            s = s + cand_log_unary[start + i, j]
+        if s > best:
+            best = s
+            arg = j
+    flip_gain_out[o] = best - base
+    if arg > 0 and best - base > margin:
+        flip_out[o] = candidate_turn(best_pose, part_center, start, n, arg)
+        flip_on_out[o] = 1
+    else:
+        flip_out[o] = wp.transform_identity()
+        flip_on_out[o] = 0
+
+
+@wp.kernel
+def flip_apply(
+    # Data in:
+    part_object: wp.array(dtype=int),
+    flip: wp.array(dtype=wp.transform),
+    flip_on: wp.array(dtype=int),
+    # Data out:
+    poses_out: wp.array2d(dtype=wp.transform),
+):
+    """poses[p, i] <- flip[o] * poses[p, i] for the parts of every object whose flip was taken.
+
+    Launch (n_parts, n_keep)."""
+    p, i = wp.tid()
+    o = part_object[p]
+    if flip_on[o] == 0:
+        return
+    x = wp.transform_multiply(flip[o], poses_out[p, i])
+    poses_out[p, i] = wp.transform(wp.transform_get_translation(x), wp.normalize(wp.transform_get_rotation(x)))

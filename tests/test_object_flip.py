@@ -1,0 +1,186 @@
+"""Tests of the object flips (kernels/object_flip.py through wbp/object_flip.py and the solver)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import warp as wp
+from scipy.spatial.transform import Rotation
+from test_solver import CONFIG, make_frame
+
+from wbp import metrics
+from wbp.kernels import object_flip as flip_k
+from wbp.geometry import matrix_to_pq, pq_to_matrix
+from wbp.object_flip import ObjectFlipBuffers, n_candidates, object_flip
+from wbp.solver import Solver
+
+
+def random_pq(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
+    """Random poses (position, xyzw quaternion) of the given leading shape, float32."""
+    n = int(np.prod(shape))
+    quat = Rotation.random(n, random_state=int(rng.integers(2**31))).as_quat()
+    return np.concatenate([rng.normal(scale=0.3, size=(n, 3)), quat], axis=1).reshape(*shape, 7).astype(np.float32)
+
+
+def reference_turns(best: np.ndarray, centers: np.ndarray, start: int, count: int) -> list[np.ndarray]:
+    """Float64 reference of the candidate motions 1.. of one object (module docstring's order), as 4x4."""
+    X = pq_to_matrix(best.astype(np.float64))
+    world_c = [X[start + i, :3, :3] @ centers[start + i] + X[start + i, :3, 3] for i in range(count)]
+    pivots = [(X[start + i, :3, :3], world_c[i]) for i in range(count)]
+    pivots += [(X[start + i, :3, :3], X[start + i, :3, 3]) for i in range(count)]
+    pivots += [(X[start, :3, :3], np.mean(world_c, axis=0))]
+    out = []
+    for axes, c in pivots:
+        for k in range(3):
+            a = axes[:, k]
+            R = 2.0 * np.outer(a, a) - np.eye(3)  # rotation by pi about the unit axis a
+            T = np.eye(4)
+            T[:3, :3], T[:3, 3] = R, c - R @ c
+            out.append(T)
+    return out
+
+
+def layout(counts: list[int]) -> np.ndarray:
+    return np.repeat(np.arange(len(counts)), counts).astype(np.int32)
+
+
+def assert_same_pose(a: np.ndarray, b: np.ndarray, atol: float = 1e-4) -> None:
+    """Pose arrays (..., 4, 4) agree (rotation and translation)."""
+    np.testing.assert_allclose(a, b, atol=atol)
+
+
+def test_candidates_match_reference(device, rng):
+    """Candidate j of every part is the reference turn j of its object applied to the part's estimate; the
+    estimate itself at j = 0 and past the object's own candidates."""
+    counts = [2, 4, 1]
+    part_object = layout(counts)
+    P = part_object.size
+    best = random_pq(rng, (P,))
+    centers = rng.normal(scale=0.05, size=(P, 3)).astype(np.float32)
+    buf = ObjectFlipBuffers.allocate(part_object, device)
+    wp.launch(
+        flip_k.flip_candidates,
+        dim=buf.cand_pose.shape,
+        inputs=[
+            wp.array(best, dtype=wp.transform, device=device),
+            wp.array(centers, dtype=wp.vec3, device=device),
+            buf.part_object,
+            buf.object_start,
+            buf.object_count,
+        ],
+        outputs=[buf.cand_pose],
+        device=device,
+    )
+    got = pq_to_matrix(buf.cand_pose.numpy().astype(np.float64))
+    assert got.shape[1] == n_candidates(max(counts))
+    Xb = pq_to_matrix(best.astype(np.float64))
+    start = 0
+    for count in counts:
+        turns = reference_turns(best, centers, start, count)
+        for p in range(start, start + count):
+            assert_same_pose(got[p, 0], Xb[p])
+            for j, T in enumerate(turns, start=1):
+                assert_same_pose(got[p, j], T @ Xb[p])
+            for j in range(1 + len(turns), got.shape[1]):
+                assert_same_pose(got[p, j], Xb[p])
+        start += count
+
+
+def test_choose_and_apply_match_reference(device, rng):
+    """Each object takes its candidate of highest summed log unary when it beats the estimate by more than
+    the margin, and that turn (only) moves the first n_keep particles of all of its parts."""
+    counts = [2, 3, 2]
+    part_object = layout(counts)
+    P, n_keep, n_cap = part_object.size, 50, 60
+    best = random_pq(rng, (P,))
+    centers = rng.normal(scale=0.05, size=(P, 3)).astype(np.float32)
+    buf = ObjectFlipBuffers.allocate(part_object, device)
+    C = buf.cand_log_unary.shape[1]
+    lu = rng.normal(size=(P, C)).astype(np.float32)
+    # object 0: a clear winner; object 1: nothing beats the estimate; object 2: a gain below the margin
+    lu[0:2, 5] += 10.0
+    lu[2:5, 0] += 10.0
+    lu[5:7, :] = 0.0
+    lu[5:7, 4] = 0.1
+    margin = 0.5
+    best_dev = wp.array(best, dtype=wp.transform, device=device)
+    centers_dev = wp.array(centers, dtype=wp.vec3, device=device)
+    wp.launch(
+        flip_k.flip_choose,
+        dim=len(counts),
+        inputs=[wp.array(lu, dtype=float, device=device), best_dev, centers_dev, buf.object_start,
+                buf.object_count, margin],
+        outputs=[buf.flip, buf.flip_on, buf.flip_gain],
+        device=device,
+    )
+    particles = random_pq(rng, (P, n_cap))
+    poses = wp.array(particles, dtype=wp.transform, device=device)
+    wp.launch(flip_k.flip_apply, dim=(P, n_keep), inputs=[buf.part_object, buf.flip, buf.flip_on],
+              outputs=[poses], device=device)
+    on, gain = buf.flip_on.numpy(), buf.flip_gain.numpy()
+    start = 0
+    X = pq_to_matrix(particles.astype(np.float64))
+    got = pq_to_matrix(poses.numpy().astype(np.float64))
+    for o, count in enumerate(counts):
+        rows = lu[start : start + count].astype(np.float64).sum(axis=0)[: n_candidates(count)]
+        j = int(np.argmax(rows))
+        np.testing.assert_allclose(gain[o], rows[j] - rows[0], atol=1e-4)
+        take = j > 0 and rows[j] - rows[0] > margin
+        assert on[o] == int(take)
+        T = reference_turns(best, centers, start, count)[j - 1] if take else np.eye(4)
+        for p in range(start, start + count):
+            assert_same_pose(got[p, :n_keep], np.einsum("ij,njk->nik", T, X[p, :n_keep]))
+            assert_same_pose(got[p, n_keep:], X[p, n_keep:])
+        start += count
+    assert on.tolist() == [1, 0, 0]
+
+
+def turned_over(model, gt: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The tool turned by pi about its root part's long (x) axis through the root's bounding-sphere centre."""
+    root = model.parts[model.root]
+    X = gt[root.name]
+    c = X[:3, :3] @ root.center + X[:3, 3]
+    a = X[:3, 0]
+    T = np.eye(4)
+    T[:3, :3] = 2.0 * np.outer(a, a) - np.eye(3)
+    T[:3, 3] = c - T[:3, :3] @ c
+    return {k: T @ v for k, v in gt.items()}
+
+
+def set_particles(solver: Solver, poses: dict[str, np.ndarray], names: list[str]) -> None:
+    """Every particle and the estimate of each part at the given pose."""
+    pq = matrix_to_pq(np.stack([poses[n] for n in names])).astype(np.float32)
+    solver.poses.assign(np.repeat(pq[:, None], solver.n_cap, axis=1))
+    solver.res.best_pose.assign(pq)
+
+
+def test_flip_brings_turned_over_hammer_back(device):
+    """A hammer whose every particle sits turned over about its handle is turned back onto the ground truth
+    by one object flip (ADD 4+ cm -> < 3 mm); a hammer already at the ground truth is left alone."""
+    model, frame, gt, _ = make_frame("hammer", seed=3, device=device)
+    names = [p.name for p in model.parts]
+    solver = Solver([model], frame, CONFIG, device)
+    twin = turned_over(model, gt)
+    assert metrics.object_errors(model, gt, twin)["object"]["add"] > 0.04
+    set_particles(solver, twin, names)
+    solver._object_flip()
+    assert solver.flip_buffers.flip_on.numpy().tolist() == [1]
+    after = pq_to_matrix(solver.poses.numpy()[:, 0].astype(np.float64))
+    err = metrics.object_errors(model, gt, dict(zip(names, after, strict=True)))
+    assert err["object"]["add"] < 0.003, err
+    set_particles(solver, gt, names)
+    solver._object_flip()
+    assert solver.flip_buffers.flip_on.numpy().tolist() == [0]
+    np.testing.assert_allclose(solver.poses.numpy()[:, 0], matrix_to_pq(np.stack([gt[n] for n in names])),
+                               atol=1e-5)
+
+
+def test_flips_run_on_schedule_and_off_for_parts_pf(device):
+    """Flips follow every object_flip_every-th iteration; with 0, or without messages, none are allocated."""
+    model, frame, _, _ = make_frame("hammer", seed=3, device=device)
+    cfg = dataclasses.replace(CONFIG, n_iterations=4, object_flip_every=2)
+    s = Solver([model], frame, cfg, device)
+    assert [s._flip_due(i) for i in range(1, 5)] == [False, True, False, True]
+    assert Solver([model], frame, dataclasses.replace(cfg, object_flip_every=0), device).flip_buffers is None
+    assert Solver([model], frame, dataclasses.replace(cfg, use_messages=False), device).flip_buffers is None

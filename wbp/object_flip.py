@@ -1,0 +1,125 @@
+"""Object flips: whole-object turns by pi that let a tool's belief leave a turned-over mode (kernels in
+``wbp.kernels.object_flip``, which explains the candidates).
+
+Every ``Config.object_flip_every`` iterations the solver scores, for every object, the candidate turns of its
+estimate with the unary and, where one beats the estimate, applies that turn to every particle of every part
+of the object. Allocation happens once (``ObjectFlipBuffers.allocate``); ``object_flip`` only launches, so it
+runs between graph replays without a host round trip.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import numpy as np
+import warp as wp
+
+from .kernels import object_flip as flip_k
+
+__all__ = ["ObjectFlipBuffers", "n_candidates", "object_flip"]
+
+
+def n_candidates(n_parts: int) -> int:
+    """Candidates of an object of n_parts parts, the estimate included: 1 + 3 (2 n + 1)."""
+    return 1 + 3 * (2 * n_parts + 1)
+
+
+@dataclasses.dataclass
+class ObjectFlipBuffers:
+    """The object layout and the scratch arrays of the object flips, allocated once."""
+
+    part_object: wp.array
+    """Object of each global part, (n_parts,) int32."""
+    object_start: wp.array
+    """Global index of each object's first part, (n_objects,) int32."""
+    object_count: wp.array
+    """Parts of each object, (n_objects,) int32."""
+    cand_pose: wp.array2d
+    """Part poses under every candidate of their object, (n_parts, n_cand) transform."""
+    cand_log_unary: wp.array2d
+    """log phi of every candidate pose, (n_parts, n_cand) float32."""
+    cand_stats: wp.array2d
+    """Unary statistics of every candidate pose, (n_parts, n_cand) vec4 (unused, the unary writes them)."""
+    flip: wp.array
+    """Chosen motion of each object at the last call (identity where none was taken), (n_objects,)."""
+    flip_on: wp.array
+    """1 where the object was flipped at the last call, (n_objects,) int32."""
+    flip_gain: wp.array
+    """Best candidate's summed log phi minus the estimate's at the last call, (n_objects,) float32."""
+
+    @classmethod
+    def allocate(cls, part_object: np.ndarray, device: str) -> ObjectFlipBuffers:
+        """Buffers for the objects of ``part_object`` (object index of each global part, objects contiguous).
+
+        Raises:
+            ValueError: The parts of an object are not contiguous in ``part_object``.
+        """
+        part_object = np.asarray(part_object, dtype=np.int32)
+        n_obj = int(part_object.max()) + 1 if part_object.size else 0
+        counts = np.bincount(part_object, minlength=n_obj).astype(np.int32)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int32)
+        if not np.array_equal(part_object, np.repeat(np.arange(n_obj, dtype=np.int32), counts)):
+            raise ValueError("the parts of each object must be contiguous and objects in order")
+        P = part_object.size
+        n_cand = n_candidates(int(counts.max())) if n_obj else 1
+        return cls(
+            part_object=wp.array(part_object, dtype=int, device=device),
+            object_start=wp.array(starts, dtype=int, device=device),
+            object_count=wp.array(counts, dtype=int, device=device),
+            cand_pose=wp.zeros((P, n_cand), dtype=wp.transform, device=device),
+            cand_log_unary=wp.zeros((P, n_cand), dtype=float, device=device),
+            cand_stats=wp.zeros((P, n_cand), dtype=wp.vec4, device=device),
+            flip=wp.zeros(n_obj, dtype=wp.transform, device=device),
+            flip_on=wp.zeros(n_obj, dtype=int, device=device),
+            flip_gain=wp.zeros(n_obj, dtype=float, device=device),
+        )
+
+
+def object_flip(
+    best_pose: wp.array,
+    part_center: wp.array,
+    poses: wp.array2d,
+    n_keep: int,
+    unary: Callable[[wp.array2d, wp.array2d, wp.array2d], None],
+    margin: float,
+    buffers: ObjectFlipBuffers,
+    device: str,
+) -> None:
+    """Score every object's candidate turns of its estimate and apply the winner to its particles.
+
+    Args:
+        best_pose: Estimate of every part (maximum-weight particle), (n_parts,) transform.
+        part_center: Bounding-sphere centre of each part in its frame, (n_parts,) vec3.
+        poses: Particles, (n_parts, n_cap) transform; slots 0..n_keep-1 of a flipped object's parts are
+            turned in place.
+        n_keep: Particles kept per part.
+        unary: ``unary(poses, log_unary_out, stats_out)``, the solver's unary launch on any (n_parts, n)
+            pose array.
+        margin: A candidate is taken only if its summed log phi beats the estimate's by more than this.
+        buffers: Layout and scratch (``ObjectFlipBuffers.allocate``).
+        device: Warp device.
+    """
+    b = buffers
+    wp.launch(
+        flip_k.flip_candidates,
+        dim=b.cand_pose.shape,
+        inputs=[best_pose, part_center, b.part_object, b.object_start, b.object_count],
+        outputs=[b.cand_pose],
+        device=device,
+    )
+    unary(b.cand_pose, b.cand_log_unary, b.cand_stats)
+    wp.launch(
+        flip_k.flip_choose,
+        dim=b.flip.shape[0],
+        inputs=[b.cand_log_unary, best_pose, part_center, b.object_start, b.object_count, float(margin)],
+        outputs=[b.flip, b.flip_on, b.flip_gain],
+        device=device,
+    )
+    wp.launch(
+        flip_k.flip_apply,
+        dim=(poses.shape[0], n_keep),
+        inputs=[b.part_object, b.flip, b.flip_on],
+        outputs=[poses],
+        device=device,
+    )
