@@ -20,15 +20,6 @@ object's candidate count (columns past an object's own count repeat the estimate
 
 import warp as wp
 
-from .common import stage_rng
-
-STAGE_OBJECT_FLIP = wp.constant(15)
-"""Random stage (kernels/common.py stage_rng) of the partial flips."""
-
-FLIP_NONE = wp.constant(0)
-FLIP_ALL = wp.constant(1)
-FLIP_SOME = wp.constant(2)
-
 
 @wp.func
 def pi_turn(axis: wp.vec3, pivot: wp.vec3) -> wp.transform:
@@ -99,18 +90,15 @@ def flip_choose(
     object_start: wp.array(dtype=int),
     object_count: wp.array(dtype=int),
     margin: float,
-    some: int,
     # Data out:
     flip_out: wp.array(dtype=wp.transform),
     flip_on_out: wp.array(dtype=int),
     flip_gain_out: wp.array(dtype=float),
 ):
-    """Per object, the turn of highest summed log unary over its parts (first on ties) and what to do with
-    it: FLIP_ALL if it beats the estimate by more than ``margin`` (every particle is turned), else FLIP_SOME
-    when ``some`` is set (a share of the particles is turned, so that the turned mode can refine itself
-    over the next iterations and win if it is the better one), else FLIP_NONE. ``flip_gain`` is the turn's
-    summed log unary minus the estimate's. The pairwise terms are the same for every candidate (one rigid
-    motion for all parts), so they need no comparing. Launch (n_objects,)."""
+    """Per object, the candidate with the highest summed log unary over its parts (first on ties); it is
+    taken (flip_on = 1, flip = its motion) only if it beats the estimate by more than ``margin``. The pairwise
+    terms are the same for every candidate (one rigid motion for all parts), so they need no comparing.
+    Launch (n_objects,)."""
     o = wp.tid()
     start = object_start[o]
     n = object_count[o]
@@ -118,8 +106,8 @@ def flip_choose(
     base = float(0.0)
     for i in range(n):
         base = base + cand_log_unary[start + i, 0]
-    best = float(-wp.inf)
-    arg = int(1)
+    best = base
+    arg = int(0)
     for j in range(1, n_cand):
         s = float(0.0)
         for i in range(n):
@@ -128,13 +116,12 @@ def flip_choose(
             best = s
             arg = j
     flip_gain_out[o] = best - base
-    flip_out[o] = candidate_turn(best_pose, part_center, start, n, arg)
-    if best - base > margin:
-        flip_on_out[o] = FLIP_ALL
-    elif some != 0:
-        flip_on_out[o] = FLIP_SOME
+    if arg > 0 and best - base > margin:
+        flip_out[o] = candidate_turn(best_pose, part_center, start, n, arg)
+        flip_on_out[o] = 1
     else:
-        flip_on_out[o] = FLIP_NONE
+        flip_out[o] = wp.transform_identity()
+        flip_on_out[o] = 0
 
 
 @wp.kernel
@@ -143,23 +130,15 @@ def flip_apply(
     part_object: wp.array(dtype=int),
     flip: wp.array(dtype=wp.transform),
     flip_on: wp.array(dtype=int),
-    seed: wp.array(dtype=int),
-    share: float,
     # Data out:
     poses_out: wp.array2d(dtype=wp.transform),
 ):
-    """poses[p, i] <- flip[o] * poses[p, i] for every particle of the parts of an object with FLIP_ALL, and
-    for each one with probability ``share`` (independently per particle) with FLIP_SOME.
+    """poses[p, i] <- flip[o] * poses[p, i] for the parts of every object whose flip was taken.
 
     Launch (n_parts, n_keep)."""
     p, i = wp.tid()
     o = part_object[p]
-    on = flip_on[o]
-    if on == FLIP_NONE:
+    if flip_on[o] == 0:
         return
-    if on == FLIP_SOME:
-        state = stage_rng(seed[0], STAGE_OBJECT_FLIP, p * poses_out.shape[1] + i)
-        if wp.randf(state) >= share:
-            return
     x = wp.transform_multiply(flip[o], poses_out[p, i])
     poses_out[p, i] = wp.transform(wp.transform_get_translation(x), wp.normalize(wp.transform_get_rotation(x)))

@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-import pytest
 import warp as wp
 from scipy.spatial.transform import Rotation
 from test_solver import CONFIG, make_frame
@@ -88,14 +87,12 @@ def test_candidates_match_reference(device, rng):
         start += count
 
 
-@pytest.mark.parametrize("share", [0.0, 0.4])
-def test_choose_and_apply_match_reference(device, rng, share):
-    """Each object's best turn (highest summed log unary) moves the first n_keep particles of all of its
-    parts when it beats the estimate by more than the margin; otherwise a random share of them (each
-    particle independently), or none with share 0."""
+def test_choose_and_apply_match_reference(device, rng):
+    """Each object takes its candidate of highest summed log unary when it beats the estimate by more than
+    the margin, and that turn (only) moves the first n_keep particles of all of its parts."""
     counts = [2, 3, 2]
     part_object = layout(counts)
-    P, n_keep, n_cap = part_object.size, 400, 420
+    P, n_keep, n_cap = part_object.size, 50, 60
     best = random_pq(rng, (P,))
     centers = rng.normal(scale=0.05, size=(P, 3)).astype(np.float32)
     buf = ObjectFlipBuffers.allocate(part_object, device)
@@ -107,50 +104,36 @@ def test_choose_and_apply_match_reference(device, rng, share):
     lu[5:7, :] = 0.0
     lu[5:7, 4] = 0.1
     margin = 0.5
+    best_dev = wp.array(best, dtype=wp.transform, device=device)
+    centers_dev = wp.array(centers, dtype=wp.vec3, device=device)
     wp.launch(
         flip_k.flip_choose,
         dim=len(counts),
-        inputs=[
-            wp.array(lu, dtype=float, device=device),
-            wp.array(best, dtype=wp.transform, device=device),
-            wp.array(centers, dtype=wp.vec3, device=device),
-            buf.object_start,
-            buf.object_count,
-            margin,
-            int(share > 0),
-        ],
+        inputs=[wp.array(lu, dtype=float, device=device), best_dev, centers_dev, buf.object_start,
+                buf.object_count, margin],
         outputs=[buf.flip, buf.flip_on, buf.flip_gain],
         device=device,
     )
     particles = random_pq(rng, (P, n_cap))
     poses = wp.array(particles, dtype=wp.transform, device=device)
-    seed = wp.array([int(rng.integers(1 << 20))], dtype=int, device=device)
-    wp.launch(
-        flip_k.flip_apply,
-        dim=(P, n_keep),
-        inputs=[buf.part_object, buf.flip, buf.flip_on, seed, share],
-        outputs=[poses],
-        device=device,
-    )
+    wp.launch(flip_k.flip_apply, dim=(P, n_keep), inputs=[buf.part_object, buf.flip, buf.flip_on],
+              outputs=[poses], device=device)
     on, gain = buf.flip_on.numpy(), buf.flip_gain.numpy()
-    assert on.tolist() == ([1, 2, 2] if share > 0 else [1, 0, 0])
+    start = 0
     X = pq_to_matrix(particles.astype(np.float64))
     got = pq_to_matrix(poses.numpy().astype(np.float64))
-    start = 0
     for o, count in enumerate(counts):
         rows = lu[start : start + count].astype(np.float64).sum(axis=0)[: n_candidates(count)]
-        j = 1 + int(np.argmax(rows[1:]))
+        j = int(np.argmax(rows))
         np.testing.assert_allclose(gain[o], rows[j] - rows[0], atol=1e-4)
-        T = reference_turns(best, centers, start, count)[j - 1]
+        take = j > 0 and rows[j] - rows[0] > margin
+        assert on[o] == int(take)
+        T = reference_turns(best, centers, start, count)[j - 1] if take else np.eye(4)
         for p in range(start, start + count):
-            turned = np.einsum("ij,njk->nik", T, X[p, :n_keep])
-            is_turned = np.all(np.abs(got[p, :n_keep] - turned) < 1e-4, axis=(1, 2))
-            is_kept = np.all(np.abs(got[p, :n_keep] - X[p, :n_keep]) < 1e-6, axis=(1, 2))
-            assert np.all(is_turned | is_kept)
-            want = 1.0 if on[o] == 1 else (share if on[o] == 2 else 0.0)
-            assert abs(is_turned.mean() - want) < 0.08, (o, is_turned.mean(), want)
+            assert_same_pose(got[p, :n_keep], np.einsum("ij,njk->nik", T, X[p, :n_keep]))
             assert_same_pose(got[p, n_keep:], X[p, n_keep:])
         start += count
+    assert on.tolist() == [1, 0, 0]
 
 
 def turned_over(model, gt: dict[str, np.ndarray]) -> dict[str, np.ndarray]:

@@ -42,10 +42,9 @@ class ObjectFlipBuffers:
     cand_stats: wp.array2d
     """Unary statistics of every candidate pose, (n_parts, n_cand) vec4 (unused, the unary writes them)."""
     flip: wp.array
-    """Best candidate turn of each object at the last call, (n_objects,) transform."""
+    """Chosen motion of each object at the last call (identity where none was taken), (n_objects,)."""
     flip_on: wp.array
-    """What the last call did with it, (n_objects,) int32: 0 nothing, 1 turned every particle (it beat the
-    estimate), 2 turned a share of them."""
+    """1 where the object was flipped at the last call, (n_objects,) int32."""
     flip_gain: wp.array
     """Best candidate's summed log phi minus the estimate's at the last call, (n_objects,) float32."""
 
@@ -84,13 +83,10 @@ def object_flip(
     n_keep: int,
     unary: Callable[[wp.array2d, wp.array2d, wp.array2d], None],
     margin: float,
-    share: float,
-    seed: wp.array,
     buffers: ObjectFlipBuffers,
     device: str,
 ) -> None:
-    """Score every object's candidate turns of its estimate and apply the best to its particles: to all of
-    them where it beats the estimate, else to a random ``share`` of them.
+    """Score every object's candidate turns of its estimate and apply the winner to its particles.
 
     Args:
         best_pose: Estimate of every part (maximum-weight particle), (n_parts,) transform.
@@ -100,10 +96,7 @@ def object_flip(
         n_keep: Particles kept per part.
         unary: ``unary(poses, log_unary_out, stats_out)``, the solver's unary launch on any (n_parts, n)
             pose array.
-        margin: A turn goes to every particle only if its summed log phi beats the estimate's by more than
-            this.
-        share: Else, each particle of the object is turned with this probability (0: none).
-        seed: Device seed (1,) int32 of the partial turns.
+        margin: A candidate is taken only if its summed log phi beats the estimate's by more than this.
         buffers: Layout and scratch (``ObjectFlipBuffers.allocate``).
         device: Warp device.
     """
@@ -119,22 +112,14 @@ def object_flip(
     wp.launch(
         flip_k.flip_choose,
         dim=b.flip.shape[0],
-        inputs=[
-            b.cand_log_unary,
-            best_pose,
-            part_center,
-            b.object_start,
-            b.object_count,
-            float(margin),
-            int(share > 0.0),
-        ],
+        inputs=[b.cand_log_unary, best_pose, part_center, b.object_start, b.object_count, float(margin)],
         outputs=[b.flip, b.flip_on, b.flip_gain],
         device=device,
     )
     wp.launch(
         flip_k.flip_apply,
         dim=(poses.shape[0], n_keep),
-        inputs=[b.part_object, b.flip, b.flip_on, seed, float(share)],
+        inputs=[b.part_object, b.flip, b.flip_on],
         outputs=[poses],
         device=device,
     )

@@ -301,8 +301,6 @@ class Solver:
             self.n_keep,
             self._unary,
             self.config.object_flip_margin,
-            self.config.object_flip_share,
-            self.seed,
             self.flip_buffers,
             self.device,
         )

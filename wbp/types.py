@@ -36,10 +36,9 @@ class SceneError(WbpError):
 class Config:
     """Every number of the method; defaults are the paper's (MP+RGB-D, 300 particles, 100 iterations).
 
-    Five defaults go beyond the paper, chosen on measured accuracy (benchmarks/ACCURACY.md):
-    ``init_oversample`` = 10, ``flip_prob`` = 0.02, ``depth_sigma`` = 2 cm, ``occlusion_margin`` = 3 cm and
-    ``object_flip_every`` = 10. ``init_oversample=1, flip_prob=0, occlusion_margin=0, object_flip_every=0``
-    with ``depth_sigma=0.01`` gives the paper's method exactly.
+    Three defaults go beyond the paper, chosen on measured accuracy (benchmarks/ACCURACY.md):
+    ``init_oversample`` = 10, ``flip_prob`` = 0.02 and ``depth_sigma`` = 2 cm. ``init_oversample=1,
+    flip_prob=0`` gives the paper's initialisation and diffusion exactly.
     """
 
     # Particles and iterations.
@@ -110,10 +109,7 @@ class Config:
     the best, if it beats the estimate by more than object_flip_margin, is applied to all of the object's
     particles (0 = off, the paper's; off without messages, i.e. for Parts-PF)."""
     object_flip_margin: float = 0.0
-    """Summed log phi by which a candidate turn must beat the estimate to be applied to every particle."""
-    object_flip_share: float = 0.0
-    """Where the best turn does not beat the estimate, the share of the object's particles it turns anyway,
-    so the turned mode can refine itself and win later (0: none)."""
+    """Summed log phi by which a candidate turn must beat the estimate to be taken."""
 
     # Augmentation (paper: alpha = 1.5, 5% unary, pairwise share +10% every 5 iterations up to 90%).
     alpha: float = 1.5
