@@ -40,9 +40,8 @@ def make_frame(tool: str, seed: int, device: str):
 CONFIG = Config(n_particles=100, n_iterations=40, max_rays=16, seed=3)
 
 
-# The hammer is left out on purpose: turned over about its handle it renders the same silhouette and depth,
-# so ADD (not ADD-S) of a correct solve can be ~4 cm. The boxcutter and the pliers have no such symmetry.
-@pytest.mark.parametrize("tool", ["boxcutter", "longnose_pliers"])
+# The hammer of seed 7 ends turned over about its handle (ADD 4.4 cm) without the object flips.
+@pytest.mark.parametrize("tool", ["boxcutter", "longnose_pliers", "hammer"])
 def test_localizes_two_part_tool(tool, device):
     """MP+RGB-D localises a two-part tool in a clean uncluttered frame to ADD < 2 cm, joint value included."""
     model, frame, gt, q = make_frame(tool, seed=7, device=device)

@@ -36,9 +36,10 @@ class SceneError(WbpError):
 class Config:
     """Every number of the method; defaults are the paper's (MP+RGB-D, 300 particles, 100 iterations).
 
-    Three defaults go beyond the paper, chosen on measured accuracy (benchmarks/ACCURACY.md):
-    ``init_oversample`` = 10, ``flip_prob`` = 0.02 and ``depth_sigma`` = 2 cm. ``init_oversample=1,
-    flip_prob=0`` gives the paper's initialisation and diffusion exactly.
+    Five defaults go beyond the paper, chosen on measured accuracy (benchmarks/ACCURACY.md):
+    ``init_oversample`` = 10, ``flip_prob`` = 0.02, ``depth_sigma`` = 2 cm, ``occlusion_margin`` = 3 cm and
+    ``object_flip_every`` = 10. ``init_oversample=1, flip_prob=0, occlusion_margin=0, object_flip_every=0``
+    with ``depth_sigma=0.01`` gives the paper's method exactly.
     """
 
     # Particles and iterations.
