@@ -3,7 +3,7 @@
 #   export PYTHONPATH=/tmp/site && bash benchmarks/gpu_run.sh core       # tests on cuda:0, demo, benchmarks
 #   export PYTHONPATH=/tmp/site && bash benchmarks/gpu_run.sh eval-seg   # full eval + seg training, together
 #   export PYTHONPATH=/tmp/site && bash benchmarks/gpu_run.sh eval-learned   # the tables on learned heatmaps
-#   export PYTHONPATH=/tmp/site && bash benchmarks/gpu_run.sh ablation       # unary variants, three seeds
+#   export PYTHONPATH=/tmp/site && bash benchmarks/gpu_run.sh ablation       # unary and flip variants, three seeds
 # Installs the checkout into /tmp/site (no index) and packs logs and results into $OUT/<stage>.tgz (a device
 # call returns at most 8 files); the seg weights come back beside it. Unpack here with
 #   tar xzf /work/.device/.../core.tgz -C benchmarks/results/gpu
@@ -21,7 +21,7 @@ case "$stage" in
 core)
   WBP_TEST_DEVICES=cuda:0 timeout 200 python3 -P -m pytest -q -p no:cacheprovider tests/test_render.py \
     tests/test_unary.py tests/test_pairwise.py tests/test_messages.py tests/test_resample.py tests/test_augment.py \
-    tests/test_solver.py 2>&1 | tee "$res/pytest_cuda.log" | tail -25
+    tests/test_solver.py tests/test_object_flip.py 2>&1 | tee "$res/pytest_cuda.log" | tail -25
   timeout 60 python3 -P -m wbp.apps.cli demo --device cuda:0 --profile --no-trace --json "$res/demo.json" 2>&1 \
     | tee "$res/demo.log"
   timeout 170 python3 -P benchmarks/bench_iteration.py --device cuda:0 --budget 40 --merge --no-plot 2>&1 \
@@ -52,10 +52,10 @@ eval-learned)
     --synth-device cuda:0 --workers 8 --scenes 200 --out "$res/seg_iou" 2>&1 | tail -5
   ;;
 ablation)
-  # MP+RGB-D on the full benchmark, three solver seeds, with and without the occlusion-aware unary
-  # (benchmarks/ACCURACY.md: the CPU sample could not separate them).
+  # MP+RGB-D on the full benchmark, three solver seeds: the paper's unary, the occlusion-aware unary, and
+  # the default (occlusion-aware + object flips) (benchmarks/ACCURACY.md has the CPU measurements).
   for seed in 0 1 2; do
-    for v in "plain:occlusion_margin=0" "occ3:occlusion_margin=0.03" "occ3u:occlusion_margin=0.03 iou_eps=5"; do
+    for v in "plain:occlusion_margin=0 object_flip_every=0" "occ3:object_flip_every=0" "default:object_flip_every=10"; do
       name="${v%%:*}"; cfgs=""; for c in ${v#*:}; do cfgs="$cfgs --config $c"; done
       timeout 170 python3 -P -m wbp.apps.cli eval --out "$res/ablation_${name}_s$seed" --methods MP+RGB-D \
         --device cuda:0 --cache /tmp/wbp-cache --seed "$seed" --quiet $cfgs 2>&1 | tail -3

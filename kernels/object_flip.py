@@ -20,6 +20,11 @@ object's candidate count (columns past an object's own count repeat the estimate
 
 import warp as wp
 
+from .common import perturb_quat, stage_rng
+
+STAGE_OBJECT_FLIP = wp.constant(15)
+"""Random stage (kernels/common.py stage_rng) of the jittered candidates."""
+
 
 @wp.func
 def pi_turn(axis: wp.vec3, pivot: wp.vec3) -> wp.transform:
@@ -50,11 +55,44 @@ def candidate_turn(
         if v < count:
             pivot = wp.transform_point(x, part_center[start + local])
         return pi_turn(wp.quat_rotate(wp.transform_get_rotation(x), e), pivot)
+    centre = object_centre(best_pose, part_center, start, count)
+    return pi_turn(wp.quat_rotate(wp.transform_get_rotation(best_pose[start]), e), centre)
+
+
+@wp.func
+def object_centre(best_pose: wp.array(dtype=wp.transform), part_center: wp.array(dtype=wp.vec3), start: int,
+                  count: int) -> wp.vec3:
+    """Mean of the bounding-sphere centres of the object's parts at their estimates (camera frame)."""
     centre = wp.vec3(0.0)
     for i in range(count):
         centre = centre + wp.transform_point(best_pose[start + i], part_center[start + i])
-    centre = centre / float(count)
-    return pi_turn(wp.quat_rotate(wp.transform_get_rotation(best_pose[start]), e), centre)
+    return centre / float(count)
+
+
+@wp.func
+def candidate_motion(
+    best_pose: wp.array(dtype=wp.transform),
+    part_center: wp.array(dtype=wp.vec3),
+    start: int,
+    count: int,
+    j: int,
+    jitter: int,
+    seed: int,
+    o: int,
+    sigma_pos: float,
+    sigma_rot: float,
+) -> wp.transform:
+    """Motion of candidate j >= 1: turn (j - 1) // jitter + 1, composed for (j - 1) % jitter > 0 with a
+    random rigid motion about the turned object's centre (seeded by seed, object and j)."""
+    t = candidate_turn(best_pose, part_center, start, count, (j - 1) // jitter + 1)
+    if (j - 1) % jitter == 0:
+        return t
+    state = stage_rng(seed, STAGE_OBJECT_FLIP, o * 4096 + j)
+    dq, state = perturb_quat(wp.quat_identity(), sigma_rot, state)
+    dt = wp.vec3(wp.randn(state), wp.randn(state), wp.randn(state)) * sigma_pos
+    c = wp.transform_point(t, object_centre(best_pose, part_center, start, count))
+    d = wp.transform(c - wp.quat_rotate(dq, c) + dt, dq)
+    return wp.transform_multiply(d, t)
 
 
 @wp.kernel
@@ -65,6 +103,10 @@ def flip_candidates(
     part_object: wp.array(dtype=int),
     object_start: wp.array(dtype=int),
     object_count: wp.array(dtype=int),
+    jitter: int,
+    seed: wp.array(dtype=int),
+    sigma_pos: float,
+    sigma_rot: float,
     # Data out:
     cand_pose_out: wp.array2d(dtype=wp.transform),
 ):
@@ -74,10 +116,10 @@ def flip_candidates(
     o = part_object[p]
     n = object_count[o]
     x = best_pose[p]
-    if j == 0 or j >= 1 + 3 * (2 * n + 1):
+    if j == 0 or j >= 1 + jitter * 3 * (2 * n + 1):
         cand_pose_out[p, j] = x
         return
-    t = candidate_turn(best_pose, part_center, object_start[o], n, j)
+    t = candidate_motion(best_pose, part_center, object_start[o], n, j, jitter, seed[0], o, sigma_pos, sigma_rot)
     cand_pose_out[p, j] = wp.transform_multiply(t, x)
 
 
@@ -90,6 +132,10 @@ def flip_choose(
     object_start: wp.array(dtype=int),
     object_count: wp.array(dtype=int),
     margin: float,
+    jitter: int,
+    seed: wp.array(dtype=int),
+    sigma_pos: float,
+    sigma_rot: float,
     # Data out:
     flip_out: wp.array(dtype=wp.transform),
     flip_on_out: wp.array(dtype=int),
@@ -102,7 +148,7 @@ def flip_choose(
     o = wp.tid()
     start = object_start[o]
     n = object_count[o]
-    n_cand = 1 + 3 * (2 * n + 1)
+    n_cand = 1 + jitter * 3 * (2 * n + 1)
     base = float(0.0)
     for i in range(n):
         base = base + cand_log_unary[start + i, 0]
@@ -117,7 +163,8 @@ def flip_choose(
             arg = j
     flip_gain_out[o] = best - base
     if arg > 0 and best - base > margin:
-        flip_out[o] = candidate_turn(best_pose, part_center, start, n, arg)
+        flip_out[o] = candidate_motion(best_pose, part_center, start, n, arg, jitter, seed[0], o, sigma_pos,
+                                       sigma_rot)
         flip_on_out[o] = 1
     else:
         flip_out[o] = wp.transform_identity()

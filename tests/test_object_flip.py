@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import pytest
 import warp as wp
 from scipy.spatial.transform import Rotation
 from test_solver import CONFIG, make_frame
@@ -50,15 +51,8 @@ def assert_same_pose(a: np.ndarray, b: np.ndarray, atol: float = 1e-4) -> None:
     np.testing.assert_allclose(a, b, atol=atol)
 
 
-def test_candidates_match_reference(device, rng):
-    """Candidate j of every part is the reference turn j of its object applied to the part's estimate; the
-    estimate itself at j = 0 and past the object's own candidates."""
-    counts = [2, 4, 1]
-    part_object = layout(counts)
-    P = part_object.size
-    best = random_pq(rng, (P,))
-    centers = rng.normal(scale=0.05, size=(P, 3)).astype(np.float32)
-    buf = ObjectFlipBuffers.allocate(part_object, device)
+def launch_candidates(buf, best, centers, jitter, seed, device, sigma_pos=0.01, sigma_rot=0.15):
+    """Run flip_candidates; returns the candidate poses as (n_parts, n_cand, 4, 4) float64."""
     wp.launch(
         flip_k.flip_candidates,
         dim=buf.cand_pose.shape,
@@ -68,67 +62,116 @@ def test_candidates_match_reference(device, rng):
             buf.part_object,
             buf.object_start,
             buf.object_count,
+            jitter,
+            seed,
+            sigma_pos,
+            sigma_rot,
         ],
         outputs=[buf.cand_pose],
         device=device,
     )
-    got = pq_to_matrix(buf.cand_pose.numpy().astype(np.float64))
-    assert got.shape[1] == n_candidates(max(counts))
+    return pq_to_matrix(buf.cand_pose.numpy().astype(np.float64))
+
+
+@pytest.mark.parametrize("jitter", [1, 4])
+def test_candidates_match_reference(device, rng, jitter):
+    """Candidate slots hold, per part, the estimate (slot 0 and past the object's own candidates), each
+    reference turn applied to the estimate (first copy of every turn) and, for the other copies, that turn
+    composed with one small rigid motion shared by all parts of the object (joints stay as they were)."""
+    counts = [2, 4, 1]
+    part_object = layout(counts)
+    P = part_object.size
+    best = random_pq(rng, (P,))
+    centers = rng.normal(scale=0.05, size=(P, 3)).astype(np.float32)
+    buf = ObjectFlipBuffers.allocate(part_object, device, jitter)
+    seed = wp.array([int(rng.integers(1 << 20))], dtype=int, device=device)
+    got = launch_candidates(buf, best, centers, jitter, seed, device)
+    assert got.shape[1] == n_candidates(max(counts), jitter)
     Xb = pq_to_matrix(best.astype(np.float64))
     start = 0
     for count in counts:
         turns = reference_turns(best, centers, start, count)
+        n_own = 1 + jitter * len(turns)
         for p in range(start, start + count):
             assert_same_pose(got[p, 0], Xb[p])
-            for j, T in enumerate(turns, start=1):
-                assert_same_pose(got[p, j], T @ Xb[p])
-            for j in range(1 + len(turns), got.shape[1]):
+            for j in range(n_own, got.shape[1]):
                 assert_same_pose(got[p, j], Xb[p])
+        for t, T in enumerate(turns):
+            for m in range(jitter):
+                j = 1 + t * jitter + m
+                motions = [got[p, j] @ np.linalg.inv(Xb[p]) for p in range(start, start + count)]
+                for M in motions[1:]:
+                    assert_same_pose(M, motions[0])
+                D = motions[0] @ np.linalg.inv(T)  # the jitter, in the camera frame
+                angle = np.linalg.norm(Rotation.from_matrix(D[:3, :3]).as_rotvec())
+                if m == 0:
+                    assert_same_pose(motions[0], T)
+                else:
+                    assert 1e-4 < angle < 1.0
         start += count
 
 
 def test_choose_and_apply_match_reference(device, rng):
     """Each object takes its candidate of highest summed log unary when it beats the estimate by more than
-    the margin, and that turn (only) moves the first n_keep particles of all of its parts."""
+    the margin; that candidate's motion (jittered copies included) moves the first n_keep particles of all
+    of its parts and nothing else."""
     counts = [2, 3, 2]
+    jitter = 3
     part_object = layout(counts)
     P, n_keep, n_cap = part_object.size, 50, 60
     best = random_pq(rng, (P,))
     centers = rng.normal(scale=0.05, size=(P, 3)).astype(np.float32)
-    buf = ObjectFlipBuffers.allocate(part_object, device)
-    C = buf.cand_log_unary.shape[1]
+    buf = ObjectFlipBuffers.allocate(part_object, device, jitter)
+    seed = wp.array([int(rng.integers(1 << 20))], dtype=int, device=device)
+    cand = launch_candidates(buf, best, centers, jitter, seed, device)
+    C = cand.shape[1]
     lu = rng.normal(size=(P, C)).astype(np.float32)
-    # object 0: a clear winner; object 1: nothing beats the estimate; object 2: a gain below the margin
+    # object 0: a clear winner (a jittered copy); object 1: nothing beats the estimate; object 2: a gain
+    # below the margin
     lu[0:2, 5] += 10.0
     lu[2:5, 0] += 10.0
     lu[5:7, :] = 0.0
     lu[5:7, 4] = 0.1
     margin = 0.5
-    best_dev = wp.array(best, dtype=wp.transform, device=device)
-    centers_dev = wp.array(centers, dtype=wp.vec3, device=device)
     wp.launch(
         flip_k.flip_choose,
         dim=len(counts),
-        inputs=[wp.array(lu, dtype=float, device=device), best_dev, centers_dev, buf.object_start,
-                buf.object_count, margin],
+        inputs=[
+            wp.array(lu, dtype=float, device=device),
+            wp.array(best, dtype=wp.transform, device=device),
+            wp.array(centers, dtype=wp.vec3, device=device),
+            buf.object_start,
+            buf.object_count,
+            margin,
+            jitter,
+            seed,
+            0.01,
+            0.15,
+        ],
         outputs=[buf.flip, buf.flip_on, buf.flip_gain],
         device=device,
     )
     particles = random_pq(rng, (P, n_cap))
     poses = wp.array(particles, dtype=wp.transform, device=device)
-    wp.launch(flip_k.flip_apply, dim=(P, n_keep), inputs=[buf.part_object, buf.flip, buf.flip_on],
-              outputs=[poses], device=device)
+    wp.launch(
+        flip_k.flip_apply,
+        dim=(P, n_keep),
+        inputs=[buf.part_object, buf.flip, buf.flip_on],
+        outputs=[poses],
+        device=device,
+    )
     on, gain = buf.flip_on.numpy(), buf.flip_gain.numpy()
-    start = 0
     X = pq_to_matrix(particles.astype(np.float64))
+    Xb = pq_to_matrix(best.astype(np.float64))
     got = pq_to_matrix(poses.numpy().astype(np.float64))
+    start = 0
     for o, count in enumerate(counts):
-        rows = lu[start : start + count].astype(np.float64).sum(axis=0)[: n_candidates(count)]
+        rows = lu[start : start + count].astype(np.float64).sum(axis=0)[: n_candidates(count, jitter)]
         j = int(np.argmax(rows))
         np.testing.assert_allclose(gain[o], rows[j] - rows[0], atol=1e-4)
         take = j > 0 and rows[j] - rows[0] > margin
         assert on[o] == int(take)
-        T = reference_turns(best, centers, start, count)[j - 1] if take else np.eye(4)
+        T = cand[start, j] @ np.linalg.inv(Xb[start]) if take else np.eye(4)
         for p in range(start, start + count):
             assert_same_pose(got[p, :n_keep], np.einsum("ij,njk->nik", T, X[p, :n_keep]))
             assert_same_pose(got[p, n_keep:], X[p, n_keep:])
@@ -160,7 +203,7 @@ def test_flip_brings_turned_over_hammer_back(device):
     by one object flip (ADD 4+ cm -> < 3 mm); a hammer already at the ground truth is left alone."""
     model, frame, gt, _ = make_frame("hammer", seed=3, device=device)
     names = [p.name for p in model.parts]
-    solver = Solver([model], frame, CONFIG, device)
+    solver = Solver([model], frame, dataclasses.replace(CONFIG, object_flip_jitter=1), device)
     twin = turned_over(model, gt)
     assert metrics.object_errors(model, gt, twin)["object"]["add"] > 0.04
     set_particles(solver, twin, names)

@@ -20,9 +20,9 @@ from .kernels import object_flip as flip_k
 __all__ = ["ObjectFlipBuffers", "n_candidates", "object_flip"]
 
 
-def n_candidates(n_parts: int) -> int:
-    """Candidates of an object of n_parts parts, the estimate included: 1 + 3 (2 n + 1)."""
-    return 1 + 3 * (2 * n_parts + 1)
+def n_candidates(n_parts: int, jitter: int = 1) -> int:
+    """Candidates of an object of n_parts parts, the estimate included: 1 + jitter 3 (2 n + 1)."""
+    return 1 + jitter * 3 * (2 * n_parts + 1)
 
 
 @dataclasses.dataclass
@@ -48,8 +48,11 @@ class ObjectFlipBuffers:
     flip_gain: wp.array
     """Best candidate's summed log phi minus the estimate's at the last call, (n_objects,) float32."""
 
+    jitter: int = 1
+    """Copies of each turn (the first exact, the others jittered)."""
+
     @classmethod
-    def allocate(cls, part_object: np.ndarray, device: str) -> ObjectFlipBuffers:
+    def allocate(cls, part_object: np.ndarray, device: str, jitter: int = 1) -> ObjectFlipBuffers:
         """Buffers for the objects of ``part_object`` (object index of each global part, objects contiguous).
 
         Raises:
@@ -62,7 +65,7 @@ class ObjectFlipBuffers:
         if not np.array_equal(part_object, np.repeat(np.arange(n_obj, dtype=np.int32), counts)):
             raise ValueError("the parts of each object must be contiguous and objects in order")
         P = part_object.size
-        n_cand = n_candidates(int(counts.max())) if n_obj else 1
+        n_cand = n_candidates(int(counts.max()), jitter) if n_obj else 1
         return cls(
             part_object=wp.array(part_object, dtype=int, device=device),
             object_start=wp.array(starts, dtype=int, device=device),
@@ -73,6 +76,7 @@ class ObjectFlipBuffers:
             flip=wp.zeros(n_obj, dtype=wp.transform, device=device),
             flip_on=wp.zeros(n_obj, dtype=int, device=device),
             flip_gain=wp.zeros(n_obj, dtype=float, device=device),
+            jitter=int(jitter),
         )
 
 
@@ -85,6 +89,9 @@ def object_flip(
     margin: float,
     buffers: ObjectFlipBuffers,
     device: str,
+    seed: wp.array | None = None,
+    sigma_pos: float = 0.0,
+    sigma_rot: float = 0.0,
 ) -> None:
     """Score every object's candidate turns of its estimate and apply the winner to its particles.
 
@@ -101,10 +108,13 @@ def object_flip(
         device: Warp device.
     """
     b = buffers
+    if seed is None:
+        seed = wp.zeros(1, dtype=int, device=device)
+    jit = [b.jitter, seed, float(sigma_pos), float(sigma_rot)]
     wp.launch(
         flip_k.flip_candidates,
         dim=b.cand_pose.shape,
-        inputs=[best_pose, part_center, b.part_object, b.object_start, b.object_count],
+        inputs=[best_pose, part_center, b.part_object, b.object_start, b.object_count, *jit],
         outputs=[b.cand_pose],
         device=device,
     )
@@ -112,7 +122,7 @@ def object_flip(
     wp.launch(
         flip_k.flip_choose,
         dim=b.flip.shape[0],
-        inputs=[b.cand_log_unary, best_pose, part_center, b.object_start, b.object_count, float(margin)],
+        inputs=[b.cand_log_unary, best_pose, part_center, b.object_start, b.object_count, float(margin), *jit],
         outputs=[b.flip, b.flip_on, b.flip_gain],
         device=device,
     )

@@ -181,7 +181,7 @@ class Solver:
         self.joint_q = wp.zeros(max(1, self.joints.n_joints), dtype=float, device=dev)
         self.flip_buffers = None
         if cfg.use_messages and cfg.object_flip_every > 0:
-            self.flip_buffers = ObjectFlipBuffers.allocate(self.part_object, dev)
+            self.flip_buffers = ObjectFlipBuffers.allocate(self.part_object, dev, cfg.object_flip_jitter)
 
         # Initialisation (paper): positions from high-heat pixels at their depth, orientations uniform; a part
         # without heat gets poses through a joint from a neighbour with heat.
@@ -294,6 +294,7 @@ class Solver:
         return self.flip_buffers is not None and iteration % self.config.object_flip_every == 0
 
     def _object_flip(self) -> None:
+        cfg = self.config
         object_flip(
             self.res.best_pose,
             self.part_center,
@@ -303,6 +304,9 @@ class Solver:
             self.config.object_flip_margin,
             self.flip_buffers,
             self.device,
+            self.seed,
+            cfg.object_flip_jitter_pos,
+            cfg.object_flip_jitter_rot,
         )
 
     def _stages(self) -> dict[str, Callable[[], None]]:

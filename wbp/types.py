@@ -111,6 +111,12 @@ class Config:
     particles (0 = off, the paper's; off without messages, i.e. for Parts-PF)."""
     object_flip_margin: float = 0.0
     """Summed log phi by which a candidate turn must beat the estimate to be taken."""
+    object_flip_jitter: int = 8
+    """Copies of each candidate turn scored: the exact turn and jitter - 1 randomly perturbed ones."""
+    object_flip_jitter_pos: float = 0.01
+    """Position std [m] of the perturbation of the jittered copies."""
+    object_flip_jitter_rot: float = 0.15
+    """Rotation std [rad] of the perturbation of the jittered copies (about the turned object's centre)."""
 
     # Augmentation (paper: alpha = 1.5, 5% unary, pairwise share +10% every 5 iterations up to 90%).
     alpha: float = 1.5

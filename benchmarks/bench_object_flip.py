@@ -1,0 +1,97 @@
+"""Cost of the object flips (``Config.object_flip_every``) next to one full iteration.
+
+The flips run after every object_flip_every-th iteration, so ``bench_iteration.py``'s medians do not show
+them. For each object ("clamp", "scene8", 640x480, as in bench_iteration) and jitter, this times one call of
+``Solver._object_flip`` and one full step (medians over --repeats, after warm-up; CUDA events on CUDA,
+synchronised perf_counter on the CPU) and reports the amortised share: flip_ms / (every * step_ms).
+
+Rows go to benchmarks/results/object_flip.json (other devices' rows kept): {"device", "object",
+"n_particles", "jitter", "candidates", "flip_ms", "step_ms", "every", "amortised_pct"}.
+
+Usage: python benchmarks/bench_object_flip.py [--device cpu|cuda:0] [--particles 300] [--jitter 1,8]
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import statistics
+import sys
+import time
+
+import warp as wp
+
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+
+from bench_iteration import build_scene  # noqa: E402
+
+from wbp import quiet_warp  # noqa: E402
+from wbp.benchutil import device_name, merge_rows  # noqa: E402
+from wbp.solver import Solver  # noqa: E402
+from wbp.types import Config  # noqa: E402
+
+RESULTS = pathlib.Path(__file__).resolve().parent / "results" / "object_flip.json"
+
+
+def timed_ms(fn, device: str, repeats: int) -> float:
+    """Median wall time [ms] of fn() over repeats (device synchronised; CUDA events on CUDA)."""
+    dev = wp.get_device(device)
+    out = []
+    for _ in range(repeats):
+        if dev.is_cuda:
+            a, b = wp.Event(dev, enable_timing=True), wp.Event(dev, enable_timing=True)
+            wp.record_event(a)
+            fn()
+            wp.record_event(b)
+            wp.synchronize_event(b)
+            out.append(wp.get_event_elapsed_time(a, b))
+        else:
+            t0 = time.perf_counter()
+            fn()
+            wp.synchronize_device(dev)
+            out.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(out)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--objects", default="clamp,scene8")
+    ap.add_argument("--particles", type=int, default=300)
+    ap.add_argument("--jitter", default="1,8")
+    ap.add_argument("--repeats", type=int, default=10)
+    ap.add_argument("--width", type=int, default=640)
+    ap.add_argument("--height", type=int, default=480)
+    ap.add_argument("--out", default=str(RESULTS))
+    args = ap.parse_args()
+    quiet_warp()
+    dev = str(wp.get_device(args.device))
+    rows = []
+    for obj in args.objects.split(","):
+        models, frame, names = build_scene(obj, args.width, args.height, seed=0, device=dev)
+        for jitter in [int(j) for j in args.jitter.split(",")]:
+            cfg = Config(n_particles=args.particles, object_flip_jitter=jitter)
+            solver = Solver(models, frame, cfg, dev, object_names=names)
+            for _ in range(3):
+                solver.step()
+            solver._object_flip()
+            step_ms = timed_ms(solver.step, dev, args.repeats)
+            flip_ms = timed_ms(solver._object_flip, dev, args.repeats)
+            row = {
+                "device": device_name(dev),
+                "object": obj,
+                "n_particles": args.particles,
+                "jitter": jitter,
+                "candidates": int(solver.flip_buffers.cand_pose.shape[1]),
+                "flip_ms": round(flip_ms, 3),
+                "step_ms": round(step_ms, 3),
+                "every": cfg.object_flip_every,
+                "amortised_pct": round(100.0 * flip_ms / (cfg.object_flip_every * step_ms), 2),
+            }
+            rows.append(row)
+            print(" ".join(f"{k}={v}" for k, v in row.items()), flush=True)
+    merge_rows(args.out, rows)
+
+
+if __name__ == "__main__":
+    main()
