@@ -45,8 +45,9 @@ def pose_scores(solver: Solver, poses: np.ndarray) -> tuple[np.ndarray, np.ndarr
     psi = wp.zeros(max(1, solver.joints.n_joints), dtype=float, device=dev)
     q = wp.zeros_like(psi)
     if solver.joints.n_joints:
-        launch_joint_state(solver.joints, wp.array(pq, dtype=wp.transform, device=dev), cfg.sigma_t,
-                           cfg.sigma_r, psi, q, dev)
+        launch_joint_state(
+            solver.joints, wp.array(pq, dtype=wp.transform, device=dev), cfg.sigma_t, cfg.sigma_r, psi, q, dev
+        )
     return lu.numpy()[:, 0], st.numpy()[:, 0], psi.numpy()[: solver.joints.n_joints]
 
 
@@ -67,14 +68,22 @@ def main() -> None:
     ap.add_argument("--out", default=None, help="write the rows here (JSON)")
     args = ap.parse_args()
     quiet_warp()
-    scenes = benchmark_scenes(args.cache, args.first + args.uncluttered, args.first + args.cluttered,
-                              width=args.width, height=args.height, device=args.device, progress=False)
+    scenes = benchmark_scenes(
+        args.cache,
+        args.first + args.uncluttered,
+        args.first + args.cluttered,
+        width=args.width,
+        height=args.height,
+        device=args.device,
+        progress=False,
+    )
     scenes = [s for s in scenes if int(s.name.split("_")[1]) >= args.first]
     rows = []
     t_start = time.perf_counter()
     for seed in args.seeds:
-        settings = EvalSettings(particles=args.particles, iterations=args.iterations, seed=seed,
-                                config=tuple(args.config))
+        settings = EvalSettings(
+            particles=args.particles, iterations=args.iterations, seed=seed, config=tuple(args.config)
+        )
         cfg = settings.solver_config(args.method)
         for bs in scenes:
             scene, models = bs.load()
@@ -92,24 +101,34 @@ def main() -> None:
                 ps, js = slice(p0, p0 + len(m.parts)), slice(j0, j0 + len(m.joints))
                 err = object_errors(m, scene.gt[n], est[n].parts)
                 heat = scene.frame.heatmaps.get(n, {})
-                rows.append({
-                    "scene": bs.name, "seed": seed, "object": n, "class": m.name,
-                    "add_cm": 100 * err["object"]["add"], "adds_cm": 100 * err["object"]["add_s"],
-                    "score_est": float(lu_e[ps].sum() + psi_e[js].sum()),
-                    "score_gt": float(lu_g[ps].sum() + psi_g[js].sum()),
-                    "parts": {
-                        p.name: {
-                            "add_cm": 100 * err["parts"][p.name]["add"],
-                            "visible": meta["visible_fraction"][n][p.name],
-                            "heat": float(np.sum(heat[p.name])) if p.name in heat else 0.0,
-                            "log_phi_est": float(lu_e[p0 + i]), "log_phi_gt": float(lu_g[p0 + i]),
-                            "mask_est": float(st_e[p0 + i][0]), "mask_gt": float(st_g[p0 + i][0]),
-                        }
-                        for i, p in enumerate(m.parts)
-                    },
-                    "log_psi_est": psi_e[js].tolist(), "log_psi_gt": psi_g[js].tolist(),
-                    "pose_est": est_poses[ps].tolist(), "pose_gt": gt_poses[ps].tolist(),
-                })
+                rows.append(
+                    {
+                        "scene": bs.name,
+                        "seed": seed,
+                        "object": n,
+                        "class": m.name,
+                        "add_cm": 100 * err["object"]["add"],
+                        "adds_cm": 100 * err["object"]["add_s"],
+                        "score_est": float(lu_e[ps].sum() + psi_e[js].sum()),
+                        "score_gt": float(lu_g[ps].sum() + psi_g[js].sum()),
+                        "parts": {
+                            p.name: {
+                                "add_cm": 100 * err["parts"][p.name]["add"],
+                                "visible": meta["visible_fraction"][n][p.name],
+                                "heat": float(np.sum(heat[p.name])) if p.name in heat else 0.0,
+                                "log_phi_est": float(lu_e[p0 + i]),
+                                "log_phi_gt": float(lu_g[p0 + i]),
+                                "mask_est": float(st_e[p0 + i][0]),
+                                "mask_gt": float(st_g[p0 + i][0]),
+                            }
+                            for i, p in enumerate(m.parts)
+                        },
+                        "log_psi_est": psi_e[js].tolist(),
+                        "log_psi_gt": psi_g[js].tolist(),
+                        "pose_est": est_poses[ps].tolist(),
+                        "pose_gt": gt_poses[ps].tolist(),
+                    }
+                )
                 p0 += len(m.parts)
                 j0 += len(m.joints)
             print(f"seed {seed} {bs.name}: done ({time.perf_counter() - t_start:.0f} s)", flush=True)
@@ -119,7 +138,7 @@ def main() -> None:
 
 
 def kind(row: dict) -> str:
-    """"pass", "symmetric" (ADD-S < 1 cm), "search" or "likelihood" for one instance."""
+    """ "pass", "symmetric" (ADD-S < 1 cm), "search" or "likelihood" for one instance."""
     if row["add_cm"] < 4.0:
         return "pass"
     if row["adds_cm"] < 1.0:
@@ -133,13 +152,17 @@ def summarise(rows: list[dict]) -> None:
         by[r["class"]][kind(r)] += 1
         by["all"][kind(r)] += 1
     add = np.array([r["add_cm"] for r in rows])
-    print(f"\n{len(rows)} instances, ADD mean {add.mean():.2f} cm, median {np.median(add):.2f}, "
-          f"< 4 cm {np.mean(add < 4):.3f}")
+    print(
+        f"\n{len(rows)} instances, ADD mean {add.mean():.2f} cm, median {np.median(add):.2f}, "
+        f"< 4 cm {np.mean(add < 4):.3f}"
+    )
     print(f"{'class':<18} {'n':>4} {'pass':>5} {'sym':>5} {'search':>7} {'lik':>5}")
     for c in sorted(by, key=lambda c: (c == "all", c)):
         k = by[c]
-        print(f"{c:<18} {sum(k.values()):>4} {k['pass']:>5} {k['symmetric']:>5} {k['search']:>7} "
-              f"{k['likelihood']:>5}")
+        print(
+            f"{c:<18} {sum(k.values()):>4} {k['pass']:>5} {k['symmetric']:>5} {k['search']:>7} "
+            f"{k['likelihood']:>5}"
+        )
     print("\nfailures (ADD >= 4 cm):")
     for r in rows:
         if r["add_cm"] >= 4.0:
@@ -148,8 +171,10 @@ def summarise(rows: list[dict]) -> None:
                 f"phi {v['log_phi_est']:.2f}/{v['log_phi_gt']:.2f}"
                 for p, v in r["parts"].items()
             )
-            print(f"  {r['scene']} s{r['seed']} {r['object']:<17} {kind(r):<10} ADD {r['add_cm']:.1f} "
-                  f"score est/gt {r['score_est']:.2f}/{r['score_gt']:.2f} | {parts}")
+            print(
+                f"  {r['scene']} s{r['seed']} {r['object']:<17} {kind(r):<10} ADD {r['add_cm']:.1f} "
+                f"score est/gt {r['score_est']:.2f}/{r['score_gt']:.2f} | {parts}"
+            )
 
 
 if __name__ == "__main__":

@@ -8,9 +8,15 @@ decides. Candidates per object: pi about each of the three axes of part q's fram
 q's bounding-sphere centre, at part q's frame origin (where its joint sits for a pliers half) or at the
 object's centre (the mean of its parts' centres, about the root part's axes), for every part q.
 
-Candidate j of an object with n parts (``n_candidates(n) = 1 + 3 (2 n + 1)``): j = 0 is the estimate
-itself; for j >= 1, pivot v = (j - 1) // 3 and axis k = (j - 1) % 3, with v < n the centre of local part
-v, n <= v < 2 n the origin of local part v - n, v = 2 n the object centre.
+Each turn comes in ``jitter`` copies: the exact turn, then the turn followed by a random small rigid motion
+about the turned object's centre (std sigma_pos, sigma_rot; drawn from the device seed, the object and the
+candidate index, so the choosing kernel rebuilds the same motion). A wrong mode is rarely an exact turn of the
+right pose; the jittered copies let one of them land close enough to win.
+
+Candidate j of an object with n parts (``n_candidates(n, jitter) = 1 + jitter 3 (2 n + 1)``): j = 0 is the
+estimate itself; for j >= 1, turn t = (j - 1) // jitter + 1 (copy (j - 1) % jitter, 0 the exact one) with
+pivot v = (t - 1) // 3 and axis k = (t - 1) % 3: v < n the centre of local part v, n <= v < 2 n the origin
+of local part v - n, v = 2 n the object centre.
 
 Layout: ``best_pose`` (n_parts,) is the estimate (maximum-weight particle) of every global part,
 ``part_object`` (n_parts,) its object, ``object_start`` / ``object_count`` (n_objects,) the global index of
@@ -60,8 +66,9 @@ def candidate_turn(
 
 
 @wp.func
-def object_centre(best_pose: wp.array(dtype=wp.transform), part_center: wp.array(dtype=wp.vec3), start: int,
-                  count: int) -> wp.vec3:
+def object_centre(
+    best_pose: wp.array(dtype=wp.transform), part_center: wp.array(dtype=wp.vec3), start: int, count: int
+) -> wp.vec3:
     """Mean of the bounding-sphere centres of the object's parts at their estimates (camera frame)."""
     centre = wp.vec3(0.0)
     for i in range(count):
@@ -119,7 +126,9 @@ def flip_candidates(
     if j == 0 or j >= 1 + jitter * 3 * (2 * n + 1):
         cand_pose_out[p, j] = x
         return
-    t = candidate_motion(best_pose, part_center, object_start[o], n, j, jitter, seed[0], o, sigma_pos, sigma_rot)
+    t = candidate_motion(
+        best_pose, part_center, object_start[o], n, j, jitter, seed[0], o, sigma_pos, sigma_rot
+    )
     cand_pose_out[p, j] = wp.transform_multiply(t, x)
 
 
@@ -163,8 +172,9 @@ def flip_choose(
             arg = j
     flip_gain_out[o] = best - base
     if arg > 0 and best - base > margin:
-        flip_out[o] = candidate_motion(best_pose, part_center, start, n, arg, jitter, seed[0], o, sigma_pos,
-                                       sigma_rot)
+        flip_out[o] = candidate_motion(
+            best_pose, part_center, start, n, arg, jitter, seed[0], o, sigma_pos, sigma_rot
+        )
         flip_on_out[o] = 1
     else:
         flip_out[o] = wp.transform_identity()
@@ -188,4 +198,6 @@ def flip_apply(
     if flip_on[o] == 0:
         return
     x = wp.transform_multiply(flip[o], poses_out[p, i])
-    poses_out[p, i] = wp.transform(wp.transform_get_translation(x), wp.normalize(wp.transform_get_rotation(x)))
+    poses_out[p, i] = wp.transform(
+        wp.transform_get_translation(x), wp.normalize(wp.transform_get_rotation(x))
+    )

@@ -11,9 +11,9 @@ from scipy.spatial.transform import Rotation
 from test_solver import CONFIG, make_frame
 
 from wbp import metrics
-from wbp.kernels import object_flip as flip_k
 from wbp.geometry import matrix_to_pq, pq_to_matrix
-from wbp.object_flip import ObjectFlipBuffers, n_candidates, object_flip
+from wbp.kernels import object_flip as flip_k
+from wbp.object_flip import ObjectFlipBuffers, n_candidates
 from wbp.solver import Solver
 
 
@@ -21,7 +21,11 @@ def random_pq(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
     """Random poses (position, xyzw quaternion) of the given leading shape, float32."""
     n = int(np.prod(shape))
     quat = Rotation.random(n, random_state=int(rng.integers(2**31))).as_quat()
-    return np.concatenate([rng.normal(scale=0.3, size=(n, 3)), quat], axis=1).reshape(*shape, 7).astype(np.float32)
+    return (
+        np.concatenate([rng.normal(scale=0.3, size=(n, 3)), quat], axis=1)
+        .reshape(*shape, 7)
+        .astype(np.float32)
+    )
 
 
 def reference_turns(best: np.ndarray, centers: np.ndarray, start: int, count: int) -> list[np.ndarray]:
@@ -215,8 +219,9 @@ def test_flip_brings_turned_over_hammer_back(device):
     set_particles(solver, gt, names)
     solver._object_flip()
     assert solver.flip_buffers.flip_on.numpy().tolist() == [0]
-    np.testing.assert_allclose(solver.poses.numpy()[:, 0], matrix_to_pq(np.stack([gt[n] for n in names])),
-                               atol=1e-5)
+    np.testing.assert_allclose(
+        solver.poses.numpy()[:, 0], matrix_to_pq(np.stack([gt[n] for n in names])), atol=1e-5
+    )
 
 
 def test_flips_run_on_schedule_and_off_for_parts_pf(device):

@@ -87,11 +87,11 @@ def object_flip(
     n_keep: int,
     unary: Callable[[wp.array2d, wp.array2d, wp.array2d], None],
     margin: float,
+    seed: wp.array,
+    sigma_pos: float,
+    sigma_rot: float,
     buffers: ObjectFlipBuffers,
     device: str,
-    seed: wp.array | None = None,
-    sigma_pos: float = 0.0,
-    sigma_rot: float = 0.0,
 ) -> None:
     """Score every object's candidate turns of its estimate and apply the winner to its particles.
 
@@ -104,12 +104,13 @@ def object_flip(
         unary: ``unary(poses, log_unary_out, stats_out)``, the solver's unary launch on any (n_parts, n)
             pose array.
         margin: A candidate is taken only if its summed log phi beats the estimate's by more than this.
+        seed: Device seed (1,) int32 of the jittered copies (the solver's; the same within one call).
+        sigma_pos: Position std [m] of the jitter (``Config.object_flip_jitter_pos``).
+        sigma_rot: Rotation std [rad] of the jitter (``Config.object_flip_jitter_rot``).
         buffers: Layout and scratch (``ObjectFlipBuffers.allocate``).
         device: Warp device.
     """
     b = buffers
-    if seed is None:
-        seed = wp.zeros(1, dtype=int, device=device)
     jit = [b.jitter, seed, float(sigma_pos), float(sigma_rot)]
     wp.launch(
         flip_k.flip_candidates,
@@ -122,7 +123,15 @@ def object_flip(
     wp.launch(
         flip_k.flip_choose,
         dim=b.flip.shape[0],
-        inputs=[b.cand_log_unary, best_pose, part_center, b.object_start, b.object_count, float(margin), *jit],
+        inputs=[
+            b.cand_log_unary,
+            best_pose,
+            part_center,
+            b.object_start,
+            b.object_count,
+            float(margin),
+            *jit,
+        ],
         outputs=[b.flip, b.flip_on, b.flip_gain],
         device=device,
     )

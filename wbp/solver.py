@@ -301,12 +301,12 @@ class Solver:
             self.poses,
             self.n_keep,
             self._unary,
-            self.config.object_flip_margin,
-            self.flip_buffers,
-            self.device,
+            cfg.object_flip_margin,
             self.seed,
             cfg.object_flip_jitter_pos,
             cfg.object_flip_jitter_rot,
+            self.flip_buffers,
+            self.device,
         )
 
     def _stages(self) -> dict[str, Callable[[], None]]:
