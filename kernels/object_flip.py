@@ -150,10 +150,11 @@ def flip_choose(
     flip_on_out: wp.array(dtype=int),
     flip_gain_out: wp.array(dtype=float),
 ):
-    """Per object, the candidate with the highest summed log unary over its parts (first on ties); it is
-    taken (flip_on = 1, flip = its motion) only if it beats the estimate by more than ``margin``. The pairwise
-    terms are the same for every candidate (one rigid motion for all parts), so they need no comparing.
-    Launch (n_objects,)."""
+    """Per object, the turn (j >= 1) with the highest summed log unary over its parts (first on ties); it is
+    taken (flip_on = 1, flip = its motion) only if it beats the estimate by more than ``margin`` (a negative
+    margin takes turns that score a little worse). ``flip_gain`` is its score minus the estimate's. The
+    pairwise terms are the same for every candidate (one rigid motion for all parts), so they need no
+    comparing. Launch (n_objects,)."""
     o = wp.tid()
     start = object_start[o]
     n = object_count[o]
@@ -161,8 +162,8 @@ def flip_choose(
     base = float(0.0)
     for i in range(n):
         base = base + cand_log_unary[start + i, 0]
-    best = base
-    arg = int(0)
+    best = float(-wp.inf)
+    arg = int(1)
     for j in range(1, n_cand):
         s = float(0.0)
         for i in range(n):
@@ -171,7 +172,7 @@ def flip_choose(
             best = s
             arg = j
     flip_gain_out[o] = best - base
-    if arg > 0 and best - base > margin:
+    if best - base > margin:
         flip_out[o] = candidate_motion(
             best_pose, part_center, start, n, arg, jitter, seed[0], o, sigma_pos, sigma_rot
         )

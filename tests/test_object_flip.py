@@ -171,9 +171,9 @@ def test_choose_and_apply_match_reference(device, rng):
     start = 0
     for o, count in enumerate(counts):
         rows = lu[start : start + count].astype(np.float64).sum(axis=0)[: n_candidates(count, jitter)]
-        j = int(np.argmax(rows))
+        j = 1 + int(np.argmax(rows[1:]))
         np.testing.assert_allclose(gain[o], rows[j] - rows[0], atol=1e-4)
-        take = j > 0 and rows[j] - rows[0] > margin
+        take = rows[j] - rows[0] > margin
         assert on[o] == int(take)
         T = cand[start, j] @ np.linalg.inv(Xb[start]) if take else np.eye(4)
         for p in range(start, start + count):

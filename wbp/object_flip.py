@@ -42,11 +42,11 @@ class ObjectFlipBuffers:
     cand_stats: wp.array2d
     """Unary statistics of every candidate pose, (n_parts, n_cand) vec4 (unused, the unary writes them)."""
     flip: wp.array
-    """Chosen motion of each object at the last call (identity where none was taken), (n_objects,)."""
+    """Motion applied to each object at the last call (identity where none was taken), (n_objects,)."""
     flip_on: wp.array
     """1 where the object was flipped at the last call, (n_objects,) int32."""
     flip_gain: wp.array
-    """Best candidate's summed log phi minus the estimate's at the last call, (n_objects,) float32."""
+    """Best turn's summed log phi minus the estimate's at the last call, (n_objects,) float32."""
 
     jitter: int = 1
     """Copies of each turn (the first exact, the others jittered)."""

@@ -110,7 +110,8 @@ class Config:
     the best, if it beats the estimate by more than object_flip_margin, is applied to all of the object's
     particles (0 = off, the paper's; off without messages, i.e. for Parts-PF)."""
     object_flip_margin: float = 0.0
-    """Summed log phi by which a candidate turn must beat the estimate to be taken."""
+    """Summed log phi by which the best candidate turn must beat the estimate to be taken (negative: turns
+    that score up to that much worse are taken too)."""
     object_flip_jitter: int = 8
     """Copies of each candidate turn scored: the exact turn and jitter - 1 randomly perturbed ones."""
     object_flip_jitter_pos: float = 0.01
