@@ -30,6 +30,8 @@ from .common import perturb_quat, stage_rng
 
 STAGE_OBJECT_FLIP = wp.constant(15)
 """Random stage (kernels/common.py stage_rng) of the jittered candidates."""
+STAGE_OBJECT_REFINE = wp.constant(16)
+"""Random stage of the refinement samples (the seed argument differs per round)."""
 
 
 @wp.func
@@ -149,6 +151,7 @@ def flip_choose(
     flip_out: wp.array(dtype=wp.transform),
     flip_on_out: wp.array(dtype=int),
     flip_gain_out: wp.array(dtype=float),
+    flip_base_out: wp.array(dtype=float),
 ):
     """Per object, the turn (j >= 1) with the highest summed log unary over its parts (first on ties); it is
     taken (flip_on = 1, flip = its motion) only if it beats the estimate by more than ``margin`` (a negative
@@ -172,14 +175,89 @@ def flip_choose(
             best = s
             arg = j
     flip_gain_out[o] = best - base
+    flip_base_out[o] = base
+    flip_out[o] = candidate_motion(best_pose, part_center, start, n, arg, jitter, seed[0], o, sigma_pos, sigma_rot)
     if best - base > margin:
-        flip_out[o] = candidate_motion(
-            best_pose, part_center, start, n, arg, jitter, seed[0], o, sigma_pos, sigma_rot
-        )
         flip_on_out[o] = 1
     else:
-        flip_out[o] = wp.transform_identity()
         flip_on_out[o] = 0
+
+
+@wp.func
+def refine_motion(
+    flip: wp.transform, centre: wp.vec3, seed: int, o: int, m: int, sigma_pos: float, sigma_rot: float
+) -> wp.transform:
+    """Sample m of a refinement round: ``flip`` followed by a random rigid motion about the turned centre."""
+    state = stage_rng(seed, STAGE_OBJECT_REFINE, o * 4096 + m)
+    dq, state = perturb_quat(wp.quat_identity(), sigma_rot, state)
+    dt = wp.vec3(wp.randn(state), wp.randn(state), wp.randn(state)) * sigma_pos
+    c = wp.transform_point(flip, centre)
+    return wp.transform_multiply(wp.transform(c - wp.quat_rotate(dq, c) + dt, dq), flip)
+
+
+@wp.kernel
+def refine_candidates(
+    # Data in:
+    best_pose: wp.array(dtype=wp.transform),
+    part_center: wp.array(dtype=wp.vec3),
+    part_object: wp.array(dtype=int),
+    object_start: wp.array(dtype=int),
+    object_count: wp.array(dtype=int),
+    flip: wp.array(dtype=wp.transform),
+    seed: int,
+    sigma_pos: float,
+    sigma_rot: float,
+    # Data out:
+    ref_pose_out: wp.array2d(dtype=wp.transform),
+):
+    """Pose of part p under refinement sample m of its object's current best turn. Launch (n_parts, M)."""
+    p, m = wp.tid()
+    o = part_object[p]
+    c = object_centre(best_pose, part_center, object_start[o], object_count[o])
+    t = refine_motion(flip[o], c, seed, o, m, sigma_pos, sigma_rot)
+    ref_pose_out[p, m] = wp.transform_multiply(t, best_pose[p])
+
+
+@wp.kernel
+def refine_choose(
+    # Data in:
+    ref_log_unary: wp.array2d(dtype=float),
+    best_pose: wp.array(dtype=wp.transform),
+    part_center: wp.array(dtype=wp.vec3),
+    object_start: wp.array(dtype=int),
+    object_count: wp.array(dtype=int),
+    flip_base: wp.array(dtype=float),
+    margin: float,
+    seed: int,
+    sigma_pos: float,
+    sigma_rot: float,
+    # Data in and out:
+    flip: wp.array(dtype=wp.transform),
+    flip_on: wp.array(dtype=int),
+    flip_gain: wp.array(dtype=float),
+):
+    """Keep the best refinement sample of each object if it scores above its current best turn; then
+    flip_on = 1 where the (refined) turn beats the estimate by more than ``margin``. Launch (n_objects,)."""
+    o = wp.tid()
+    start = object_start[o]
+    n = object_count[o]
+    best = flip_base[o] + flip_gain[o]
+    arg = int(-1)
+    for m in range(ref_log_unary.shape[1]):
+        s = float(0.0)
+        for i in range(n):
+            s = s + ref_log_unary[start + i, m]
+        if s > best:
+            best = s
+            arg = m
+    if arg >= 0:
+        c = object_centre(best_pose, part_center, start, n)
+        flip[o] = refine_motion(flip[o], c, seed, o, arg, sigma_pos, sigma_rot)
+        flip_gain[o] = best - flip_base[o]
+    if flip_gain[o] > margin:
+        flip_on[o] = 1
+    else:
+        flip_on[o] = 0
 
 
 @wp.kernel

@@ -152,7 +152,7 @@ def test_choose_and_apply_match_reference(device, rng):
             0.01,
             0.15,
         ],
-        outputs=[buf.flip, buf.flip_on, buf.flip_gain],
+        outputs=[buf.flip, buf.flip_on, buf.flip_gain, buf.flip_base],
         device=device,
     )
     particles = random_pq(rng, (P, n_cap))

@@ -48,11 +48,21 @@ class ObjectFlipBuffers:
     flip_gain: wp.array
     """Best turn's summed log phi minus the estimate's at the last call, (n_objects,) float32."""
 
+    flip_base: wp.array
+    """The estimate's summed log phi at the last call, (n_objects,) float32."""
+    ref_pose: wp.array2d
+    """Part poses under the refinement samples, (n_parts, M) transform."""
+    ref_log_unary: wp.array2d
+    """log phi of the refinement samples, (n_parts, M) float32."""
+    ref_stats: wp.array2d
+    """Unary statistics of the refinement samples, (n_parts, M) vec4 (unused)."""
     jitter: int = 1
     """Copies of each turn (the first exact, the others jittered)."""
 
     @classmethod
-    def allocate(cls, part_object: np.ndarray, device: str, jitter: int = 1) -> ObjectFlipBuffers:
+    def allocate(
+        cls, part_object: np.ndarray, device: str, jitter: int = 1, refine_samples: int = 1
+    ) -> ObjectFlipBuffers:
         """Buffers for the objects of ``part_object`` (object index of each global part, objects contiguous).
 
         Raises:
@@ -76,6 +86,10 @@ class ObjectFlipBuffers:
             flip=wp.zeros(n_obj, dtype=wp.transform, device=device),
             flip_on=wp.zeros(n_obj, dtype=int, device=device),
             flip_gain=wp.zeros(n_obj, dtype=float, device=device),
+            flip_base=wp.zeros(n_obj, dtype=float, device=device),
+            ref_pose=wp.zeros((P, refine_samples), dtype=wp.transform, device=device),
+            ref_log_unary=wp.zeros((P, refine_samples), dtype=float, device=device),
+            ref_stats=wp.zeros((P, refine_samples), dtype=wp.vec4, device=device),
             jitter=int(jitter),
         )
 
@@ -92,6 +106,7 @@ def object_flip(
     sigma_rot: float,
     buffers: ObjectFlipBuffers,
     device: str,
+    refine_rounds: int = 0,
 ) -> None:
     """Score every object's candidate turns of its estimate and apply the winner to its particles.
 
@@ -132,9 +147,36 @@ def object_flip(
             float(margin),
             *jit,
         ],
-        outputs=[b.flip, b.flip_on, b.flip_gain],
+        outputs=[b.flip, b.flip_on, b.flip_gain, b.flip_base],
         device=device,
     )
+    for r in range(refine_rounds):
+        scale = 0.5**r
+        args = [int(r) + 7919, float(sigma_pos * scale), float(sigma_rot * scale)]
+        wp.launch(
+            flip_k.refine_candidates,
+            dim=b.ref_pose.shape,
+            inputs=[best_pose, part_center, b.part_object, b.object_start, b.object_count, b.flip, *args],
+            outputs=[b.ref_pose],
+            device=device,
+        )
+        unary(b.ref_pose, b.ref_log_unary, b.ref_stats)
+        wp.launch(
+            flip_k.refine_choose,
+            dim=b.flip.shape[0],
+            inputs=[
+                b.ref_log_unary,
+                best_pose,
+                part_center,
+                b.object_start,
+                b.object_count,
+                b.flip_base,
+                float(margin),
+                *args,
+            ],
+            outputs=[b.flip, b.flip_on, b.flip_gain],
+            device=device,
+        )
     wp.launch(
         flip_k.flip_apply,
         dim=(poses.shape[0], n_keep),

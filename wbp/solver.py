@@ -181,7 +181,9 @@ class Solver:
         self.joint_q = wp.zeros(max(1, self.joints.n_joints), dtype=float, device=dev)
         self.flip_buffers = None
         if cfg.use_messages and cfg.object_flip_every > 0:
-            self.flip_buffers = ObjectFlipBuffers.allocate(self.part_object, dev, cfg.object_flip_jitter)
+            self.flip_buffers = ObjectFlipBuffers.allocate(
+                self.part_object, dev, cfg.object_flip_jitter, max(1, cfg.object_flip_refine_samples)
+            )
 
         # Initialisation (paper): positions from high-heat pixels at their depth, orientations uniform; a part
         # without heat gets poses through a joint from a neighbour with heat.
@@ -307,6 +309,7 @@ class Solver:
             cfg.object_flip_jitter_rot,
             self.flip_buffers,
             self.device,
+            cfg.object_flip_refine,
         )
 
     def _stages(self) -> dict[str, Callable[[], None]]:

@@ -112,6 +112,11 @@ class Config:
     object_flip_margin: float = 0.0
     """Summed log phi by which the best candidate turn must beat the estimate to be taken (negative: turns
     that score up to that much worse are taken too)."""
+    object_flip_refine: int = 3
+    """Rounds of local search on each object's best turn before it is compared with the estimate (each
+    round samples object_flip_refine_samples rigid motions around it at half the last round's scale)."""
+    object_flip_refine_samples: int = 16
+    """Samples per refinement round."""
     object_flip_jitter: int = 8
     """Copies of each candidate turn scored: the exact turn and jitter - 1 randomly perturbed ones."""
     object_flip_jitter_pos: float = 0.01
