@@ -18,6 +18,12 @@ estimate itself; for j >= 1, turn t = (j - 1) // jitter + 1 (copy (j - 1) % jitt
 pivot v = (t - 1) // 3 and axis k = (t - 1) % 3: v < n the centre of local part v, n <= v < 2 n the origin
 of local part v - n, v = 2 n the object centre.
 
+Refinement (``refine_candidates``, ``refine_choose``, a few rounds): a wrong mode is rarely an exact turn of
+the right pose, so each object's best turn is improved by local search before it is compared with the
+estimate: every round draws M rigid motions about the turned object's centre (halving the scale each
+round; the samples of a round are a fixed seeded set, the turn they perturb changes) and keeps the best if it
+scores higher.
+
 Layout: ``best_pose`` (n_parts,) is the estimate (maximum-weight particle) of every global part,
 ``part_object`` (n_parts,) its object, ``object_start`` / ``object_count`` (n_objects,) the global index of
 each object's first part and its part count; candidate poses are (n_parts, n_cand) with n_cand the largest
@@ -176,7 +182,9 @@ def flip_choose(
             arg = j
     flip_gain_out[o] = best - base
     flip_base_out[o] = base
-    flip_out[o] = candidate_motion(best_pose, part_center, start, n, arg, jitter, seed[0], o, sigma_pos, sigma_rot)
+    flip_out[o] = candidate_motion(
+        best_pose, part_center, start, n, arg, jitter, seed[0], o, sigma_pos, sigma_rot
+    )
     if best - base > margin:
         flip_on_out[o] = 1
     else:

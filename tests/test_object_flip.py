@@ -232,3 +232,74 @@ def test_flips_run_on_schedule_and_off_for_parts_pf(device):
     assert [s._flip_due(i) for i in range(1, 5)] == [False, True, False, True]
     assert Solver([model], frame, dataclasses.replace(cfg, object_flip_every=0), device).flip_buffers is None
     assert Solver([model], frame, dataclasses.replace(cfg, use_messages=False), device).flip_buffers is None
+
+
+def test_refinement_keeps_a_better_sample_only(device, rng):
+    """A refinement sample moves all parts of its object by one rigid motion near the current turn; an
+    object takes its best sample only when it scores above the current turn, and flip_on follows the
+    margin against the estimate."""
+    counts = [2, 3]
+    part_object = layout(counts)
+    P, M = part_object.size, 6
+    best = random_pq(rng, (P,))
+    centers = rng.normal(scale=0.05, size=(P, 3)).astype(np.float32)
+    buf = ObjectFlipBuffers.allocate(part_object, device, 1, M)
+    turn = random_pq(rng, (2,))
+    buf.flip.assign(turn)
+    base = np.array([-3.0, -3.0], np.float32)
+    gain = np.array([-1.0, 0.5], np.float32)
+    buf.flip_base.assign(base)
+    buf.flip_gain.assign(gain)
+    inputs = [
+        wp.array(best, dtype=wp.transform, device=device),
+        wp.array(centers, dtype=wp.vec3, device=device),
+        buf.part_object,
+        buf.object_start,
+        buf.object_count,
+        buf.flip,
+        11,
+        0.01,
+        0.15,
+    ]
+    wp.launch(flip_k.refine_candidates, dim=(P, M), inputs=inputs, outputs=[buf.ref_pose], device=device)
+    ref = pq_to_matrix(buf.ref_pose.numpy().astype(np.float64))
+    Xb = pq_to_matrix(best.astype(np.float64))
+    T = pq_to_matrix(turn.astype(np.float64))
+    motions = {}
+    start = 0
+    for o, count in enumerate(counts):
+        for m in range(M):
+            ms = [ref[p, m] @ np.linalg.inv(Xb[p]) for p in range(start, start + count)]
+            for A in ms[1:]:
+                assert_same_pose(A, ms[0])
+            D = ms[0] @ np.linalg.inv(T[o])
+            assert 1e-4 < np.linalg.norm(Rotation.from_matrix(D[:3, :3]).as_rotvec()) < 1.0
+            motions[o, m] = ms[0]
+        start += count
+    lu = np.full((P, M), -10.0, np.float32)
+    lu[0:2, 3] = -0.5  # object 0: sample 3 scores -1 > -3 - 1 = -4: taken; gain 2 > margin
+    lu[2:5, :] = -2.0  # object 1: every sample -6 < -3 + 0.5: the turn stays; gain 0.5 < margin
+    margin = 1.0
+    wp.launch(
+        flip_k.refine_choose,
+        dim=2,
+        inputs=[
+            wp.array(lu, dtype=float, device=device),
+            inputs[0],
+            inputs[1],
+            buf.object_start,
+            buf.object_count,
+            buf.flip_base,
+            margin,
+            11,
+            0.01,
+            0.15,
+        ],
+        outputs=[buf.flip, buf.flip_on, buf.flip_gain],
+        device=device,
+    )
+    got = pq_to_matrix(buf.flip.numpy().astype(np.float64))
+    assert_same_pose(got[0], motions[0, 3])
+    assert_same_pose(got[1], T[1])
+    np.testing.assert_allclose(buf.flip_gain.numpy(), [2.0, 0.5], atol=1e-5)
+    assert buf.flip_on.numpy().tolist() == [1, 0]

@@ -2,9 +2,10 @@
 ``wbp.kernels.object_flip``, which explains the candidates).
 
 Every ``Config.object_flip_every`` iterations the solver scores, for every object, the candidate turns of its
-estimate with the unary and, where one beats the estimate, applies that turn to every particle of every part
-of the object. Allocation happens once (``ObjectFlipBuffers.allocate``); ``object_flip`` only launches, so it
-runs between graph replays without a host round trip.
+estimate with the unary, refines the best by ``Config.object_flip_refine`` rounds of local search and, where
+it beats the estimate, applies that turn to every particle of every part of the object. Allocation happens
+once (``ObjectFlipBuffers.allocate``); ``object_flip`` only launches, so it runs between graph replays
+without a host round trip.
 """
 
 from __future__ import annotations
@@ -108,7 +109,7 @@ def object_flip(
     device: str,
     refine_rounds: int = 0,
 ) -> None:
-    """Score every object's candidate turns of its estimate and apply the winner to its particles.
+    """Score every object's candidate turns of its estimate, refine the best, apply it to the particles.
 
     Args:
         best_pose: Estimate of every part (maximum-weight particle), (n_parts,) transform.
@@ -124,6 +125,8 @@ def object_flip(
         sigma_rot: Rotation std [rad] of the jitter (``Config.object_flip_jitter_rot``).
         buffers: Layout and scratch (``ObjectFlipBuffers.allocate``).
         device: Warp device.
+        refine_rounds: Rounds of local search on each object's best turn (``Config.object_flip_refine``),
+            each with ``buffers.ref_pose.shape[1]`` samples at half the previous round's scale.
     """
     b = buffers
     jit = [b.jitter, seed, float(sigma_pos), float(sigma_rot)]
