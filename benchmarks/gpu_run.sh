@@ -29,6 +29,8 @@ core)
   timeout 35 python3 -P benchmarks/bench_unary.py --device cuda:0 2>&1 | tee "$res/bench_unary.log" | tail -12
   timeout 35 python3 -P benchmarks/bench_messages.py --devices cuda:0 2>&1 | tee "$res/bench_messages.log" | tail -12
   timeout 25 python3 -P benchmarks/bench_render.py --devices cuda:0 2>&1 | tee "$res/bench_render.log" | tail -6
+  timeout 60 python3 -P benchmarks/bench_object_flip.py --device cuda:0 2>&1 | tee "$res/bench_object_flip.log" \
+    | tail -4
   cp benchmarks/results/*.json "$res"/
   ;;
 eval-seg)
