@@ -24,12 +24,12 @@ core)
     tests/test_solver.py tests/test_object_flip.py 2>&1 | tee "$res/pytest_cuda.log" | tail -25
   timeout 60 python3 -P -m wbp.apps.cli demo --device cuda:0 --profile --no-trace --json "$res/demo.json" 2>&1 \
     | tee "$res/demo.log"
-  timeout 170 python3 -P benchmarks/bench_iteration.py --device cuda:0 --budget 40 --merge --no-plot 2>&1 \
+  timeout 160 python3 -P benchmarks/bench_iteration.py --device cuda:0 --budget 40 --merge --no-plot 2>&1 \
     | tee "$res/bench_iteration.log" | tail -40
   timeout 35 python3 -P benchmarks/bench_unary.py --device cuda:0 2>&1 | tee "$res/bench_unary.log" | tail -12
   timeout 35 python3 -P benchmarks/bench_messages.py --devices cuda:0 2>&1 | tee "$res/bench_messages.log" | tail -12
   timeout 25 python3 -P benchmarks/bench_render.py --devices cuda:0 2>&1 | tee "$res/bench_render.log" | tail -6
-  timeout 60 python3 -P benchmarks/bench_object_flip.py --device cuda:0 2>&1 | tee "$res/bench_object_flip.log" \
+  timeout 45 python3 -P benchmarks/bench_object_flip.py --device cuda:0 2>&1 | tee "$res/bench_object_flip.log" \
     | tail -4
   cp benchmarks/results/*.json "$res"/
   ;;
