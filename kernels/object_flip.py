@@ -85,6 +85,16 @@ def object_centre(
 
 
 @wp.func
+def perturbed(t: wp.transform, centre: wp.vec3, state: wp.uint32, sigma_pos: float, sigma_rot: float):
+    """``t`` followed by a random rigid motion about t(centre): a Gaussian axis-angle turn (std sigma_rot
+    per component) and a Gaussian shift (std sigma_pos per axis)."""
+    dq, state = perturb_quat(wp.quat_identity(), sigma_rot, state)
+    dt = wp.vec3(wp.randn(state), wp.randn(state), wp.randn(state)) * sigma_pos
+    c = wp.transform_point(t, centre)
+    return wp.transform_multiply(wp.transform(c - wp.quat_rotate(dq, c) + dt, dq), t)
+
+
+@wp.func
 def candidate_motion(
     best_pose: wp.array(dtype=wp.transform),
     part_center: wp.array(dtype=wp.vec3),
@@ -103,11 +113,7 @@ def candidate_motion(
     if (j - 1) % jitter == 0:
         return t
     state = stage_rng(seed, STAGE_OBJECT_FLIP, o * 4096 + j)
-    dq, state = perturb_quat(wp.quat_identity(), sigma_rot, state)
-    dt = wp.vec3(wp.randn(state), wp.randn(state), wp.randn(state)) * sigma_pos
-    c = wp.transform_point(t, object_centre(best_pose, part_center, start, count))
-    d = wp.transform(c - wp.quat_rotate(dq, c) + dt, dq)
-    return wp.transform_multiply(d, t)
+    return perturbed(t, object_centre(best_pose, part_center, start, count), state, sigma_pos, sigma_rot)
 
 
 @wp.kernel
@@ -197,10 +203,7 @@ def refine_motion(
 ) -> wp.transform:
     """Sample m of a refinement round: ``flip`` followed by a random rigid motion about the turned centre."""
     state = stage_rng(seed, STAGE_OBJECT_REFINE, o * 4096 + m)
-    dq, state = perturb_quat(wp.quat_identity(), sigma_rot, state)
-    dt = wp.vec3(wp.randn(state), wp.randn(state), wp.randn(state)) * sigma_pos
-    c = wp.transform_point(flip, centre)
-    return wp.transform_multiply(wp.transform(c - wp.quat_rotate(dq, c) + dt, dq), flip)
+    return perturbed(flip, centre, state, sigma_pos, sigma_rot)
 
 
 @wp.kernel
