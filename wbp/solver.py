@@ -182,7 +182,7 @@ class Solver:
         self.flip_buffers = None
         if cfg.use_messages and cfg.object_flip_every > 0:
             self.flip_buffers = ObjectFlipBuffers.allocate(
-                self.part_object, dev, cfg.object_flip_jitter, max(1, cfg.object_flip_refine_samples)
+                self.part_object, dev, cfg.object_flip_jitter, cfg.object_flip_refine_samples
             )
 
         # Initialisation (paper): positions from high-heat pixels at their depth, orientations uniform; a part

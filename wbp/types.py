@@ -106,9 +106,10 @@ class Config:
 
     object_flip_every: int = 10
     """Every this many iterations, turn each object as a whole by pi where that explains the image better: the
-    candidate turns of its estimate (wbp.kernels.object_flip) are scored by the summed unary of its parts and
-    the best, if it beats the estimate by more than object_flip_margin, is applied to all of the object's
-    particles (0 = off, the paper's; off without messages, i.e. for Parts-PF)."""
+    candidate turns of its estimate (wbp.kernels.object_flip) are scored by the summed unary of its parts, the
+    best is refined by object_flip_refine rounds of local search and, if it then beats the estimate by more
+    than object_flip_margin, applied to all of the object's particles (0 = off, the paper's; off without
+    messages, i.e. for Parts-PF)."""
     object_flip_margin: float = 0.0
     """Summed log phi by which the best candidate turn must beat the estimate to be taken (negative: turns
     that score up to that much worse are taken too)."""
@@ -156,8 +157,10 @@ class Config:
             raise ValueError(f"n_iterations must be >= 0, got {self.n_iterations}")
         if self.alpha < 1.0:
             raise ValueError(f"alpha must be >= 1, got {self.alpha}")
-        if self.object_flip_every < 0:
-            raise ValueError(f"object_flip_every must be >= 0, got {self.object_flip_every}")
+        if self.object_flip_every < 0 or self.object_flip_refine < 0:
+            raise ValueError("object_flip_every and object_flip_refine must be >= 0")
+        if self.object_flip_jitter < 1 or self.object_flip_refine_samples < 1:
+            raise ValueError("object_flip_jitter and object_flip_refine_samples must be >= 1")
         if self.max_rays < 0:
             raise ValueError(f"max_rays must be >= 0, got {self.max_rays}")
         if self.sigma_t <= 0 or self.sigma_r <= 0 or self.depth_sigma <= 0:
