@@ -230,6 +230,10 @@ def test_flips_run_on_schedule_and_off_for_parts_pf(device):
     cfg = dataclasses.replace(CONFIG, n_iterations=4, object_flip_every=2)
     s = Solver([model], frame, cfg, device)
     assert [s._flip_due(i) for i in range(1, 5)] == [False, True, False, True]
+    assert s.last_flip() is None
+    s.run(3)
+    flip = s.last_flip()
+    assert flip["iteration"] == 2 and flip["gain"].shape == (1,) and flip["taken"].dtype == bool
     assert Solver([model], frame, dataclasses.replace(cfg, object_flip_every=0), device).flip_buffers is None
     assert Solver([model], frame, dataclasses.replace(cfg, use_messages=False), device).flip_buffers is None
 

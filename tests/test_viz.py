@@ -98,6 +98,8 @@ class FakeSolver:
         self.iteration = 0
         self.history: dict[int, FakeSnapshot] = {}
         self._snap = self._random_snapshot()
+        self.flips: dict[int, dict] = {}
+        """Object flips by the iterations completed before them (every third iteration)."""
 
     def _random_snapshot(self) -> FakeSnapshot:
         p, n = len(self.part_names), self.config.n_particles
@@ -121,6 +123,16 @@ class FakeSolver:
     def step(self) -> None:
         self.iteration += 1
         self._snap = self._random_snapshot()
+        if self.iteration % 3 == 0:
+            n = len(self.models)
+            self.flips[self.iteration] = {
+                "iteration": self.iteration,
+                "gain": self.rng.normal(size=n),
+                "taken": self.rng.uniform(size=n) < 0.5,
+            }
+
+    def last_flip(self) -> dict | None:
+        return self.flips[max(self.flips)] if self.flips else None
 
     def run(self, iterations: int, callback=None) -> None:
         for it in range(iterations):
@@ -292,3 +304,18 @@ def test_select_particles_and_colors(rng):
     np.testing.assert_array_equal(c[3], ends[0])
     np.testing.assert_array_equal(c[np.argmax(lw)], ends[1])
     np.testing.assert_array_equal(weight_colors(np.zeros(4)), np.tile(ends[1], (4, 1)))
+
+
+def test_object_flips_logged_when_they_happen(tmp_path, rng):
+    """Each object flip call is logged per object (gain and whether it was taken) at the iteration it
+    followed, recorded iteration or not (every=2 records 0, 2, 4, 6; flips follow 2 and 5)."""
+    solver, _, _, path = _record(tmp_path, rng, with_gt=False)
+    chunks = _read(path)
+    for o, name in enumerate(solver.object_names):
+        gain = _rows(chunks[f"metrics/{name}/flip_gain"], "Scalars:scalars")
+        taken = _rows(chunks[f"metrics/{name}/flip_taken"], "Scalars:scalars")
+        assert sorted(gain) == sorted(taken) == [2, 5]
+        for it in (2, 5):
+            flip = solver.flips[it + 1]
+            np.testing.assert_allclose(gain[it], [flip["gain"][o]], rtol=1e-12)
+            assert taken[it] == [float(flip["taken"][o])]

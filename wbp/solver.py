@@ -180,6 +180,8 @@ class Solver:
         self.joint_log_psi = wp.zeros(max(1, self.joints.n_joints), dtype=float, device=dev)
         self.joint_q = wp.zeros(max(1, self.joints.n_joints), dtype=float, device=dev)
         self.flip_buffers = None
+        self.flip_iteration: int | None = None
+        """Iterations completed when the object flips last ran (None before the first)."""
         if cfg.use_messages and cfg.object_flip_every > 0:
             self.flip_buffers = ObjectFlipBuffers.allocate(
                 self.part_object, dev, cfg.object_flip_jitter, cfg.object_flip_refine_samples
@@ -295,8 +297,22 @@ class Solver:
         """Whether object flips follow iteration ``iteration`` (1-based; every object_flip_every)."""
         return self.flip_buffers is not None and iteration % self.config.object_flip_every == 0
 
+    def last_flip(self) -> dict | None:
+        """The last object flips (host copies; synchronises): {"iteration": iterations completed before them,
+        "gain": (n_objects,) best turn's summed log phi minus the estimate's, "taken": (n_objects,) bool},
+        or None before the first."""
+        if self.flip_iteration is None:
+            return None
+        b = self.flip_buffers
+        return {
+            "iteration": self.flip_iteration,
+            "gain": b.flip_gain.numpy(),
+            "taken": b.flip_on.numpy() == 1,
+        }
+
     def _object_flip(self) -> None:
         cfg = self.config
+        self.flip_iteration = self.iteration
         object_flip(
             self.res.best_pose,
             self.part_center,

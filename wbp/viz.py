@@ -28,6 +28,9 @@ URDF link names, escaped with ``rr.escape_entity_path_part``)::
     metrics/<object>/<part>/ess             per iteration: Scalars, effective sample size
     metrics/<object>/<part>/add_m           per iteration, only with gt: Scalars, ADD [m] of the estimate
     metrics/iteration_ms                    per iteration: Scalars, wall time of the iteration [ms]
+    metrics/<object>/flip_gain              after each object-flip call (every recorded or not): Scalars,
+                                            the best turn's summed log phi minus the estimate's
+    metrics/<object>/flip_taken             with it: Scalars, 1 where the object was turned, else 0
 
 Per-iteration data lies on the sequence timeline ``iteration``. The recording carries a default blueprint: a
 3D view of ``world``, a 2D camera view (rgb, heatmaps, estimate mask), a 2D depth view and time-series views
@@ -320,6 +323,14 @@ class RerunObserver:
         self._last = (int(iteration), iteration_ms)
         if int(iteration) % self.every == 0:
             self.log_iteration(solver, int(iteration), iteration_ms)
+        last_flip = getattr(solver, "last_flip", None)
+        flip = last_flip() if callable(last_flip) else None
+        if flip is not None and flip["iteration"] == int(iteration) + 1:  # the flips followed this iteration
+            self.rec.set_time(TIMELINE, sequence=int(iteration))
+            esc = rr.escape_entity_path_part
+            for o, name in enumerate(solver.object_names):
+                self.rec.log(f"metrics/{esc(name)}/flip_gain", rr.Scalars(float(flip["gain"][o])))
+                self.rec.log(f"metrics/{esc(name)}/flip_taken", rr.Scalars(float(flip["taken"][o])))
 
     def finish(self, solver: Any) -> None:
         """Record the last iteration when it was skipped (no-op when already recorded).
