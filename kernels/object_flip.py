@@ -21,8 +21,7 @@ of local part v - n, v = 2 n the object centre.
 Refinement (``refine_candidates``, ``refine_choose``, a few rounds): a wrong mode is rarely an exact turn of
 the right pose, so each object's best turn is improved by local search before it is compared with the
 estimate: every round draws M rigid motions about the turned object's centre (halving the scale each
-round; the samples of a round are a fixed seeded set, the turn they perturb changes) and keeps the best if it
-scores higher.
+round; drawn from the solver's device seed, so fresh at every call) and keeps the best if it scores higher.
 
 Layout: ``best_pose`` (n_parts,) is the estimate (maximum-weight particle) of every global part,
 ``part_object`` (n_parts,) its object, ``object_start`` / ``object_count`` (n_objects,) the global index of
@@ -37,7 +36,7 @@ from .common import perturb_quat, stage_rng
 STAGE_OBJECT_FLIP = wp.constant(15)
 """Random stage (kernels/common.py stage_rng) of the jittered candidates."""
 STAGE_OBJECT_REFINE = wp.constant(16)
-"""Random stage of the refinement samples (the seed argument differs per round)."""
+"""Random stage of the refinement samples (drawn from the device seed, offset by 65537 per round)."""
 
 
 @wp.func
@@ -215,7 +214,8 @@ def refine_candidates(
     object_start: wp.array(dtype=int),
     object_count: wp.array(dtype=int),
     flip: wp.array(dtype=wp.transform),
-    seed: int,
+    seed: wp.array(dtype=int),
+    round_index: int,
     sigma_pos: float,
     sigma_rot: float,
     # Data out:
@@ -225,7 +225,7 @@ def refine_candidates(
     p, m = wp.tid()
     o = part_object[p]
     c = object_centre(best_pose, part_center, object_start[o], object_count[o])
-    t = refine_motion(flip[o], c, seed, o, m, sigma_pos, sigma_rot)
+    t = refine_motion(flip[o], c, seed[0] + 65537 * round_index, o, m, sigma_pos, sigma_rot)
     ref_pose_out[p, m] = wp.transform_multiply(t, best_pose[p])
 
 
@@ -239,7 +239,8 @@ def refine_choose(
     object_count: wp.array(dtype=int),
     flip_base: wp.array(dtype=float),
     margin: float,
-    seed: int,
+    seed: wp.array(dtype=int),
+    round_index: int,
     sigma_pos: float,
     sigma_rot: float,
     # Data in and out:
@@ -263,7 +264,7 @@ def refine_choose(
             arg = m
     if arg >= 0:
         c = object_centre(best_pose, part_center, start, n)
-        flip[o] = refine_motion(flip[o], c, seed, o, arg, sigma_pos, sigma_rot)
+        flip[o] = refine_motion(flip[o], c, seed[0] + 65537 * round_index, o, arg, sigma_pos, sigma_rot)
         flip_gain[o] = best - flip_base[o]
     if flip_gain[o] > margin:
         flip_on[o] = 1

@@ -254,6 +254,7 @@ def test_refinement_keeps_a_better_sample_only(device, rng):
     gain = np.array([-1.0, 0.5], np.float32)
     buf.flip_base.assign(base)
     buf.flip_gain.assign(gain)
+    seed = wp.array([int(rng.integers(1 << 20))], dtype=int, device=device)
     inputs = [
         wp.array(best, dtype=wp.transform, device=device),
         wp.array(centers, dtype=wp.vec3, device=device),
@@ -261,7 +262,8 @@ def test_refinement_keeps_a_better_sample_only(device, rng):
         buf.object_start,
         buf.object_count,
         buf.flip,
-        11,
+        seed,
+        1,
         0.01,
         0.15,
     ]
@@ -295,7 +297,8 @@ def test_refinement_keeps_a_better_sample_only(device, rng):
             buf.object_count,
             buf.flip_base,
             margin,
-            11,
+            seed,
+            1,
             0.01,
             0.15,
         ],

@@ -120,7 +120,7 @@ def object_flip(
         unary: ``unary(poses, log_unary_out, stats_out)``, the solver's unary launch on any (n_parts, n)
             pose array.
         margin: A candidate is taken only if its summed log phi beats the estimate's by more than this.
-        seed: Device seed (1,) int32 of the jittered copies (the solver's; the same within one call).
+        seed: Device seed (1,) int32 of the jittered copies and the refinement samples (the solver's).
         sigma_pos: Position std [m] of the jitter (``Config.object_flip_jitter_pos``).
         sigma_rot: Rotation std [rad] of the jitter (``Config.object_flip_jitter_rot``).
         buffers: Layout and scratch (``ObjectFlipBuffers.allocate``).
@@ -155,7 +155,7 @@ def object_flip(
     )
     for r in range(refine_rounds):
         scale = 0.5**r
-        args = [int(r) + 7919, float(sigma_pos * scale), float(sigma_rot * scale)]
+        args = [seed, int(r), float(sigma_pos * scale), float(sigma_rot * scale)]
         wp.launch(
             flip_k.refine_candidates,
             dim=b.ref_pose.shape,
