@@ -10,18 +10,18 @@ object's centre (the mean of its parts' centres, about the root part's axes), fo
 
 Each turn comes in ``jitter`` copies: the exact turn, then the turn followed by a random small rigid motion
 about the turned object's centre (std sigma_pos, sigma_rot; drawn from the device seed, the object and the
-candidate index, so the choosing kernel rebuilds the same motion). A wrong mode is rarely an exact turn of the
-right pose; the jittered copies let one of them land close enough to win.
+candidate index, so the choosing kernel rebuilds the same motion), since a wrong mode is rarely an exact
+turn of the right pose.
 
 Candidate j of an object with n parts (``n_candidates(n, jitter) = 1 + jitter 3 (2 n + 1)``): j = 0 is the
 estimate itself; for j >= 1, turn t = (j - 1) // jitter + 1 (copy (j - 1) % jitter, 0 the exact one) with
 pivot v = (t - 1) // 3 and axis k = (t - 1) % 3: v < n the centre of local part v, n <= v < 2 n the origin
 of local part v - n, v = 2 n the object centre.
 
-Refinement (``refine_candidates``, ``refine_choose``, a few rounds): a wrong mode is rarely an exact turn of
-the right pose, so each object's best turn is improved by local search before it is compared with the
-estimate: every round draws M rigid motions about the turned object's centre (halving the scale each
-round; drawn from the solver's device seed, so fresh at every call) and keeps the best if it scores higher.
+Refinement (``refine_candidates``, ``refine_choose``, a few rounds): for the same reason each object's best
+turn is improved by local search before it is compared with the estimate: every round draws M rigid motions
+about the turned object's centre (halving the scale each round; drawn from the solver's device seed, so
+fresh at every call) and keeps the best if it scores higher.
 
 Layout: ``best_pose`` (n_parts,) is the estimate (maximum-weight particle) of every global part,
 ``part_object`` (n_parts,) its object, ``object_start`` / ``object_count`` (n_objects,) the global index of

@@ -100,6 +100,7 @@ class FakeSolver:
         self._snap = self._random_snapshot()
         self.flips: dict[int, dict] = {}
         """Object flips by the iterations completed before them (every third iteration)."""
+        self.flip_iteration: int | None = None
 
     def _random_snapshot(self) -> FakeSnapshot:
         p, n = len(self.part_names), self.config.n_particles
@@ -130,6 +131,7 @@ class FakeSolver:
                 "gain": self.rng.normal(size=n),
                 "taken": self.rng.uniform(size=n) < 0.5,
             }
+            self.flip_iteration = self.iteration
 
     def last_flip(self) -> dict | None:
         return self.flips[max(self.flips)] if self.flips else None

@@ -323,9 +323,9 @@ class RerunObserver:
         self._last = (int(iteration), iteration_ms)
         if int(iteration) % self.every == 0:
             self.log_iteration(solver, int(iteration), iteration_ms)
-        last_flip = getattr(solver, "last_flip", None)
-        flip = last_flip() if callable(last_flip) else None
-        if flip is not None and flip["iteration"] == int(iteration) + 1:  # the flips followed this iteration
+        # The flips followed this iteration: copy their results (only then, they are device arrays).
+        if getattr(solver, "flip_iteration", None) == int(iteration) + 1:
+            flip = solver.last_flip()
             self.rec.set_time(TIMELINE, sequence=int(iteration))
             esc = rr.escape_entity_path_part
             for o, name in enumerate(solver.object_names):
