@@ -4,29 +4,35 @@ A tool that lies turned over about one of its axes often explains the image almo
 pose, and per-part moves cannot reach it: a part turned alone no longer fits its neighbours, so the messages
 kill it before it can prove itself. An object flip turns *every* part of an object by the same rigid motion
 T (pi about an axis through a pivot), which leaves every joint as compatible as it was, so only the unary
-decides. Candidates per object: pi about each of the three axes of part q's frame, with the pivot at part
-q's bounding-sphere centre, at part q's frame origin (where its joint sits for a pliers half) or at the
+decides. Turns per object: pi about each of the three axes of part q's frame, with the pivot at part q's
+bounding-sphere centre, at part q's frame origin (where its joint sits for a pliers half) or at the
 object's centre (the mean of its parts' centres, about the root part's axes), for every part q.
 
-Each turn comes in ``jitter`` copies: the exact turn, then the turn followed by a random small rigid motion
-about the turned object's centre (std sigma_pos, sigma_rot; drawn from the device seed, the object and the
+Each motion comes in ``jitter`` copies: the exact one, then it followed by a random small rigid motion about
+the moved object's centre (std sigma_pos, sigma_rot; drawn from the device seed, the object and the
 candidate index, so the choosing kernel rebuilds the same motion), since a wrong mode is rarely an exact
-turn of the right pose.
+turn of the right pose. The identity is a motion too (turn 0): the estimate and its jittered copies are
+the "stay" track that the best turn must beat.
 
-Candidate j of an object with n parts (``n_candidates(n, jitter) = 1 + jitter 3 (2 n + 1)``): j = 0 is the
-estimate itself; for j >= 1, turn t = (j - 1) // jitter + 1 (copy (j - 1) % jitter, 0 the exact one) with
-pivot v = (t - 1) // 3 and axis k = (t - 1) % 3: v < n the centre of local part v, n <= v < 2 n the origin
-of local part v - n, v = 2 n the object centre.
+Candidate j of an object with n parts (``n_candidates(n, jitter) = jitter (1 + 3 (2 n + 1))``): turn
+t = j // jitter, copy j % jitter (0 the exact one); j = 0 is the estimate itself, t = 0 the stay track; for
+t >= 1, pivot v = (t - 1) // 3 and axis k = (t - 1) % 3: v < n the centre of local part v, n <= v < 2 n the
+origin of local part v - n, v = 2 n the object centre.
 
-Refinement (``refine_candidates``, ``refine_choose``, a few rounds): for the same reason each object's best
-turn is improved by local search before it is compared with the estimate: every round draws M rigid motions
-about the turned object's centre (halving the scale each round; drawn from the solver's device seed, so
-fresh at every call) and keeps the best if it scores higher.
+Refinement (``refine_candidates``, ``refine_choose``, a few rounds) searches both tracks alike: every round
+draws M rigid motions about the moved object's centre around the best turn and M around the best stay
+(halving the scale each round; drawn from the solver's device seed, so fresh at every call) and each track
+keeps its best sample if it scores higher. A turn is taken only where the refined turn beats the refined
+stay by more than the margin: comparing a turn picked from hundreds of perturbed candidates and then
+polished against the single unpolished estimate would favour the turn by the search alone, and did (a
+hammer flipped back and forth between its two modes at every call). Where no turn is taken and
+``settle`` is on, the refined stay moves the object's particles if it beats the estimate.
 
 Layout: ``best_pose`` (n_parts,) is the estimate (maximum-weight particle) of every global part,
 ``part_object`` (n_parts,) its object, ``object_start`` / ``object_count`` (n_objects,) the global index of
 each object's first part and its part count; candidate poses are (n_parts, n_cand) with n_cand the largest
-object's candidate count (columns past an object's own count repeat the estimate).
+object's candidate count (columns past an object's own count repeat the estimate); refinement poses are
+(n_parts, 2 M), the turn track's M samples first.
 """
 
 import warp as wp
@@ -94,6 +100,12 @@ def perturbed(t: wp.transform, centre: wp.vec3, state: wp.uint32, sigma_pos: flo
 
 
 @wp.func
+def n_object_candidates(n: int, jitter: int) -> int:
+    """Candidates of an object of n parts: jitter copies of the identity and of each of the 3 (2 n + 1) turns."""
+    return jitter * (1 + 3 * (2 * n + 1))
+
+
+@wp.func
 def candidate_motion(
     best_pose: wp.array(dtype=wp.transform),
     part_center: wp.array(dtype=wp.vec3),
@@ -106,10 +118,12 @@ def candidate_motion(
     sigma_pos: float,
     sigma_rot: float,
 ) -> wp.transform:
-    """Motion of candidate j >= 1: turn (j - 1) // jitter + 1, composed for (j - 1) % jitter > 0 with a
-    random rigid motion about the turned object's centre (seeded by seed, object and j)."""
-    t = candidate_turn(best_pose, part_center, start, count, (j - 1) // jitter + 1)
-    if (j - 1) % jitter == 0:
+    """Motion of candidate j: turn j // jitter (0 the identity), composed for copies j % jitter > 0 with a
+    random rigid motion about the moved object's centre (seeded by seed, object and j)."""
+    t = wp.transform_identity()
+    if j >= jitter:
+        t = candidate_turn(best_pose, part_center, start, count, j // jitter)
+    if j % jitter == 0:
         return t
     state = stage_rng(seed, STAGE_OBJECT_FLIP, o * 4096 + j)
     return perturbed(t, object_centre(best_pose, part_center, start, count), state, sigma_pos, sigma_rot)
@@ -136,13 +150,41 @@ def flip_candidates(
     o = part_object[p]
     n = object_count[o]
     x = best_pose[p]
-    if j == 0 or j >= 1 + jitter * 3 * (2 * n + 1):
+    if j == 0 or j >= n_object_candidates(n, jitter):
         cand_pose_out[p, j] = x
         return
     t = candidate_motion(
         best_pose, part_center, object_start[o], n, j, jitter, seed[0], o, sigma_pos, sigma_rot
     )
     cand_pose_out[p, j] = wp.transform_multiply(t, x)
+
+
+@wp.func
+def decide(
+    o: int,
+    margin: float,
+    settle: int,
+    turn: wp.array(dtype=wp.transform),
+    turn_score: wp.array(dtype=float),
+    stay: wp.array(dtype=wp.transform),
+    stay_score: wp.array(dtype=float),
+    base: wp.array(dtype=float),
+    flip_out: wp.array(dtype=wp.transform),
+    flip_on_out: wp.array(dtype=int),
+    flip_gain_out: wp.array(dtype=float),
+):
+    """Object o's decision from its two tracks: the turn (flip_on = 1) where it beats the stay by more than
+    ``margin``, else with ``settle`` the stay (flip_on = 2) where it beats the estimate, else nothing."""
+    gain = turn_score[o] - stay_score[o]
+    flip_gain_out[o] = gain
+    flip_on_out[o] = 0
+    flip_out[o] = wp.transform_identity()
+    if gain > margin:
+        flip_on_out[o] = 1
+        flip_out[o] = turn[o]
+    elif settle != 0 and stay_score[o] > base[o]:
+        flip_on_out[o] = 2
+        flip_out[o] = stay[o]
 
 
 @wp.kernel
@@ -154,55 +196,76 @@ def flip_choose(
     object_start: wp.array(dtype=int),
     object_count: wp.array(dtype=int),
     margin: float,
+    settle: int,
     jitter: int,
     seed: wp.array(dtype=int),
     sigma_pos: float,
     sigma_rot: float,
     # Data out:
+    turn_out: wp.array(dtype=wp.transform),
+    turn_score_out: wp.array(dtype=float),
+    stay_out: wp.array(dtype=wp.transform),
+    stay_score_out: wp.array(dtype=float),
+    base_out: wp.array(dtype=float),
     flip_out: wp.array(dtype=wp.transform),
     flip_on_out: wp.array(dtype=int),
     flip_gain_out: wp.array(dtype=float),
-    flip_base_out: wp.array(dtype=float),
 ):
-    """Per object, the turn (j >= 1) with the highest summed log unary over its parts (first on ties); it is
-    taken (flip_on = 1, flip = its motion) only if it beats the estimate by more than ``margin`` (a negative
-    margin takes turns that score a little worse). ``flip_gain`` is its score minus the estimate's. The
-    pairwise terms are the same for every candidate (one rigid motion for all parts), so they need no
-    comparing. Launch (n_objects,)."""
+    """Per object, the best candidate (highest summed log unary over its parts, first on ties) of the stay
+    track (j < jitter) and of the turns (j >= jitter), their scores and the estimate's (``base``), then the
+    decision (``decide``). The pairwise terms are the same for every candidate (one rigid motion for all
+    parts), so they need no comparing. Launch (n_objects,)."""
     o = wp.tid()
     start = object_start[o]
     n = object_count[o]
-    n_cand = 1 + jitter * 3 * (2 * n + 1)
-    base = float(0.0)
-    for i in range(n):
-        base = base + cand_log_unary[start + i, 0]
-    best = float(-wp.inf)
-    arg = int(1)
-    for j in range(1, n_cand):
+    best_stay = float(-wp.inf)
+    best_turn = float(-wp.inf)
+    arg_stay = int(0)
+    arg_turn = int(jitter)
+    for j in range(n_object_candidates(n, jitter)):
         s = float(0.0)
         for i in range(n):
             s = s + cand_log_unary[start + i, j]
-        if s > best:
-            best = s
-            arg = j
-    flip_gain_out[o] = best - base
-    flip_base_out[o] = base
-    flip_out[o] = candidate_motion(
-        best_pose, part_center, start, n, arg, jitter, seed[0], o, sigma_pos, sigma_rot
+        if j == 0:
+            base_out[o] = s
+        if j < jitter:
+            if s > best_stay:
+                best_stay = s
+                arg_stay = j
+        elif s > best_turn:
+            best_turn = s
+            arg_turn = j
+    seed0 = seed[0]
+    turn_out[o] = candidate_motion(
+        best_pose, part_center, start, n, arg_turn, jitter, seed0, o, sigma_pos, sigma_rot
     )
-    if best - base > margin:
-        flip_on_out[o] = 1
-    else:
-        flip_on_out[o] = 0
+    stay_out[o] = candidate_motion(
+        best_pose, part_center, start, n, arg_stay, jitter, seed0, o, sigma_pos, sigma_rot
+    )
+    turn_score_out[o] = best_turn
+    stay_score_out[o] = best_stay
+    decide(
+        o,
+        margin,
+        settle,
+        turn_out,
+        turn_score_out,
+        stay_out,
+        stay_score_out,
+        base_out,
+        flip_out,
+        flip_on_out,
+        flip_gain_out,
+    )
 
 
 @wp.func
 def refine_motion(
-    flip: wp.transform, centre: wp.vec3, seed: int, o: int, m: int, sigma_pos: float, sigma_rot: float
+    start: wp.transform, centre: wp.vec3, seed: int, o: int, m: int, sigma_pos: float, sigma_rot: float
 ) -> wp.transform:
-    """Sample m of a refinement round: ``flip`` followed by a random rigid motion about the turned centre."""
+    """Sample m of a refinement round: ``start`` followed by a random rigid motion about the moved centre."""
     state = stage_rng(seed, STAGE_OBJECT_REFINE, o * 4096 + m)
-    return perturbed(flip, centre, state, sigma_pos, sigma_rot)
+    return perturbed(start, centre, state, sigma_pos, sigma_rot)
 
 
 @wp.kernel
@@ -213,7 +276,8 @@ def refine_candidates(
     part_object: wp.array(dtype=int),
     object_start: wp.array(dtype=int),
     object_count: wp.array(dtype=int),
-    flip: wp.array(dtype=wp.transform),
+    turn: wp.array(dtype=wp.transform),
+    stay: wp.array(dtype=wp.transform),
     seed: wp.array(dtype=int),
     round_index: int,
     sigma_pos: float,
@@ -221,11 +285,15 @@ def refine_candidates(
     # Data out:
     ref_pose_out: wp.array2d(dtype=wp.transform),
 ):
-    """Pose of part p under refinement sample m of its object's current best turn. Launch (n_parts, M)."""
+    """Pose of part p under refinement sample m of its object: around the best turn for m < M, around the
+    best stay for m >= M (M = half the columns). Launch (n_parts, 2 M)."""
     p, m = wp.tid()
     o = part_object[p]
     c = object_centre(best_pose, part_center, object_start[o], object_count[o])
-    t = refine_motion(flip[o], c, seed[0] + 65537 * round_index, o, m, sigma_pos, sigma_rot)
+    around = turn[o]
+    if m >= ref_pose_out.shape[1] // 2:
+        around = stay[o]
+    t = refine_motion(around, c, seed[0] + 65537 * round_index, o, m, sigma_pos, sigma_rot)
     ref_pose_out[p, m] = wp.transform_multiply(t, best_pose[p])
 
 
@@ -237,39 +305,53 @@ def refine_choose(
     part_center: wp.array(dtype=wp.vec3),
     object_start: wp.array(dtype=int),
     object_count: wp.array(dtype=int),
-    flip_base: wp.array(dtype=float),
+    base: wp.array(dtype=float),
     margin: float,
+    settle: int,
     seed: wp.array(dtype=int),
     round_index: int,
     sigma_pos: float,
     sigma_rot: float,
     # Data in and out:
-    flip: wp.array(dtype=wp.transform),
-    flip_on: wp.array(dtype=int),
-    flip_gain: wp.array(dtype=float),
+    turn: wp.array(dtype=wp.transform),
+    turn_score: wp.array(dtype=float),
+    stay: wp.array(dtype=wp.transform),
+    stay_score: wp.array(dtype=float),
+    # Data out:
+    flip_out: wp.array(dtype=wp.transform),
+    flip_on_out: wp.array(dtype=int),
+    flip_gain_out: wp.array(dtype=float),
 ):
-    """Keep the best refinement sample of each object if it scores above its current best turn; then
-    flip_on = 1 where the (refined) turn beats the estimate by more than ``margin``. Launch (n_objects,)."""
+    """Each track of each object keeps its best refinement sample where it scores above the track's current
+    best, then the decision (``decide``). Launch (n_objects,)."""
     o = wp.tid()
     start = object_start[o]
     n = object_count[o]
-    best = flip_base[o] + flip_gain[o]
-    arg = int(-1)
-    for m in range(ref_log_unary.shape[1]):
+    M = ref_log_unary.shape[1] // 2
+    c = object_centre(best_pose, part_center, start, n)
+    s0 = seed[0] + 65537 * round_index
+    best_turn = turn_score[o]
+    best_stay = stay_score[o]
+    arg_turn = int(-1)
+    arg_stay = int(-1)
+    for m in range(2 * M):
         s = float(0.0)
         for i in range(n):
             s = s + ref_log_unary[start + i, m]
-        if s > best:
-            best = s
-            arg = m
-    if arg >= 0:
-        c = object_centre(best_pose, part_center, start, n)
-        flip[o] = refine_motion(flip[o], c, seed[0] + 65537 * round_index, o, arg, sigma_pos, sigma_rot)
-        flip_gain[o] = best - flip_base[o]
-    if flip_gain[o] > margin:
-        flip_on[o] = 1
-    else:
-        flip_on[o] = 0
+        if m < M:
+            if s > best_turn:
+                best_turn = s
+                arg_turn = m
+        elif s > best_stay:
+            best_stay = s
+            arg_stay = m
+    if arg_turn >= 0:
+        turn[o] = refine_motion(turn[o], c, s0, o, arg_turn, sigma_pos, sigma_rot)
+        turn_score[o] = best_turn
+    if arg_stay >= 0:
+        stay[o] = refine_motion(stay[o], c, s0, o, arg_stay, sigma_pos, sigma_rot)
+        stay_score[o] = best_stay
+    decide(o, margin, settle, turn, turn_score, stay, stay_score, base, flip_out, flip_on_out, flip_gain_out)
 
 
 @wp.kernel
@@ -281,7 +363,7 @@ def flip_apply(
     # Data out:
     poses_out: wp.array2d(dtype=wp.transform),
 ):
-    """poses[p, i] <- flip[o] * poses[p, i] for the parts of every object whose flip was taken.
+    """poses[p, i] <- flip[o] * poses[p, i] for the parts of every object that takes a motion (flip_on > 0).
 
     Launch (n_parts, n_keep)."""
     p, i = wp.tid()

@@ -81,7 +81,8 @@ def launch_candidates(buf, best, centers, jitter, seed, device, sigma_pos=0.01, 
 def test_candidates_match_reference(device, rng, jitter):
     """Candidate slots hold, per part, the estimate (slot 0 and past the object's own candidates), each
     reference turn applied to the estimate (first copy of every turn) and, for the other copies, that turn
-    composed with one small rigid motion shared by all parts of the object (joints stay as they were)."""
+    (or the identity, for the stay track's copies) composed with one small rigid motion shared by all parts
+    of the object (joints stay as they were)."""
     counts = [2, 4, 1]
     part_object = layout(counts)
     P = part_object.size
@@ -94,15 +95,16 @@ def test_candidates_match_reference(device, rng, jitter):
     Xb = pq_to_matrix(best.astype(np.float64))
     start = 0
     for count in counts:
-        turns = reference_turns(best, centers, start, count)
-        n_own = 1 + jitter * len(turns)
+        turns = [np.eye(4)] + reference_turns(best, centers, start, count)
+        n_own = jitter * len(turns)
+        assert n_own == n_candidates(count, jitter)
         for p in range(start, start + count):
             assert_same_pose(got[p, 0], Xb[p])
             for j in range(n_own, got.shape[1]):
                 assert_same_pose(got[p, j], Xb[p])
         for t, T in enumerate(turns):
             for m in range(jitter):
-                j = 1 + t * jitter + m
+                j = t * jitter + m
                 motions = [got[p, j] @ np.linalg.inv(Xb[p]) for p in range(start, start + count)]
                 for M in motions[1:]:
                     assert_same_pose(M, motions[0])
@@ -115,11 +117,13 @@ def test_candidates_match_reference(device, rng, jitter):
         start += count
 
 
-def test_choose_and_apply_match_reference(device, rng):
-    """Each object takes its candidate of highest summed log unary when it beats the estimate by more than
-    the margin; that candidate's motion (jittered copies included) moves the first n_keep particles of all
-    of its parts and nothing else."""
-    counts = [2, 3, 2]
+@pytest.mark.parametrize("settle", [False, True])
+def test_choose_and_apply_match_reference(device, rng, settle):
+    """Each object compares its best turn (highest summed log unary over the turns' copies) with its best
+    stay (over the estimate's copies): the turn is taken when it wins by more than the margin, else with
+    settle the stay when it beats the estimate; the motion taken moves the first n_keep particles of all of
+    the object's parts and nothing else."""
+    counts = [2, 3, 2, 1]
     jitter = 3
     part_object = layout(counts)
     P, n_keep, n_cap = part_object.size, 50, 60
@@ -129,13 +133,14 @@ def test_choose_and_apply_match_reference(device, rng):
     seed = wp.array([int(rng.integers(1 << 20))], dtype=int, device=device)
     cand = launch_candidates(buf, best, centers, jitter, seed, device)
     C = cand.shape[1]
-    lu = rng.normal(size=(P, C)).astype(np.float32)
-    # object 0: a clear winner (a jittered copy); object 1: nothing beats the estimate; object 2: a gain
-    # below the margin
-    lu[0:2, 5] += 10.0
+    lu = rng.normal(scale=0.1, size=(P, C)).astype(np.float32)
+    # object 0: a clear winner among the turns (a jittered copy); object 1: the exact estimate beats every
+    # other candidate; object 2: a turn that wins by less than the margin; object 3: a jittered stay wins
+    lu[0:2, jitter + 5] += 10.0
     lu[2:5, 0] += 10.0
     lu[5:7, :] = 0.0
-    lu[5:7, 4] = 0.1
+    lu[5:7, jitter + 1] = 0.1
+    lu[7, 2] += 10.0
     margin = 0.5
     wp.launch(
         flip_k.flip_choose,
@@ -147,12 +152,22 @@ def test_choose_and_apply_match_reference(device, rng):
             buf.object_start,
             buf.object_count,
             margin,
+            int(settle),
             jitter,
             seed,
             0.01,
             0.15,
         ],
-        outputs=[buf.flip, buf.flip_on, buf.flip_gain, buf.flip_base],
+        outputs=[
+            buf.turn,
+            buf.turn_score,
+            buf.stay,
+            buf.stay_score,
+            buf.flip_base,
+            buf.flip,
+            buf.flip_on,
+            buf.flip_gain,
+        ],
         device=device,
     )
     particles = random_pq(rng, (P, n_cap))
@@ -171,16 +186,25 @@ def test_choose_and_apply_match_reference(device, rng):
     start = 0
     for o, count in enumerate(counts):
         rows = lu[start : start + count].astype(np.float64).sum(axis=0)[: n_candidates(count, jitter)]
-        j = 1 + int(np.argmax(rows[1:]))
-        np.testing.assert_allclose(gain[o], rows[j] - rows[0], atol=1e-4)
-        take = rows[j] - rows[0] > margin
-        assert on[o] == int(take)
-        T = cand[start, j] @ np.linalg.inv(Xb[start]) if take else np.eye(4)
+        i_stay = int(np.argmax(rows[:jitter]))
+        i_turn = jitter + int(np.argmax(rows[jitter:]))
+        np.testing.assert_allclose(buf.flip_base.numpy()[o], rows[0], atol=1e-4)
+        np.testing.assert_allclose(buf.stay_score.numpy()[o], rows[i_stay], atol=1e-4)
+        np.testing.assert_allclose(buf.turn_score.numpy()[o], rows[i_turn], atol=1e-4)
+        np.testing.assert_allclose(gain[o], rows[i_turn] - rows[i_stay], atol=1e-4)
+        if rows[i_turn] - rows[i_stay] > margin:
+            want, j = 1, i_turn
+        elif settle and rows[i_stay] > rows[0]:
+            want, j = 2, i_stay
+        else:
+            want, j = 0, 0
+        assert on[o] == want
+        T = cand[start, j] @ np.linalg.inv(Xb[start])
         for p in range(start, start + count):
             assert_same_pose(got[p, :n_keep], np.einsum("ij,njk->nik", T, X[p, :n_keep]))
             assert_same_pose(got[p, n_keep:], X[p, n_keep:])
         start += count
-    assert on.tolist() == [1, 0, 0]
+    assert on.tolist() == [1, 0, 0, 2 if settle else 0]
 
 
 def turned_over(model, gt: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -204,24 +228,27 @@ def set_particles(solver: Solver, poses: dict[str, np.ndarray], names: list[str]
 
 def test_flip_brings_turned_over_hammer_back(device):
     """A hammer whose every particle sits turned over about its handle is turned back onto the ground truth
-    by one object flip (ADD 4+ cm -> < 3 mm); a hammer already at the ground truth is left alone."""
+    by one object flip (ADD 4+ cm -> < 3 mm); a hammer already at the ground truth is not turned: left
+    exactly as it was without settling, moved by less than 3 mm with it."""
     model, frame, gt, _ = make_frame("hammer", seed=3, device=device)
     names = [p.name for p in model.parts]
-    solver = Solver([model], frame, dataclasses.replace(CONFIG, object_flip_jitter=1), device)
     twin = turned_over(model, gt)
     assert metrics.object_errors(model, gt, twin)["object"]["add"] > 0.04
-    set_particles(solver, twin, names)
-    solver._object_flip()
-    assert solver.flip_buffers.flip_on.numpy().tolist() == [1]
-    after = pq_to_matrix(solver.poses.numpy()[:, 0].astype(np.float64))
-    err = metrics.object_errors(model, gt, dict(zip(names, after, strict=True)))
-    assert err["object"]["add"] < 0.003, err
-    set_particles(solver, gt, names)
-    solver._object_flip()
-    assert solver.flip_buffers.flip_on.numpy().tolist() == [0]
-    np.testing.assert_allclose(
-        solver.poses.numpy()[:, 0], matrix_to_pq(np.stack([gt[n] for n in names])), atol=1e-5
-    )
+    for settle in (False, True):
+        cfg = dataclasses.replace(CONFIG, object_flip_jitter=1, object_flip_settle=settle)
+        solver = Solver([model], frame, cfg, device)
+        set_particles(solver, twin, names)
+        solver._object_flip()
+        assert solver.flip_buffers.flip_on.numpy().tolist() == [1]
+        after = pq_to_matrix(solver.poses.numpy()[:, 0].astype(np.float64))
+        err = metrics.object_errors(model, gt, dict(zip(names, after, strict=True)))
+        assert err["object"]["add"] < 0.003, err
+        set_particles(solver, gt, names)
+        solver._object_flip()
+        assert solver.flip_buffers.flip_on.numpy()[0] in ((0, 2) if settle else (0,))
+        after = pq_to_matrix(solver.poses.numpy()[:, 0].astype(np.float64))
+        err = metrics.object_errors(model, gt, dict(zip(names, after, strict=True)))
+        assert err["object"]["add"] < (0.003 if settle else 1e-5), err
 
 
 def test_flips_run_on_schedule_and_off_for_parts_pf(device):
@@ -238,75 +265,92 @@ def test_flips_run_on_schedule_and_off_for_parts_pf(device):
     assert Solver([model], frame, dataclasses.replace(cfg, use_messages=False), device).flip_buffers is None
 
 
-def test_refinement_keeps_a_better_sample_only(device, rng):
-    """A refinement sample moves all parts of its object by one rigid motion near the current turn; an
-    object takes its best sample only when it scores above the current turn, and flip_on follows the
-    margin against the estimate."""
-    counts = [2, 3]
+@pytest.mark.parametrize("settle", [False, True])
+def test_refinement_keeps_a_better_sample_only(device, rng, settle):
+    """Refinement samples move all parts of an object by one rigid motion near its current best turn (the
+    first M) or its best stay (the last M); each track takes its best sample only when it scores above the
+    track's current best, and the decision follows the margin between the two tracks."""
+    counts = [2, 3, 1]
     part_object = layout(counts)
     P, M = part_object.size, 6
     best = random_pq(rng, (P,))
     centers = rng.normal(scale=0.05, size=(P, 3)).astype(np.float32)
     buf = ObjectFlipBuffers.allocate(part_object, device, 1, M)
-    turn = random_pq(rng, (2,))
-    buf.flip.assign(turn)
-    base = np.array([-3.0, -3.0], np.float32)
-    gain = np.array([-1.0, 0.5], np.float32)
-    buf.flip_base.assign(base)
-    buf.flip_gain.assign(gain)
+    assert buf.ref_pose.shape == (P, 2 * M)
+    turn, stay = random_pq(rng, (3,)), random_pq(rng, (3,))
+    buf.turn.assign(turn)
+    buf.stay.assign(stay)
+    buf.flip_base.assign(np.array([-3.0, -3.0, -3.0], np.float32))
+    buf.turn_score.assign(np.array([-4.0, -2.5, -4.0], np.float32))
+    buf.stay_score.assign(np.array([-3.0, -3.0, -3.0], np.float32))
     seed = wp.array([int(rng.integers(1 << 20))], dtype=int, device=device)
-    inputs = [
+    geometry = [
         wp.array(best, dtype=wp.transform, device=device),
         wp.array(centers, dtype=wp.vec3, device=device),
-        buf.part_object,
-        buf.object_start,
-        buf.object_count,
-        buf.flip,
-        seed,
-        1,
-        0.01,
-        0.15,
     ]
-    wp.launch(flip_k.refine_candidates, dim=(P, M), inputs=inputs, outputs=[buf.ref_pose], device=device)
+    inputs = [*geometry, buf.part_object, buf.object_start, buf.object_count, buf.turn, buf.stay, seed, 1]
+    wp.launch(
+        flip_k.refine_candidates,
+        dim=(P, 2 * M),
+        inputs=[*inputs, 0.01, 0.15],
+        outputs=[buf.ref_pose],
+        device=device,
+    )
     ref = pq_to_matrix(buf.ref_pose.numpy().astype(np.float64))
     Xb = pq_to_matrix(best.astype(np.float64))
-    T = pq_to_matrix(turn.astype(np.float64))
+    T = {0: pq_to_matrix(turn.astype(np.float64)), 1: pq_to_matrix(stay.astype(np.float64))}
     motions = {}
     start = 0
     for o, count in enumerate(counts):
-        for m in range(M):
+        for m in range(2 * M):
             ms = [ref[p, m] @ np.linalg.inv(Xb[p]) for p in range(start, start + count)]
             for A in ms[1:]:
                 assert_same_pose(A, ms[0])
-            D = ms[0] @ np.linalg.inv(T[o])
+            D = ms[0] @ np.linalg.inv(T[m // M][o])
             assert 1e-4 < np.linalg.norm(Rotation.from_matrix(D[:3, :3]).as_rotvec()) < 1.0
             motions[o, m] = ms[0]
         start += count
-    lu = np.full((P, M), -10.0, np.float32)
-    lu[0:2, 3] = -0.5  # object 0: sample 3 scores -1 > -3 - 1 = -4: taken; gain 2 > margin
-    lu[2:5, :] = -2.0  # object 1: every sample -6 < -3 + 0.5: the turn stays; gain 0.5 < margin
+    lu = np.full((P, 2 * M), -10.0, np.float32)
+    lu[0:2, 3] = -0.5  # object 0: turn sample 3 scores -1 > -4: taken, and beats the stay by 2 > margin
+    lu[2:5, :M] = -2.0  # object 1: turn samples -6 < -2.5 keep the turn; stay sample M + 4 scores
+    lu[2:5, M + 4] = -0.8  # -2.4 > -3 and beats the turn by 0.1: no turn, the stay settles
+    lu[5, M + 1] = -1.0  # object 2: the stay improves to -1, the turn stays at -4
     margin = 1.0
     wp.launch(
         flip_k.refine_choose,
-        dim=2,
+        dim=3,
         inputs=[
             wp.array(lu, dtype=float, device=device),
-            inputs[0],
-            inputs[1],
+            *geometry,
             buf.object_start,
             buf.object_count,
             buf.flip_base,
             margin,
+            int(settle),
             seed,
             1,
             0.01,
             0.15,
         ],
-        outputs=[buf.flip, buf.flip_on, buf.flip_gain],
+        outputs=[buf.turn, buf.turn_score, buf.stay, buf.stay_score, buf.flip, buf.flip_on, buf.flip_gain],
         device=device,
     )
-    got = pq_to_matrix(buf.flip.numpy().astype(np.float64))
-    assert_same_pose(got[0], motions[0, 3])
-    assert_same_pose(got[1], T[1])
-    np.testing.assert_allclose(buf.flip_gain.numpy(), [2.0, 0.5], atol=1e-5)
-    assert buf.flip_on.numpy().tolist() == [1, 0]
+    got_turn = pq_to_matrix(buf.turn.numpy().astype(np.float64))
+    got_stay = pq_to_matrix(buf.stay.numpy().astype(np.float64))
+    assert_same_pose(got_turn[0], motions[0, 3])
+    assert_same_pose(got_stay[0], T[1][0])
+    assert_same_pose(got_turn[1], T[0][1])
+    assert_same_pose(got_stay[1], motions[1, M + 4])
+    assert_same_pose(got_turn[2], T[0][2])
+    assert_same_pose(got_stay[2], motions[2, M + 1])
+    np.testing.assert_allclose(buf.turn_score.numpy(), [-1.0, -2.5, -4.0], atol=1e-5)
+    np.testing.assert_allclose(buf.stay_score.numpy(), [-3.0, -2.4, -1.0], atol=1e-5)
+    np.testing.assert_allclose(buf.flip_gain.numpy(), [2.0, -0.1, -3.0], atol=1e-5)
+    assert buf.flip_on.numpy().tolist() == ([1, 2, 2] if settle else [1, 0, 0])
+    flip = pq_to_matrix(buf.flip.numpy().astype(np.float64))
+    assert_same_pose(flip[0], motions[0, 3])
+    if settle:
+        assert_same_pose(flip[1], motions[1, M + 4])
+        assert_same_pose(flip[2], motions[2, M + 1])
+    else:
+        assert_same_pose(flip[1], np.eye(4))

@@ -126,10 +126,12 @@ class FakeSolver:
         self._snap = self._random_snapshot()
         if self.iteration % 3 == 0:
             n = len(self.models)
+            u = self.rng.uniform(size=n)
             self.flips[self.iteration] = {
                 "iteration": self.iteration,
                 "gain": self.rng.normal(size=n),
-                "taken": self.rng.uniform(size=n) < 0.5,
+                "taken": u < 0.4,
+                "settled": u > 0.7,
             }
             self.flip_iteration = self.iteration
 
@@ -309,15 +311,17 @@ def test_select_particles_and_colors(rng):
 
 
 def test_object_flips_logged_when_they_happen(tmp_path, rng):
-    """Each object flip call is logged per object (gain and whether it was taken) at the iteration it
-    followed, recorded iteration or not (every=2 records 0, 2, 4, 6; flips follow 2 and 5)."""
+    """Each object flip call is logged per object (gain, whether it was turned, whether it settled) at the
+    iteration it followed, recorded iteration or not (every=2 records 0, 2, 4, 6; flips follow 2 and 5)."""
     solver, _, _, path = _record(tmp_path, rng, with_gt=False)
     chunks = _read(path)
     for o, name in enumerate(solver.object_names):
         gain = _rows(chunks[f"metrics/{name}/flip_gain"], "Scalars:scalars")
         taken = _rows(chunks[f"metrics/{name}/flip_taken"], "Scalars:scalars")
-        assert sorted(gain) == sorted(taken) == [2, 5]
+        settled = _rows(chunks[f"metrics/{name}/flip_settled"], "Scalars:scalars")
+        assert sorted(gain) == sorted(taken) == sorted(settled) == [2, 5]
         for it in (2, 5):
             flip = solver.flips[it + 1]
             np.testing.assert_allclose(gain[it], [flip["gain"][o]], rtol=1e-12)
             assert taken[it] == [float(flip["taken"][o])]
+            assert settled[it] == [float(flip["settled"][o])]

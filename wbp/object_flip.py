@@ -2,8 +2,9 @@
 ``wbp.kernels.object_flip``, which explains the candidates).
 
 Every ``Config.object_flip_every`` iterations the solver scores, for every object, the candidate turns of its
-estimate with the unary, refines the best by ``Config.object_flip_refine`` rounds of local search and, where
-it beats the estimate, applies that turn to every particle of every part of the object. Allocation happens
+estimate and jittered copies of the estimate itself with the unary, refines the best of each by
+``Config.object_flip_refine`` rounds of local search and, where the refined turn beats the refined estimate,
+applies that turn to every particle of every part of the object. Allocation happens
 once (``ObjectFlipBuffers.allocate``); ``object_flip`` only launches, so it runs between graph replays
 without a host round trip.
 """
@@ -22,8 +23,9 @@ __all__ = ["ObjectFlipBuffers", "n_candidates", "object_flip"]
 
 
 def n_candidates(n_parts: int, jitter: int = 1) -> int:
-    """Candidates of an object of n_parts parts, the estimate included: 1 + jitter 3 (2 n + 1)."""
-    return 1 + jitter * 3 * (2 * n_parts + 1)
+    """Candidates of an object of n_parts parts, the estimate and its jittered copies included:
+    jitter (1 + 3 (2 n + 1))."""
+    return jitter * (1 + 3 * (2 * n_parts + 1))
 
 
 @dataclasses.dataclass
@@ -42,21 +44,28 @@ class ObjectFlipBuffers:
     """log phi of every candidate pose, (n_parts, n_cand) float32."""
     cand_stats: wp.array2d
     """Unary statistics of every candidate pose, (n_parts, n_cand) vec4 (unused, the unary writes them)."""
+    turn: wp.array
+    """Best turn of each object at the last call, (n_objects,) transform."""
+    turn_score: wp.array
+    """Its summed log phi, (n_objects,) float32."""
+    stay: wp.array
+    """Best motion near the identity (the stay track) of each object at the last call, (n_objects,)."""
+    stay_score: wp.array
+    """Its summed log phi, (n_objects,) float32."""
+    flip_base: wp.array
+    """The estimate's summed log phi at the last call, (n_objects,) float32."""
     flip: wp.array
     """Motion applied to each object at the last call (identity where none was taken), (n_objects,)."""
     flip_on: wp.array
-    """1 where the object was flipped at the last call, (n_objects,) int32."""
+    """Per object at the last call: 1 turned, 2 settled (moved by its refined stay), 0 left, (n_objects,)."""
     flip_gain: wp.array
-    """Best turn's summed log phi minus the estimate's at the last call, (n_objects,) float32."""
-
-    flip_base: wp.array
-    """The estimate's summed log phi at the last call, (n_objects,) float32."""
+    """Best turn's summed log phi minus the best stay's at the last call, (n_objects,) float32."""
     ref_pose: wp.array2d
-    """Part poses under the refinement samples, (n_parts, M) transform."""
+    """Part poses under the refinement samples, (n_parts, 2 M) transform (the turn track's M first)."""
     ref_log_unary: wp.array2d
-    """log phi of the refinement samples, (n_parts, M) float32."""
+    """log phi of the refinement samples, (n_parts, 2 M) float32."""
     ref_stats: wp.array2d
-    """Unary statistics of the refinement samples, (n_parts, M) vec4 (unused)."""
+    """Unary statistics of the refinement samples, (n_parts, 2 M) vec4 (unused)."""
     jitter: int = 1
     """Copies of each turn (the first exact, the others jittered)."""
 
@@ -84,13 +93,17 @@ class ObjectFlipBuffers:
             cand_pose=wp.zeros((P, n_cand), dtype=wp.transform, device=device),
             cand_log_unary=wp.zeros((P, n_cand), dtype=float, device=device),
             cand_stats=wp.zeros((P, n_cand), dtype=wp.vec4, device=device),
+            turn=wp.zeros(n_obj, dtype=wp.transform, device=device),
+            turn_score=wp.zeros(n_obj, dtype=float, device=device),
+            stay=wp.zeros(n_obj, dtype=wp.transform, device=device),
+            stay_score=wp.zeros(n_obj, dtype=float, device=device),
+            flip_base=wp.zeros(n_obj, dtype=float, device=device),
             flip=wp.zeros(n_obj, dtype=wp.transform, device=device),
             flip_on=wp.zeros(n_obj, dtype=int, device=device),
             flip_gain=wp.zeros(n_obj, dtype=float, device=device),
-            flip_base=wp.zeros(n_obj, dtype=float, device=device),
-            ref_pose=wp.zeros((P, refine_samples), dtype=wp.transform, device=device),
-            ref_log_unary=wp.zeros((P, refine_samples), dtype=float, device=device),
-            ref_stats=wp.zeros((P, refine_samples), dtype=wp.vec4, device=device),
+            ref_pose=wp.zeros((P, 2 * refine_samples), dtype=wp.transform, device=device),
+            ref_log_unary=wp.zeros((P, 2 * refine_samples), dtype=float, device=device),
+            ref_stats=wp.zeros((P, 2 * refine_samples), dtype=wp.vec4, device=device),
             jitter=int(jitter),
         )
 
@@ -108,28 +121,34 @@ def object_flip(
     buffers: ObjectFlipBuffers,
     device: str,
     refine_rounds: int = 0,
+    settle: bool = False,
 ) -> None:
-    """Score every object's candidate turns of its estimate, refine the best, apply it to the particles.
+    """Score every object's candidate turns and stays, refine the best of each, apply the decision.
 
     Args:
         best_pose: Estimate of every part (maximum-weight particle), (n_parts,) transform.
         part_center: Bounding-sphere centre of each part in its frame, (n_parts,) vec3.
-        poses: Particles, (n_parts, n_cap) transform; slots 0..n_keep-1 of a flipped object's parts are
-            turned in place.
+        poses: Particles, (n_parts, n_cap) transform; slots 0..n_keep-1 of a moved object's parts are
+            moved in place.
         n_keep: Particles kept per part.
         unary: ``unary(poses, log_unary_out, stats_out)``, the solver's unary launch on any (n_parts, n)
             pose array.
-        margin: A candidate is taken only if its summed log phi beats the estimate's by more than this.
+        margin: A turn is taken only if its summed log phi beats the best stay's by more than this.
         seed: Device seed (1,) int32 of the jittered copies and the refinement samples (the solver's).
         sigma_pos: Position std [m] of the jitter (``Config.object_flip_jitter_pos``).
         sigma_rot: Rotation std [rad] of the jitter (``Config.object_flip_jitter_rot``).
         buffers: Layout and scratch (``ObjectFlipBuffers.allocate``).
         device: Warp device.
-        refine_rounds: Rounds of local search on each object's best turn (``Config.object_flip_refine``),
-            each with ``buffers.ref_pose.shape[1]`` samples at half the previous round's scale.
+        refine_rounds: Rounds of local search on each object's best turn and best stay
+            (``Config.object_flip_refine``), each with ``buffers.ref_pose.shape[1] // 2`` samples per track
+            at half the previous round's scale.
+        settle: Where no turn is taken, move the object by its best stay if that beats the estimate
+            (``Config.object_flip_settle``).
     """
     b = buffers
     jit = [b.jitter, seed, float(sigma_pos), float(sigma_rot)]
+    tracks = [b.turn, b.turn_score, b.stay, b.stay_score]
+    decision = [b.flip, b.flip_on, b.flip_gain]
     wp.launch(
         flip_k.flip_candidates,
         dim=b.cand_pose.shape,
@@ -148,9 +167,10 @@ def object_flip(
             b.object_start,
             b.object_count,
             float(margin),
+            int(settle),
             *jit,
         ],
-        outputs=[b.flip, b.flip_on, b.flip_gain, b.flip_base],
+        outputs=[*tracks, b.flip_base, *decision],
         device=device,
     )
     for r in range(refine_rounds):
@@ -159,7 +179,7 @@ def object_flip(
         wp.launch(
             flip_k.refine_candidates,
             dim=b.ref_pose.shape,
-            inputs=[best_pose, part_center, b.part_object, b.object_start, b.object_count, b.flip, *args],
+            inputs=[best_pose, part_center, b.part_object, b.object_start, b.object_count, b.turn, b.stay, *args],
             outputs=[b.ref_pose],
             device=device,
         )
@@ -175,9 +195,10 @@ def object_flip(
                 b.object_count,
                 b.flip_base,
                 float(margin),
+                int(settle),
                 *args,
             ],
-            outputs=[b.flip, b.flip_on, b.flip_gain],
+            outputs=[*tracks, *decision],
             device=device,
         )
     wp.launch(

@@ -299,16 +299,13 @@ class Solver:
 
     def last_flip(self) -> dict | None:
         """The last object flips (host copies; synchronises): {"iteration": iterations completed before them,
-        "gain": (n_objects,) best turn's summed log phi minus the estimate's, "taken": (n_objects,) bool},
-        or None before the first."""
+        "gain": (n_objects,) best turn's summed log phi minus the best stay's, "taken": (n_objects,) bool,
+        "settled": (n_objects,) bool (moved by the refined stay)}, or None before the first."""
         if self.flip_iteration is None:
             return None
         b = self.flip_buffers
-        return {
-            "iteration": self.flip_iteration,
-            "gain": b.flip_gain.numpy(),
-            "taken": b.flip_on.numpy() == 1,
-        }
+        on = b.flip_on.numpy()
+        return {"iteration": self.flip_iteration, "gain": b.flip_gain.numpy(), "taken": on == 1, "settled": on == 2}
 
     def _object_flip(self) -> None:
         cfg = self.config
@@ -326,6 +323,7 @@ class Solver:
             self.flip_buffers,
             self.device,
             cfg.object_flip_refine,
+            cfg.object_flip_settle,
         )
 
     def _stages(self) -> dict[str, Callable[[], None]]:

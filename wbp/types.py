@@ -111,15 +111,19 @@ class Config:
     than object_flip_margin, applied to all of the object's particles (0 = off, the paper's; off without
     messages, i.e. for Parts-PF)."""
     object_flip_margin: float = 0.0
-    """Summed log phi by which the best candidate turn must beat the estimate to be taken (negative: turns
-    that score up to that much worse are taken too)."""
+    """Summed log phi by which the best turn must beat the best stay (the estimate, searched alike) to be
+    taken (negative: turns that score up to that much worse are taken too)."""
     object_flip_refine: int = 3
-    """Rounds of local search on each object's best turn before it is compared with the estimate (each
-    round samples object_flip_refine_samples rigid motions around it at half the last round's scale)."""
+    """Rounds of local search on each object's best turn and on its best stay before they are compared (each
+    round samples object_flip_refine_samples rigid motions around each at half the last round's scale)."""
     object_flip_refine_samples: int = 16
-    """Samples per refinement round."""
+    """Samples per refinement round and track."""
+    object_flip_settle: bool = True
+    """Where no turn is taken, move the object's particles by its refined stay if that scores higher than
+    the estimate (a whole-object local move; False: only turns move them)."""
     object_flip_jitter: int = 8
-    """Copies of each candidate turn scored: the exact turn and jitter - 1 randomly perturbed ones."""
+    """Copies of each candidate turn, and of the estimate, scored: the exact one and jitter - 1 randomly
+    perturbed ones."""
     object_flip_jitter_pos: float = 0.01
     """Position std [m] of the perturbation of the jittered copies."""
     object_flip_jitter_rot: float = 0.15

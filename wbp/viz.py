@@ -29,8 +29,9 @@ URDF link names, escaped with ``rr.escape_entity_path_part``)::
     metrics/<object>/<part>/add_m           per iteration, only with gt: Scalars, ADD [m] of the estimate
     metrics/iteration_ms                    per iteration: Scalars, wall time of the iteration [ms]
     metrics/<object>/flip_gain              after each object-flip call (every recorded or not): Scalars,
-                                            the best turn's summed log phi minus the estimate's
+                                            the best turn's summed log phi minus the best stay's
     metrics/<object>/flip_taken             with it: Scalars, 1 where the object was turned, else 0
+    metrics/<object>/flip_settled           with it: Scalars, 1 where it moved by its refined stay, else 0
 
 Per-iteration data lies on the sequence timeline ``iteration``. The recording carries a default blueprint: a
 3D view of ``world``, a 2D camera view (rgb, heatmaps, estimate mask), a 2D depth view and time-series views
@@ -331,6 +332,7 @@ class RerunObserver:
             for o, name in enumerate(solver.object_names):
                 self.rec.log(f"metrics/{esc(name)}/flip_gain", rr.Scalars(float(flip["gain"][o])))
                 self.rec.log(f"metrics/{esc(name)}/flip_taken", rr.Scalars(float(flip["taken"][o])))
+                self.rec.log(f"metrics/{esc(name)}/flip_settled", rr.Scalars(float(flip["settled"][o])))
 
     def finish(self, solver: Any) -> None:
         """Record the last iteration when it was skipped (no-op when already recorded).
