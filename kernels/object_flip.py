@@ -374,3 +374,22 @@ def flip_apply(
     poses_out[p, i] = wp.transform(
         wp.transform_get_translation(x), wp.normalize(wp.transform_get_rotation(x))
     )
+
+
+@wp.kernel
+def flip_estimate(
+    # Data in:
+    part_object: wp.array(dtype=int),
+    flip: wp.array(dtype=wp.transform),
+    flip_on: wp.array(dtype=int),
+    # Data in and out:
+    best_pose: wp.array(dtype=wp.transform),
+):
+    """best_pose[p] <- flip[o] * best_pose[p] for every object that takes a motion: the estimate follows its
+    particles. Launch (n_parts,)."""
+    p = wp.tid()
+    o = part_object[p]
+    if flip_on[o] == 0:
+        return
+    x = wp.transform_multiply(flip[o], best_pose[p])
+    best_pose[p] = wp.transform(wp.transform_get_translation(x), wp.normalize(wp.transform_get_rotation(x)))

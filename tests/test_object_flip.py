@@ -122,7 +122,7 @@ def test_choose_and_apply_match_reference(device, rng, settle):
     """Each object compares its best turn (highest summed log unary over the turns' copies) with its best
     stay (over the estimate's copies): the turn is taken when it wins by more than the margin, else with
     settle the stay when it beats the estimate; the motion taken moves the first n_keep particles of all of
-    the object's parts and nothing else."""
+    the object's parts (and their estimates) and nothing else."""
     counts = [2, 3, 2, 1]
     jitter = 3
     part_object = layout(counts)
@@ -179,10 +179,19 @@ def test_choose_and_apply_match_reference(device, rng, settle):
         outputs=[poses],
         device=device,
     )
+    best_dev = wp.array(best, dtype=wp.transform, device=device)
+    wp.launch(
+        flip_k.flip_estimate,
+        dim=P,
+        inputs=[buf.part_object, buf.flip, buf.flip_on],
+        outputs=[best_dev],
+        device=device,
+    )
     on, gain = buf.flip_on.numpy(), buf.flip_gain.numpy()
     X = pq_to_matrix(particles.astype(np.float64))
     Xb = pq_to_matrix(best.astype(np.float64))
     got = pq_to_matrix(poses.numpy().astype(np.float64))
+    got_best = pq_to_matrix(best_dev.numpy().astype(np.float64))
     start = 0
     for o, count in enumerate(counts):
         rows = lu[start : start + count].astype(np.float64).sum(axis=0)[: n_candidates(count, jitter)]
@@ -203,6 +212,7 @@ def test_choose_and_apply_match_reference(device, rng, settle):
         for p in range(start, start + count):
             assert_same_pose(got[p, :n_keep], np.einsum("ij,njk->nik", T, X[p, :n_keep]))
             assert_same_pose(got[p, n_keep:], X[p, n_keep:])
+            assert_same_pose(got_best[p], T @ Xb[p])  # the estimate moves with its particles
         start += count
     assert on.tolist() == [1, 0, 0, 2 if settle else 0]
 
@@ -243,6 +253,7 @@ def test_flip_brings_turned_over_hammer_back(device):
         after = pq_to_matrix(solver.poses.numpy()[:, 0].astype(np.float64))
         err = metrics.object_errors(model, gt, dict(zip(names, after, strict=True)))
         assert err["object"]["add"] < 0.003, err
+        assert_same_pose(pq_to_matrix(solver.res.best_pose.numpy().astype(np.float64)), after)  # estimate follows
         set_particles(solver, gt, names)
         solver._object_flip()
         assert solver.flip_buffers.flip_on.numpy()[0] in ((0, 2) if settle else (0,))

@@ -4,7 +4,7 @@
 Every ``Config.object_flip_every`` iterations the solver scores, for every object, the candidate turns of its
 estimate and jittered copies of the estimate itself with the unary, refines the best of each by
 ``Config.object_flip_refine`` rounds of local search and, where the refined turn beats the refined estimate,
-applies that turn to every particle of every part of the object. Allocation happens
+applies that turn to every particle of every part of the object, and to its estimate. Allocation happens
 once (``ObjectFlipBuffers.allocate``); ``object_flip`` only launches, so it runs between graph replays
 without a host round trip.
 """
@@ -126,7 +126,9 @@ def object_flip(
     """Score every object's candidate turns and stays, refine the best of each, apply the decision.
 
     Args:
-        best_pose: Estimate of every part (maximum-weight particle), (n_parts,) transform.
+        best_pose: Estimate of every part (maximum-weight particle), (n_parts,) transform; a moved object's
+            estimate is moved with its particles (so ``Solver.estimate`` after the last iteration's flips
+            reports where the particles are).
         part_center: Bounding-sphere centre of each part in its frame, (n_parts,) vec3.
         poses: Particles, (n_parts, n_cap) transform; slots 0..n_keep-1 of a moved object's parts are
             moved in place.
@@ -206,5 +208,12 @@ def object_flip(
         dim=(poses.shape[0], n_keep),
         inputs=[b.part_object, b.flip, b.flip_on],
         outputs=[poses],
+        device=device,
+    )
+    wp.launch(
+        flip_k.flip_estimate,
+        dim=poses.shape[0],
+        inputs=[b.part_object, b.flip, b.flip_on],
+        outputs=[best_pose],
         device=device,
     )

@@ -432,7 +432,8 @@ class Solver:
 
     # ------------------------------------------------------------------ results
     def best_poses(self) -> np.ndarray:
-        """Current estimate of every part (max-weight particle of the last reweight), (n_parts, 4, 4).
+        """Current estimate of every part (max-weight particle of the last reweight, moved with its particles by
+        any object flip since), (n_parts, 4, 4).
 
         Before the first iteration, the first particle of each part.
         """
