@@ -38,7 +38,7 @@ class Config:
 
     Five defaults go beyond the paper, chosen on measured accuracy (benchmarks/ACCURACY.md):
     ``init_oversample`` = 10, ``flip_prob`` = 0.02, ``depth_sigma`` = 2 cm, ``occlusion_margin`` = 3 cm and
-    ``object_flip_every`` = 10. ``init_oversample=1, flip_prob=0, occlusion_margin=0, object_flip_every=0``
+    ``object_flip_every`` = 3. ``init_oversample=1, flip_prob=0, occlusion_margin=0, object_flip_every=0``
     with ``depth_sigma=0.01`` gives the paper's method exactly.
     """
 
@@ -104,7 +104,7 @@ class Config:
     """Probability per particle and iteration of a mirror move: a turn by pi about a random part axis
     (0 = the paper's diffusion only)."""
 
-    object_flip_every: int = 10
+    object_flip_every: int = 3
     """Every this many iterations, turn each object as a whole by pi where that explains the image better: the
     candidate turns of its estimate (wbp.kernels.object_flip) are scored by the summed unary of its parts, the
     best is refined by object_flip_refine rounds of local search and, if it then beats the estimate by more
