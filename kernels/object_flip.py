@@ -101,7 +101,7 @@ def perturbed(t: wp.transform, centre: wp.vec3, state: wp.uint32, sigma_pos: flo
 
 @wp.func
 def n_object_candidates(n: int, jitter: int) -> int:
-    """Candidates of an object of n parts: jitter copies of the identity and of each of the 3 (2 n + 1) turns."""
+    """Candidates of an object of n parts: jitter copies of the identity and of the 3 (2 n + 1) turns."""
     return jitter * (1 + 3 * (2 * n + 1))
 
 
@@ -354,42 +354,31 @@ def refine_choose(
     decide(o, margin, settle, turn, turn_score, stay, stay_score, base, flip_out, flip_on_out, flip_gain_out)
 
 
+@wp.func
+def moved(motion: wp.transform, x: wp.transform) -> wp.transform:
+    """motion * x with its rotation renormalised (the flips compose many motions over a run)."""
+    y = wp.transform_multiply(motion, x)
+    return wp.transform(wp.transform_get_translation(y), wp.normalize(wp.transform_get_rotation(y)))
+
+
 @wp.kernel
 def flip_apply(
     # Data in:
     part_object: wp.array(dtype=int),
     flip: wp.array(dtype=wp.transform),
     flip_on: wp.array(dtype=int),
-    # Data out:
-    poses_out: wp.array2d(dtype=wp.transform),
+    # Data in and out:
+    poses: wp.array2d(dtype=wp.transform),
+    best_pose: wp.array(dtype=wp.transform),
 ):
-    """poses[p, i] <- flip[o] * poses[p, i] for the parts of every object that takes a motion (flip_on > 0).
+    """poses[p, i] <- flip[o] * poses[p, i] for the parts of every object that takes a motion (flip_on > 0),
+    and best_pose[p] with them (thread i = 0), so the estimate stays where its particles are.
 
     Launch (n_parts, n_keep)."""
     p, i = wp.tid()
     o = part_object[p]
     if flip_on[o] == 0:
         return
-    x = wp.transform_multiply(flip[o], poses_out[p, i])
-    poses_out[p, i] = wp.transform(
-        wp.transform_get_translation(x), wp.normalize(wp.transform_get_rotation(x))
-    )
-
-
-@wp.kernel
-def flip_estimate(
-    # Data in:
-    part_object: wp.array(dtype=int),
-    flip: wp.array(dtype=wp.transform),
-    flip_on: wp.array(dtype=int),
-    # Data in and out:
-    best_pose: wp.array(dtype=wp.transform),
-):
-    """best_pose[p] <- flip[o] * best_pose[p] for every object that takes a motion: the estimate follows its
-    particles. Launch (n_parts,)."""
-    p = wp.tid()
-    o = part_object[p]
-    if flip_on[o] == 0:
-        return
-    x = wp.transform_multiply(flip[o], best_pose[p])
-    best_pose[p] = wp.transform(wp.transform_get_translation(x), wp.normalize(wp.transform_get_rotation(x)))
+    poses[p, i] = moved(flip[o], poses[p, i])
+    if i == 0:
+        best_pose[p] = moved(flip[o], best_pose[p])

@@ -172,19 +172,12 @@ def test_choose_and_apply_match_reference(device, rng, settle):
     )
     particles = random_pq(rng, (P, n_cap))
     poses = wp.array(particles, dtype=wp.transform, device=device)
+    best_dev = wp.array(best, dtype=wp.transform, device=device)
     wp.launch(
         flip_k.flip_apply,
         dim=(P, n_keep),
         inputs=[buf.part_object, buf.flip, buf.flip_on],
-        outputs=[poses],
-        device=device,
-    )
-    best_dev = wp.array(best, dtype=wp.transform, device=device)
-    wp.launch(
-        flip_k.flip_estimate,
-        dim=P,
-        inputs=[buf.part_object, buf.flip, buf.flip_on],
-        outputs=[best_dev],
+        outputs=[poses, best_dev],
         device=device,
     )
     on, gain = buf.flip_on.numpy(), buf.flip_gain.numpy()
@@ -253,7 +246,8 @@ def test_flip_brings_turned_over_hammer_back(device):
         after = pq_to_matrix(solver.poses.numpy()[:, 0].astype(np.float64))
         err = metrics.object_errors(model, gt, dict(zip(names, after, strict=True)))
         assert err["object"]["add"] < 0.003, err
-        assert_same_pose(pq_to_matrix(solver.res.best_pose.numpy().astype(np.float64)), after)  # estimate follows
+        estimate = pq_to_matrix(solver.res.best_pose.numpy().astype(np.float64))
+        assert_same_pose(estimate, after)  # the estimate follows its particles
         set_particles(solver, gt, names)
         solver._object_flip()
         assert solver.flip_buffers.flip_on.numpy()[0] in ((0, 2) if settle else (0,))

@@ -181,7 +181,8 @@ def object_flip(
         wp.launch(
             flip_k.refine_candidates,
             dim=b.ref_pose.shape,
-            inputs=[best_pose, part_center, b.part_object, b.object_start, b.object_count, b.turn, b.stay, *args],
+            inputs=[best_pose, part_center, b.part_object, b.object_start, b.object_count, b.turn, b.stay]
+            + args,
             outputs=[b.ref_pose],
             device=device,
         )
@@ -207,13 +208,6 @@ def object_flip(
         flip_k.flip_apply,
         dim=(poses.shape[0], n_keep),
         inputs=[b.part_object, b.flip, b.flip_on],
-        outputs=[poses],
-        device=device,
-    )
-    wp.launch(
-        flip_k.flip_estimate,
-        dim=poses.shape[0],
-        inputs=[b.part_object, b.flip, b.flip_on],
-        outputs=[best_pose],
+        outputs=[poses, best_pose],
         device=device,
     )

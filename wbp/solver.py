@@ -305,7 +305,12 @@ class Solver:
             return None
         b = self.flip_buffers
         on = b.flip_on.numpy()
-        return {"iteration": self.flip_iteration, "gain": b.flip_gain.numpy(), "taken": on == 1, "settled": on == 2}
+        return {
+            "iteration": self.flip_iteration,
+            "gain": b.flip_gain.numpy(),
+            "taken": on == 1,
+            "settled": on == 2,
+        }
 
     def _object_flip(self) -> None:
         cfg = self.config
@@ -432,8 +437,8 @@ class Solver:
 
     # ------------------------------------------------------------------ results
     def best_poses(self) -> np.ndarray:
-        """Current estimate of every part (max-weight particle of the last reweight, moved with its particles by
-        any object flip since), (n_parts, 4, 4).
+        """Current estimate of every part (max-weight particle of the last reweight, moved with its
+        particles by any object flip since), (n_parts, 4, 4).
 
         Before the first iteration, the first particle of each part.
         """
