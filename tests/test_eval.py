@@ -122,3 +122,23 @@ def test_cli_eval_learned_heatmaps(tmp_path):
         [json.loads(x)["add"] for x in (d / "results.jsonl").read_text().splitlines()] for d in (out, sim)
     ]
     assert len(adds[0]) == len(adds[1]) > 0 and adds[0] != adds[1]
+
+
+def test_benchmark_scenes_cached_and_manifest_written_only_on_change(tmp_path):
+    """Scene i keeps its seed whatever the count asked for (a prefix of the full benchmark); a second call
+    with nothing new leaves the manifest untouched (runs sharing the cache read it concurrently), and a
+    change rewrites it whole, with no temporary file left behind."""
+    from wbp.eval import BENCH_SEED, benchmark_scenes
+    from wbp.synth import scene_seed
+
+    one = benchmark_scenes(tmp_path, 1, 0, width=64, height=48, progress=False)
+    manifest = next(tmp_path.glob("bench_*")) / "manifest.json"
+    before = (manifest.read_bytes(), manifest.stat().st_mtime_ns)
+    again = benchmark_scenes(tmp_path, 1, 0, width=64, height=48, progress=False)
+    assert [(s.name, s.seed) for s in again] == [(s.name, s.seed) for s in one]
+    assert (manifest.read_bytes(), manifest.stat().st_mtime_ns) == before
+    two = benchmark_scenes(tmp_path, 2, 0, width=64, height=48, progress=False)
+    assert [s.seed for s in two] == [scene_seed(BENCH_SEED, 0), scene_seed(BENCH_SEED, 1)]
+    assert two[0].folder == one[0].folder
+    assert sorted(json.loads(manifest.read_text())["scenes"]) == ["uncluttered_000", "uncluttered_001"]
+    assert not list(manifest.parent.glob("*.tmp"))

@@ -24,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -191,7 +192,9 @@ def benchmark_scenes(
     todo += [("cluttered", "high", 8, i, scene_seed(BENCH_SEED, 1000 + i)) for i in range(n_cluttered)]
     manifest_file = root / "manifest.json"
     manifest = json.loads(manifest_file.read_text()) if manifest_file.exists() else {"scenes": {}}
-    manifest.update({"bench_seed": BENCH_SEED, "quality": quality, "width": width, "height": height})
+    header = {"bench_seed": BENCH_SEED, "quality": quality, "width": width, "height": height}
+    changed = any(manifest.get(k) != v for k, v in header.items())
+    manifest.update(header)
     out = []
     for kind, clutter, n_tools, i, seed in tqdm(todo, desc="benchmark scenes", disable=not progress):
         name = f"{kind}_{i:03d}"
@@ -211,8 +214,13 @@ def benchmark_scenes(
                 "excluded": _invisible(folder),
             }
             manifest["scenes"][name] = entry
+            changed = True
         out.append(BenchScene(name=name, folder=folder, clutter=kind, seed=seed, excluded=entry["excluded"]))
-    manifest_file.write_text(json.dumps(manifest, indent=1))
+    if changed:
+        # Written only when it changed, and atomically: runs sharing the cache read it while others write.
+        tmp = manifest_file.with_name(f"{manifest_file.name}.{os.getpid()}.tmp")
+        tmp.write_text(json.dumps(manifest, indent=1))
+        os.replace(tmp, manifest_file)
     return out
 
 
