@@ -89,3 +89,21 @@ def test_cuda_graph_matches_eager():
     assert g._graph is not None
     for part in est_g.parts:
         np.testing.assert_allclose(est_g.parts[part], est_e.parts[part], atol=1e-5)
+
+
+def test_method_configs():
+    """The paper's variants: MP+RGB drops the depth term and flips every RGB_FLIP_EVERY iterations unless the
+    base sets its own period; Parts-PF drops the messages (85 iterations unless set); unknown names raise."""
+    from wbp.localize import RGB_FLIP_EVERY, method_config
+
+    base = Config()
+    assert method_config("MP+RGB-D", base) == base
+    rgb = method_config("MP+RGB", base)
+    assert not rgb.use_depth and rgb.object_flip_every == RGB_FLIP_EVERY != base.object_flip_every
+    assert method_config("MP+RGB", dataclasses.replace(base, object_flip_every=7)).object_flip_every == 7
+    assert method_config("MP+RGB-D+Aug", base).use_augmentation
+    pf = method_config("Parts-PF", base)
+    assert not pf.use_messages and pf.n_iterations == 85
+    assert method_config("Parts-PF", dataclasses.replace(base, n_iterations=20)).n_iterations == 20
+    with pytest.raises(ValueError, match="unknown method"):
+        method_config("MP+X", base)

@@ -22,6 +22,11 @@ from .types import Config, Scene
 METHODS = ("MP+RGB-D", "MP+RGB", "MP+RGB-D+Aug", "Parts-PF")
 """Solver variants by their names in the paper (DRN+ICP and MP+RGB+ICP add ICP; see ``wbp.eval``)."""
 
+RGB_FLIP_EVERY = 10
+"""Object-flip period of MP+RGB: without the depth term the unary is nearly flat along the viewing ray,
+and flips every 3 iterations (the default, chosen on MP+RGB-D) measured +0.34 ± 0.20 cm mean ADD against
+every 10 on 110 CPU benchmark instances (benchmarks/ACCURACY.md)."""
+
 PASS_THRESHOLD = 0.04
 """ADD [m] under which an object counts as localised (the paper's 4 cm)."""
 
@@ -35,13 +40,17 @@ def method_config(method: str, base: Config | None = None) -> Config:
     """The configuration of one of the paper's variants (``METHODS``), built on ``base``.
 
     Parts-PF: independent particle filters (no messages), 85 iterations as in the paper unless ``base``
-    sets another count; MP+RGB: no depth term; MP+RGB-D+Aug: with augmentation.
+    sets another count; MP+RGB: no depth term, object flips every ``RGB_FLIP_EVERY`` iterations unless
+    ``base`` sets another period; MP+RGB-D+Aug: with augmentation.
     """
     base = base or Config()
     if method == "MP+RGB-D":
         return dataclasses.replace(base)
     if method == "MP+RGB":
-        return dataclasses.replace(base, use_depth=False)
+        every = base.object_flip_every
+        if every == Config.object_flip_every:
+            every = RGB_FLIP_EVERY
+        return dataclasses.replace(base, use_depth=False, object_flip_every=every)
     if method == "MP+RGB-D+Aug":
         return dataclasses.replace(base, use_augmentation=True)
     if method == "Parts-PF":
