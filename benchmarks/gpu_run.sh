@@ -56,7 +56,8 @@ eval-learned)
 ablation)
   # MP+RGB-D on the full benchmark, three solver seeds: the paper's unary, the occlusion-aware unary, and
   # the default (occlusion-aware + object flips) (benchmarks/ACCURACY.md has the CPU measurements).
-  for seed in 0 1 2; do
+  # ABLATION_SEEDS="0" / "1 2" splits the nine runs over two device calls (10 minutes each at most).
+  for seed in ${ABLATION_SEEDS:-0 1 2}; do
     for v in "plain:occlusion_margin=0 object_flip_every=0" "occ3:object_flip_every=0" "default:object_flip_every=3"; do
       name="${v%%:*}"; cfgs=""; for c in ${v#*:}; do cfgs="$cfgs --config $c"; done
       timeout 170 python3 -P -m wbp.apps.cli eval --out "$res/ablation_${name}_s$seed" --methods MP+RGB-D \
