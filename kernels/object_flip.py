@@ -160,6 +160,15 @@ def flip_candidates(
 
 
 @wp.func
+def object_log_unary(log_unary: wp.array2d(dtype=float), start: int, count: int, j: int) -> float:
+    """Summed log phi of column j over the parts start .. start + count - 1 of one object."""
+    s = float(0.0)
+    for i in range(count):
+        s = s + log_unary[start + i, j]
+    return s
+
+
+@wp.func
 def decide(
     o: int,
     margin: float,
@@ -223,9 +232,7 @@ def flip_choose(
     arg_stay = int(0)
     arg_turn = int(jitter)
     for j in range(n_object_candidates(n, jitter)):
-        s = float(0.0)
-        for i in range(n):
-            s = s + cand_log_unary[start + i, j]
+        s = object_log_unary(cand_log_unary, start, n, j)
         if j == 0:
             base_out[o] = s
         if j < jitter:
@@ -335,9 +342,7 @@ def refine_choose(
     arg_turn = int(-1)
     arg_stay = int(-1)
     for m in range(2 * M):
-        s = float(0.0)
-        for i in range(n):
-            s = s + ref_log_unary[start + i, m]
+        s = object_log_unary(ref_log_unary, start, n, m)
         if m < M:
             if s > best_turn:
                 best_turn = s
