@@ -121,14 +121,65 @@ def unary_proposal(
     The pixel is drawn from part p's CDF, the orientation uniformly; the position is point - R * center.
     Returns (pose, pixel index, advanced state).
     """
+    point, pix, state = heat_point(pixel_cdf, depth, p, fx, fy, cx, cy, state)
+    rot, state = random_unit_quat(state)
+    return wp.transform(point - wp.quat_rotate(rot, center), rot), pix, state
+
+
+@wp.func
+def heat_point(
+    pixel_cdf: wp.array2d(dtype=float),
+    depth: wp.array2d(dtype=float),
+    p: int,
+    fx: float,
+    fy: float,
+    cx: float,
+    cy: float,
+    state: wp.uint32,
+):
+    """A pixel drawn from part p's CDF, back-projected through its centre at its depth.
+    Returns (camera-frame point, pixel index, advanced state)."""
     pix = pixel_from_cdf(pixel_cdf, p, wp.randf(state))
     width = depth.shape[1]
     v = pix / width
     u = pix - v * width
     z = depth[v, u]
-    point = wp.vec3((float(u) + 0.5 - cx) / fx * z, (float(v) + 0.5 - cy) / fy * z, z)
-    rot, state = random_unit_quat(state)
-    return wp.transform(point - wp.quat_rotate(rot, center), rot), pix, state
+    return wp.vec3((float(u) + 0.5 - cx) / fx * z, (float(v) + 0.5 - cy) / fy * z, z), pix, state
+
+
+@wp.func
+def axis_proposal(
+    point: wp.vec3,
+    heat_centre: wp.vec3,
+    heat_axis: wp.vec3,
+    model_axis: wp.vec3,
+    model_centre: wp.vec3,
+    state: wp.uint32,
+):
+    """A pose that lays the part's long axis along the observed one: the model axis turned onto +-heat_axis
+    (even odds), then a uniform roll about it; the part's point centroid goes to the heat point ``point``
+    moved onto the observed axis line (heat_centre + s heat_axis). Returns (pose, state)."""
+    target = heat_axis
+    if wp.randf(state) < 0.5:
+        target = -heat_axis
+    align = quat_between_units(model_axis, target)
+    roll = wp.quat_from_axis_angle(heat_axis, 2.0 * wp.pi * wp.randf(state))
+    rot = wp.normalize(roll * align)
+    on_line = heat_centre + heat_axis * wp.dot(point - heat_centre, heat_axis)
+    return wp.transform(on_line - wp.quat_rotate(rot, model_centre), rot), state
+
+
+@wp.func
+def quat_between_units(a: wp.vec3, b: wp.vec3) -> wp.quat:
+    """The shortest rotation taking unit a onto unit b (a half turn about an axis normal to a where b = -a)."""
+    c = wp.cross(a, b)
+    w = 1.0 + wp.dot(a, b)
+    if w < 1.0e-6:
+        n = wp.cross(a, wp.vec3(1.0, 0.0, 0.0))
+        if wp.length(n) < 1.0e-3:
+            n = wp.cross(a, wp.vec3(0.0, 1.0, 0.0))
+        return wp.quat_from_axis_angle(wp.normalize(n), wp.pi)
+    return wp.normalize(wp.quat(c[0], c[1], c[2], w))
 
 
 @wp.func
@@ -246,13 +297,21 @@ def init_unary_kernel(
     part_center: wp.array(dtype=wp.vec3),
     fallback_point: wp.vec3,
     fallback_std: float,
+    axis_frac: float,
+    heat_centre: wp.array(dtype=wp.vec3),
+    heat_axis: wp.array(dtype=wp.vec3),
+    model_axis: wp.array(dtype=wp.vec3),
+    model_centre: wp.array(dtype=wp.vec3),
     # Data out:
     poses_out: wp.array2d(dtype=wp.transform),
     kind_out: wp.array2d(dtype=int),
     src_out: wp.array2d(dtype=int),
     joint_out: wp.array2d(dtype=int),
 ):
-    """The paper's initialisation: every slot of every part a unary proposal (uniform orientation).
+    """The paper's initialisation: every slot of every part a unary proposal (uniform orientation), except
+    that with probability axis_frac a slot of a part with an observed and a model long axis (non-zero
+    heat_axis and model_axis) is an axis proposal (``axis_proposal`` at its heat point; kind AUG_UNARY and
+    src its pixel too). axis_frac = 0 draws exactly the paper's proposals.
 
     A part without valid pixels gets its centre at fallback_point + N(0, fallback_std^2 I), orientation
     uniform (kind AUG_RANDOM, src -1). joint_out is -1 everywhere. Launch (n_parts, n_cap).
@@ -263,10 +322,19 @@ def init_unary_kernel(
     center = part_center[p]
     joint_out[p, i] = -1
     if pixel_valid[p] != 0:
-        x, pix, state = unary_proposal(pixel_cdf, depth, p, center, fx, fy, cx, cy, state)
-        poses_out[p, i] = x
+        use_axis = False
+        if axis_frac > 0.0 and wp.length_sq(heat_axis[p]) > 0.0 and wp.length_sq(model_axis[p]) > 0.0:
+            use_axis = wp.randf(state) < axis_frac
+        if use_axis:
+            point, pix, state = heat_point(pixel_cdf, depth, p, fx, fy, cx, cy, state)
+            x, state = axis_proposal(point, heat_centre[p], heat_axis[p], model_axis[p], model_centre[p], state)
+            poses_out[p, i] = x
+            src_out[p, i] = pix
+        else:
+            x, pix, state = unary_proposal(pixel_cdf, depth, p, center, fx, fy, cx, cy, state)
+            poses_out[p, i] = x
+            src_out[p, i] = pix
         kind_out[p, i] = AUG_UNARY
-        src_out[p, i] = pix
     else:
         rot, state = random_unit_quat(state)
         point = fallback_point + wp.vec3(wp.randn(state), wp.randn(state), wp.randn(state)) * fallback_std

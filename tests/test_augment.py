@@ -476,3 +476,126 @@ def test_cuda_graph_replay_matches_eager(device, rng):
         np.testing.assert_array_equal(graphed["res"].idx.numpy(), idx_want)
     assert graphed["seed"].numpy()[0] == 6 and graphed["iteration"].numpy()[0] == 3
     assert not np.array_equal(snapshots[0][0], snapshots[1][0])
+
+
+def test_principal_axis_known_cases(rng):
+    """A noisy segment has its direction as axis (centroid its weighted mean); a disc and < 3 points none."""
+    from wbp.geometry import principal_axis
+
+    d = rng.normal(size=3)
+    d /= np.linalg.norm(d)
+    t = rng.uniform(-0.1, 0.1, size=200)
+    pts = np.array([0.1, -0.2, 0.7]) + t[:, None] * d + rng.normal(scale=0.002, size=(200, 3))
+    w = rng.uniform(0.5, 1.0, size=200)
+    c, a = principal_axis(pts, w)
+    np.testing.assert_allclose(c, (pts * w[:, None]).sum(0) / w.sum(), atol=1e-12)
+    assert a is not None and abs(a @ d) > 0.999
+    ang = rng.uniform(0, 2 * np.pi, size=500)
+    r = np.sqrt(rng.uniform(size=500)) * 0.05
+    disc = np.stack([r * np.cos(ang), r * np.sin(ang), np.zeros(500)], axis=1)
+    assert principal_axis(disc)[1] is None
+    assert principal_axis(pts[:2])[1] is None
+    assert principal_axis(pts, np.zeros(200))[1] is None
+
+
+def axis_setup(device, model_points, strip=True):
+    """A diagonal heat strip on a plane at 0.8 m; returns (pixels, heat, depth, expected axis)."""
+    heat = np.zeros((1, H, W), np.float32)
+    for k in range(2, 11):
+        heat[0, k, k + 2] = 0.9 if strip else 0.0
+    if not strip:
+        heat[0, 4:8, 5:9] = 0.9  # a square blob: no long axis
+    depth = np.full((H, W), 0.8, np.float32)
+    pixels = R.PixelProposals.build(
+        heat, depth, K, np.zeros((1, 3)), THRESHOLD, device, part_points=[model_points], axis_ratio=1.5
+    )
+    axis = np.array([0.8 / K[0, 0], 0.8 / K[1, 1], 0.0])
+    return pixels, heat, depth, axis / np.linalg.norm(axis)
+
+
+def test_heat_axis_of_a_strip(device, rng):
+    """The observed axis of a diagonal strip at constant depth is its back-projected direction; a square
+    blob, or a model part without a long axis, gives no axis."""
+    rod = np.stack([rng.uniform(-0.05, 0.08, 300), rng.normal(0, 0.004, 300), rng.normal(0, 0.004, 300)], 1)
+    pixels, heat, depth, axis = axis_setup(device, rod)
+    assert abs(pixels.heat_axis.numpy()[0].astype(np.float64) @ axis) > 1 - 1e-5
+    np.testing.assert_allclose(np.abs(pixels.model_axis.numpy()[0]), [1, 0, 0], atol=0.02)
+    np.testing.assert_allclose(pixels.model_centre.numpy()[0], rod.mean(0), atol=1e-6)
+    pts = R.back_project(depth, K)[heat[0] > THRESHOLD]
+    np.testing.assert_allclose(pixels.heat_centre.numpy()[0], pts.mean(0), atol=1e-6)
+    assert not pixels_have_axis(axis_setup(device, rod, strip=False)[0])
+    ball = rng.normal(size=(300, 3)) * 0.02
+    assert not pixels_have_axis(axis_setup(device, ball)[0])
+    assert not pixels_have_axis(R.PixelProposals.build(heat, depth, K, np.zeros((1, 3)), THRESHOLD, device))
+
+
+def pixels_have_axis(pixels) -> bool:
+    return bool(np.any(pixels.heat_axis.numpy()) or np.any(pixels.model_axis.numpy()))
+
+
+def test_axis_proposals(device, rng):
+    """With init_axis_frac, that share of the init slots turn the model axis onto +-the observed one (signs
+    and rolls spread), with the model's point centroid on the observed line at the drawn pixel's position
+    along it; the rest are the paper's uniform proposals. A part without axes gets none."""
+    rod = np.stack([rng.uniform(-0.05, 0.08, 300), rng.normal(0, 0.004, 300), rng.normal(0, 0.004, 300)], 1)
+    pixels, heat, depth, _ = axis_setup(device, rod)
+    n, frac = 4000, 0.3
+    poses_w = wp.zeros((1, n), dtype=wp.transform, device=device)
+    buf = R.AugmentBuffers.allocate(1, n, device)
+    seed = wp.array([int(rng.integers(1 << 30))], dtype=int, device=device)
+    R.init_unary(poses_w, seed, pixels, np.zeros(3), 0.0, buf, device, axis_frac=frac)
+    poses = poses_w.numpy().astype(np.float64)[0]
+    src = buf.src.numpy()[0]
+    assert (buf.kind.numpy()[0] == int(aug_k.AUG_UNARY)).all()
+    m_axis = pixels.model_axis.numpy()[0].astype(np.float64)
+    m_centre = pixels.model_centre.numpy()[0].astype(np.float64)
+    h_axis = pixels.heat_axis.numpy()[0].astype(np.float64)
+    h_centre = pixels.heat_centre.numpy()[0].astype(np.float64)
+    rot = Rotation.from_quat(poses[:, 3:])
+    turned = rot.apply(m_axis)
+    along = turned @ h_axis
+    aligned = np.abs(along) > 1 - 1e-5
+    k = aligned.sum()
+    assert abs(k - frac * n) < 5 * np.sqrt(n * frac * (1 - frac))
+    # Both signs, and rolls spread about the axis: a model vector normal to the axis turns all around it.
+    assert abs(np.mean(along[aligned] > 0) - 0.5) < 5 * 0.5 / np.sqrt(k)
+    normal = np.cross(m_axis, [0.0, 0.0, 1.0])
+    roll = rot[aligned].apply(normal / np.linalg.norm(normal))
+    for sign in (along[aligned] > 0, along[aligned] < 0):
+        np.testing.assert_allclose(roll[sign].mean(axis=0), 0.0, atol=5 / np.sqrt(sign.sum()))
+    # Position: the point centroid lies on the observed line, at the drawn pixel's coordinate along it.
+    centre = rot[aligned].apply(m_centre) + poses[aligned, :3]
+    pts = R.back_project(depth, K).reshape(-1, 3)[src[aligned]]
+    expect = h_centre + np.outer((pts - h_centre) @ h_axis, h_axis)
+    np.testing.assert_allclose(centre, expect, atol=2e-5)
+    assert (heat[0].ravel()[src] > THRESHOLD).all()
+    # The other slots keep the paper's proposal: part centre (here the origin) on the drawn pixel.
+    np.testing.assert_allclose(
+        poses[~aligned, :3], R.back_project(depth, K).reshape(-1, 3)[src[~aligned]], atol=1e-5
+    )
+    # A part without a model axis gets no axis proposals, even at axis_frac 1.
+    ball_pixels = axis_setup(device, rng.normal(size=(300, 3)) * 0.02)[0]
+    R.init_unary(poses_w, seed, ball_pixels, np.zeros(3), 0.0, buf, device, axis_frac=1.0)
+    np.testing.assert_allclose(
+        buf_points(poses_w), R.back_project(depth, K).reshape(-1, 3)[buf.src.numpy()[0]], atol=1e-5
+    )
+
+
+def buf_points(poses_w) -> np.ndarray:
+    """Positions of the (1, n) poses (the part centre is the origin in these tests)."""
+    return poses_w.numpy().astype(np.float64)[0, :, :3]
+
+
+def test_axis_frac_zero_is_the_paper_init(device, rng):
+    """init_axis_frac 0 draws exactly what the paper's init draws (same seed, same stream)."""
+    rod = np.stack([rng.uniform(-0.05, 0.08, 300), rng.normal(0, 0.004, 300), rng.normal(0, 0.004, 300)], 1)
+    with_axes = axis_setup(device, rod)[0]
+    heat, depth = axis_setup(device, rod)[1:3]
+    without = R.PixelProposals.build(heat, depth, K, np.zeros((1, 3)), THRESHOLD, device)
+    out = []
+    for pixels in (with_axes, without):
+        poses_w = wp.zeros((1, 256), dtype=wp.transform, device=device)
+        buf = R.AugmentBuffers.allocate(1, 256, device)
+        R.init_unary(poses_w, wp.array([3], dtype=int, device=device), pixels, np.zeros(3), 0.0, buf, device)
+        out.append(poses_w.numpy())
+    np.testing.assert_array_equal(out[0], out[1])

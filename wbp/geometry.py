@@ -124,3 +124,32 @@ def bounding_sphere(points: np.ndarray) -> tuple[np.ndarray, float]:
     lo, hi = bounding_box(points)
     centre = 0.5 * (lo + hi)
     return centre, float(np.linalg.norm(points - centre, axis=1).max())
+
+
+def principal_axis(
+    points: np.ndarray, weights: np.ndarray | None = None, min_ratio: float = 1.5
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """Weighted centroid and longest principal axis of a point set.
+
+    Args:
+        points: Points, shape (n, 3).
+        weights: Non-negative weight of each point, shape (n,); None weighs them alike.
+        min_ratio: The axis is returned only where the spread (standard deviation) along it is at least this
+            many times the spread along the next principal axis: a round or square cloud has no long axis.
+
+    Returns:
+        The centroid, shape (3,), float64 (zeros for no points), and the unit axis (its sign arbitrary),
+        shape (3,), or None where there are fewer than 3 points, no weight or no long axis.
+    """
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    w = np.ones(len(points)) if weights is None else np.asarray(weights, dtype=np.float64).reshape(-1)
+    total = w.sum()
+    if len(points) < 3 or total <= 0:
+        return (points.mean(axis=0) if len(points) else np.zeros(3)), None
+    centroid = (points * w[:, None]).sum(axis=0) / total
+    d = points - centroid
+    cov = (d * w[:, None]).T @ d / total
+    evals, evecs = np.linalg.eigh(cov)
+    if evals[2] <= 0 or evals[2] < min_ratio**2 * max(evals[1], 0.0):
+        return centroid, None
+    return centroid, evecs[:, 2]

@@ -18,6 +18,7 @@ import numpy as np
 import warp as wp
 
 from .kernels import augment as aug_k
+from .geometry import principal_axis
 from .kernels import resample as res_k
 from .types import Config
 
@@ -381,6 +382,15 @@ class PixelProposals:
     """Principal point x [px]."""
     cy: float
     """Principal point y [px]."""
+    heat_centre: wp.array
+    """Heat-weighted centroid of each part's heat pixels back-projected with their depth, (n_parts,) vec3."""
+    heat_axis: wp.array
+    """Longest principal axis (unit) of those points, (n_parts,) vec3; zero where they have none."""
+    model_axis: wp.array
+    """Longest principal axis (unit) of each part's surface points in its frame, (n_parts,) vec3; zero where
+    the part has none, or none were given (no axis proposals)."""
+    model_centre: wp.array
+    """Centroid of each part's surface points in its frame, (n_parts,) vec3."""
 
     @classmethod
     def build(
@@ -392,6 +402,8 @@ class PixelProposals:
         threshold: float,
         device: str,
         part_object: np.ndarray | None = None,
+        part_points: list[np.ndarray] | None = None,
+        axis_ratio: float = 1.5,
     ) -> PixelProposals:
         """Build the pixel CDFs on the host and upload them.
 
@@ -405,6 +417,11 @@ class PixelProposals:
             part_object: Object index of each part, (P,). When given (initialisation), a part without heat of
                 its own draws from the union (pixelwise max) of its object's heatmaps instead; ``has_heat``
                 still reports its own heat. None (augmentation): such a part has ``valid`` 0.
+            part_points: Surface points of each part in its frame, (n_i, 3) each. When given, a part whose
+                points and whose own heat pixels (back-projected) both have a long principal axis gets axis
+                proposals (``Config.init_axis_frac``); None: no part does.
+            axis_ratio: A point set has a long axis where its spread along it is at least this many times
+                that along the next axis (``geometry.principal_axis``).
 
         Returns:
             The device arrays.
@@ -425,6 +442,21 @@ class PixelProposals:
                 if union_valid[0]:
                     cdf[missing] = union_cdf[0]
                     valid[missing] = True
+        P = heatmaps.shape[0]
+        heat_centre, heat_axis = np.zeros((P, 3)), np.zeros((P, 3))
+        model_centre, model_axis = np.zeros((P, 3)), np.zeros((P, 3))
+        if part_points is not None:
+            if len(part_points) != P:
+                raise ValueError(f"part_points has {len(part_points)} entries for {P} heatmaps")
+            weights = _pixel_weights(heatmaps, depth, threshold)
+            points = back_project(depth, K)
+            for p in range(P):
+                model_centre[p], m_axis = principal_axis(part_points[p], min_ratio=axis_ratio)
+                on = weights[p] > 0
+                heat_centre[p], h_axis = principal_axis(points[on], weights[p][on], min_ratio=axis_ratio)
+                if m_axis is not None and h_axis is not None:
+                    model_axis[p], heat_axis[p] = m_axis, h_axis
+        vec3 = lambda a: wp.array(a.astype(np.float32), dtype=wp.vec3, device=device)  # noqa: E731
         return cls(
             cdf=wp.array(cdf, dtype=float, device=device),
             valid=wp.array(valid.astype(np.int32), dtype=int, device=device),
@@ -435,7 +467,20 @@ class PixelProposals:
             fy=float(K[1, 1]),
             cx=float(K[0, 2]),
             cy=float(K[1, 2]),
+            heat_centre=vec3(heat_centre),
+            heat_axis=vec3(heat_axis),
+            model_axis=vec3(model_axis),
+            model_centre=vec3(model_centre),
         )
+
+
+def back_project(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Camera-frame point of every pixel centre at its depth, (H, W, 3) float64 (missing depth: z = 0)."""
+    depth = np.nan_to_num(np.asarray(depth, dtype=np.float64), nan=0.0, posinf=0.0)
+    v, u = np.mgrid[0 : depth.shape[0], 0 : depth.shape[1]]
+    x = (u + 0.5 - K[0, 2]) / K[0, 0] * depth
+    y = (v + 0.5 - K[1, 2]) / K[1, 1] * depth
+    return np.stack([x, y, depth], axis=-1)
 
 
 @dataclasses.dataclass
@@ -549,8 +594,11 @@ def init_unary(
     fallback_std: float,
     buffers: AugmentBuffers,
     device: str,
+    axis_frac: float = 0.0,
 ) -> None:
-    """The paper's init: every slot a unary proposal (heat pixel + depth, uniform orientation).
+    """The paper's init: every slot a unary proposal (heat pixel + depth, uniform orientation); with
+    axis_frac > 0, that share of the slots of a part with axes in ``pixels`` are axis proposals instead (the
+    part's long axis along its heat points' one, ``Config.init_axis_frac``).
 
     Parts with pixels.valid 0 get their centre at fallback + N(0, fallback_std^2 I), orientation uniform.
 
@@ -562,6 +610,7 @@ def init_unary(
         fallback_std: Position spread [m] around it.
         buffers: Provenance outputs.
         device: Warp device.
+        axis_frac: Probability of an axis proposal per slot, in [0, 1] (0: the paper's init exactly).
     """
     wp.launch(
         aug_k.init_unary_kernel,
@@ -578,6 +627,11 @@ def init_unary(
             pixels.part_center,
             wp.vec3(*np.asarray(fallback, dtype=np.float32)),
             float(fallback_std),
+            float(axis_frac),
+            pixels.heat_centre,
+            pixels.heat_axis,
+            pixels.model_axis,
+            pixels.model_centre,
         ],
         outputs=[poses_out, buffers.kind, buffers.src, buffers.joint],
         device=device,
@@ -622,11 +676,13 @@ def init_particles(
     fallback_std: float,
     buffers: AugmentBuffers,
     device: str,
+    axis_frac: float = 0.0,
 ) -> None:
-    """Full initialisation: ``init_unary`` then ``init_from_neighbours`` (see their docstrings).
+    """Full initialisation: ``init_unary`` (with ``axis_frac``) then ``init_from_neighbours`` (see their
+    docstrings).
 
     Order of preference for a part: its own heat; else pairwise from a neighbour with heat; else the union of
     its object's heat (when pixels was built with part_object); else around the fallback point.
     """
-    init_unary(poses_out, seed, pixels, fallback, fallback_std, buffers, device)
+    init_unary(poses_out, seed, pixels, fallback, fallback_std, buffers, device, axis_frac)
     init_from_neighbours(poses_out, seed, pixels.has_heat, joints, buffers, device)

@@ -190,7 +190,15 @@ class Solver:
         # Initialisation (paper): positions from high-heat pixels at their depth, orientations uniform; a part
         # without heat gets poses through a joint from a neighbour with heat.
         init_pixels = PixelProposals.build(
-            heat_np, depth, K, np.asarray(centers), cfg.init_heat_threshold, dev, part_object=self.part_object
+            heat_np,
+            depth,
+            K,
+            np.asarray(centers),
+            cfg.init_heat_threshold,
+            dev,
+            part_object=self.part_object,
+            part_points=[p.points for m in self.models for p in m.parts] if cfg.init_axis_frac > 0 else None,
+            axis_ratio=cfg.init_axis_ratio,
         )
         if cfg.use_augmentation:
             self.aug_pixels = PixelProposals.build(
@@ -210,14 +218,17 @@ class Solver:
         """
         cfg, dev, P = self.config, self.device, self.n_parts
         n_init = max(self.n_cap, min(max(1, int(cfg.init_oversample)) * self.n_cap, int(cfg.init_max)))
+        axis = cfg.init_axis_frac
         if n_init == self.n_cap:
-            init_particles(self.poses, self.seed, pixels, self.joints, fallback, 0.05, self.aug_buffers, dev)
+            init_particles(
+                self.poses, self.seed, pixels, self.joints, fallback, 0.05, self.aug_buffers, dev, axis
+            )
             return
         poses = wp.zeros((P, n_init), dtype=wp.transform, device=dev)
         log_unary = wp.zeros((P, n_init), dtype=float, device=dev)
         stats = wp.zeros((P, n_init), dtype=wp.vec4, device=dev)
         provenance = AugmentBuffers.allocate(P, n_init, dev)
-        init_particles(poses, self.seed, pixels, self.joints, fallback, 0.05, provenance, dev)
+        init_particles(poses, self.seed, pixels, self.joints, fallback, 0.05, provenance, dev, axis)
         self._unary(poses, log_unary, stats)
         res = ResampleBuffers.allocate(P, n_init, self.n_cap, dev)
         resample(poses, log_unary, self.seed, res, self.poses, dev)

@@ -36,10 +36,11 @@ class SceneError(WbpError):
 class Config:
     """Every number of the method; defaults are the paper's (MP+RGB-D, 300 particles, 100 iterations).
 
-    Five defaults go beyond the paper, chosen on measured accuracy (benchmarks/ACCURACY.md):
-    ``init_oversample`` = 10, ``flip_prob`` = 0.02, ``depth_sigma`` = 2 cm, ``occlusion_margin`` = 3 cm and
-    ``object_flip_every`` = 3. ``init_oversample=1, flip_prob=0, occlusion_margin=0, object_flip_every=0``
-    with ``depth_sigma=0.01`` gives the paper's method exactly.
+    Six defaults go beyond the paper, chosen on measured accuracy (benchmarks/ACCURACY.md):
+    ``init_oversample`` = 10, ``init_axis_frac`` = 0.5, ``flip_prob`` = 0.02, ``depth_sigma`` = 2 cm,
+    ``occlusion_margin`` = 3 cm and ``object_flip_every`` = 3. ``init_oversample=1, init_axis_frac=0,
+    flip_prob=0, occlusion_margin=0, object_flip_every=0`` with ``depth_sigma=0.01`` gives the paper's method
+    exactly.
     """
 
     # Particles and iterations.
@@ -154,6 +155,14 @@ class Config:
     resampling (1 = the paper's initialisation)."""
     init_max: int = 30_000
     """Cap on the initial draw per part with init_oversample (large N needs no oversampling)."""
+    init_axis_frac: float = 0.5
+    """Share of the initial proposals of a part that lay its long axis along the observed one: where the
+    part's surface points and its heat pixels back-projected with their depth both have a long principal
+    axis (spread along it >= init_axis_ratio times the next), the proposal turns the model axis onto the
+    observed axis (either way round, any roll) and puts the part's point centroid on the observed axis line
+    at a drawn heat pixel (0 = the paper's uniform orientations)."""
+    init_axis_ratio: float = 1.5
+    """Elongation (ratio of the two largest principal spreads) a point set needs to have a long axis."""
 
     def __post_init__(self) -> None:
         if self.n_particles < 1:
@@ -166,6 +175,11 @@ class Config:
             raise ValueError("object_flip_every and object_flip_refine must be >= 0")
         if self.object_flip_jitter < 1 or self.object_flip_refine_samples < 1:
             raise ValueError("object_flip_jitter and object_flip_refine_samples must be >= 1")
+        if not 0.0 <= self.init_axis_frac <= 1.0 or self.init_axis_ratio < 1.0:
+            raise ValueError(
+                f"init_axis_frac must be in [0, 1] and init_axis_ratio >= 1, got {self.init_axis_frac} and "
+                f"{self.init_axis_ratio}"
+            )
         if self.max_rays < 0:
             raise ValueError(f"max_rays must be >= 0, got {self.max_rays}")
         if self.sigma_t <= 0 or self.sigma_r <= 0 or self.depth_sigma <= 0:
