@@ -171,7 +171,7 @@ def axis_proposal(
 
 @wp.func
 def quat_between_units(a: wp.vec3, b: wp.vec3) -> wp.quat:
-    """The shortest rotation taking unit a onto unit b (a half turn about an axis normal to a where b = -a)."""
+    """The shortest rotation taking unit a onto unit b (where b = -a: a half turn about a normal of a)."""
     c = wp.cross(a, b)
     w = 1.0 + wp.dot(a, b)
     if w < 1.0e-6:
@@ -327,7 +327,9 @@ def init_unary_kernel(
             use_axis = wp.randf(state) < axis_frac
         if use_axis:
             point, pix, state = heat_point(pixel_cdf, depth, p, fx, fy, cx, cy, state)
-            x, state = axis_proposal(point, heat_centre[p], heat_axis[p], model_axis[p], model_centre[p], state)
+            x, state = axis_proposal(
+                point, heat_centre[p], heat_axis[p], model_axis[p], model_centre[p], state
+            )
             poses_out[p, i] = x
             src_out[p, i] = pix
         else:

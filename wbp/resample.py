@@ -17,8 +17,8 @@ from typing import Protocol
 import numpy as np
 import warp as wp
 
-from .kernels import augment as aug_k
 from .geometry import principal_axis
+from .kernels import augment as aug_k
 from .kernels import resample as res_k
 from .types import Config
 
