@@ -3,7 +3,7 @@
 #   export PYTHONPATH=/tmp/site && bash benchmarks/gpu_run.sh core       # tests on cuda:0, demo, benchmarks
 #   export PYTHONPATH=/tmp/site && bash benchmarks/gpu_run.sh eval-seg   # full eval + seg training, together
 #   export PYTHONPATH=/tmp/site && bash benchmarks/gpu_run.sh eval-learned   # the tables on learned heatmaps
-#   export PYTHONPATH=/tmp/site && bash benchmarks/gpu_run.sh ablation       # unary and flip variants, three seeds
+#   export PYTHONPATH=/tmp/site && bash benchmarks/gpu_run.sh ablation       # paper vs default, three seeds
 # Installs the checkout into /tmp/site (no index) and packs logs and results into $OUT/<stage>.tgz (a device
 # call returns at most 8 files); the seg weights come back beside it. Unpack here with
 #   tar xzf /work/.device/.../core.tgz -C benchmarks/results/gpu
@@ -54,11 +54,12 @@ eval-learned)
     --synth-device cuda:0 --workers 8 --scenes 200 --out "$res/seg_iou" 2>&1 | tail -5
   ;;
 ablation)
-  # MP+RGB-D on the full benchmark, three solver seeds: the paper's unary, the occlusion-aware unary, and
-  # the default (occlusion-aware + object flips) (benchmarks/ACCURACY.md has the CPU measurements).
+  # MP+RGB-D on the full benchmark, three solver seeds: the paper's method (uniform init, the paper's unary,
+  # no flips), the default without the axis proposals, and the default (benchmarks/ACCURACY.md: CPU figures).
   # ABLATION_SEEDS="0" / "1 2" splits the nine runs over two device calls (10 minutes each at most).
+  paper="occlusion_margin=0 object_flip_every=0 init_axis_frac=0 init_oversample=1 flip_prob=0 depth_sigma=0.01"
   for seed in ${ABLATION_SEEDS:-0 1 2}; do
-    for v in "plain:occlusion_margin=0 object_flip_every=0" "occ3:object_flip_every=0" "default:object_flip_every=3"; do
+    for v in "paper:$paper" "noaxis:init_axis_frac=0" "default:init_axis_frac=0.5"; do
       name="${v%%:*}"; cfgs=""; for c in ${v#*:}; do cfgs="$cfgs --config $c"; done
       timeout 170 python3 -P -m wbp.apps.cli eval --out "$res/ablation_${name}_s$seed" --methods MP+RGB-D \
         --device cuda:0 --cache /tmp/wbp-cache --seed "$seed" --quiet $cfgs 2>&1 | tail -3
