@@ -18,6 +18,7 @@ import numpy as np
 import warp as wp
 
 from .kernels import object_flip as flip_k
+from .types import Config
 
 __all__ = ["ObjectFlipBuffers", "n_candidates", "object_flip"]
 
@@ -120,8 +121,8 @@ def object_flip(
     sigma_rot: float,
     buffers: ObjectFlipBuffers,
     device: str,
-    refine_rounds: int = 0,
-    settle: bool = False,
+    refine_rounds: int = Config.object_flip_refine,
+    settle: bool = Config.object_flip_settle,
 ) -> None:
     """Score every object's candidate turns and stays, refine the best of each, apply the decision.
 
