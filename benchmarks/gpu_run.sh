@@ -59,7 +59,7 @@ ablation)
   # ABLATION_SEEDS="0" / "1 2" splits the nine runs over two device calls (10 minutes each at most).
   paper="occlusion_margin=0 object_flip_every=0 init_axis_frac=0 init_oversample=1 flip_prob=0 depth_sigma=0.01"
   for seed in ${ABLATION_SEEDS:-0 1 2}; do
-    for v in "paper:$paper" "noaxis:init_axis_frac=0" "default:init_axis_frac=0.5"; do
+    for v in "paper:$paper" "noaxis:init_axis_frac=0" "default:init_axis_frac=0.8"; do
       name="${v%%:*}"; cfgs=""; for c in ${v#*:}; do cfgs="$cfgs --config $c"; done
       timeout 170 python3 -P -m wbp.apps.cli eval --out "$res/ablation_${name}_s$seed" --methods MP+RGB-D \
         --device cuda:0 --cache /tmp/wbp-cache --seed "$seed" --quiet $cfgs 2>&1 | tail -3

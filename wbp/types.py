@@ -37,7 +37,7 @@ class Config:
     """Every number of the method; defaults are the paper's (MP+RGB-D, 300 particles, 100 iterations).
 
     Six defaults go beyond the paper, chosen on measured accuracy (benchmarks/ACCURACY.md):
-    ``init_oversample`` = 10, ``init_axis_frac`` = 0.5, ``flip_prob`` = 0.02, ``depth_sigma`` = 2 cm,
+    ``init_oversample`` = 10, ``init_axis_frac`` = 0.8, ``flip_prob`` = 0.02, ``depth_sigma`` = 2 cm,
     ``occlusion_margin`` = 3 cm and ``object_flip_every`` = 3. ``init_oversample=1, init_axis_frac=0,
     flip_prob=0, occlusion_margin=0, object_flip_every=0`` with ``depth_sigma=0.01`` gives the paper's method
     exactly.
@@ -155,7 +155,7 @@ class Config:
     resampling (1 = the paper's initialisation)."""
     init_max: int = 30_000
     """Cap on the initial draw per part with init_oversample (large N needs no oversampling)."""
-    init_axis_frac: float = 0.5
+    init_axis_frac: float = 0.8
     """Share of the initial proposals of a part that lay its long axis along the observed one: where the
     part's surface points and its heat pixels back-projected with their depth both have a long principal
     axis (spread along it >= init_axis_ratio times the next), the proposal turns the model axis onto the
