@@ -95,6 +95,10 @@ class FakeSolver:
                 "hammer_1": {"head": heat["head"]},
             },
         )
+        self.heat_centre = CENTRES + rng.normal(scale=0.01, size=CENTRES.shape)
+        axes = rng.normal(size=(3, 3))
+        self.heat_axis = axes / np.linalg.norm(axes, axis=1, keepdims=True)
+        self.heat_axis[2] = 0.0  # the hammer head has no long axis
         self.iteration = 0
         self.history: dict[int, FakeSnapshot] = {}
         self._snap = self._random_snapshot()
@@ -325,3 +329,19 @@ def test_object_flips_logged_when_they_happen(tmp_path, rng):
             np.testing.assert_allclose(gain[it], [flip["gain"][o]], rtol=1e-12)
             assert taken[it] == [float(flip["taken"][o])]
             assert settled[it] == [float(flip["settled"][o])]
+
+
+def test_heat_axes_logged_where_found(tmp_path, rng):
+    """The observed axis of a part is a static segment heat centroid +- part radius along it; a part without
+    one (zero axis) has no entity."""
+    solver, _, _, path = _record(tmp_path, rng)
+    chunks = _read(path)
+    assert "world/heat_axes/hammer_1/head" not in chunks
+    for g, key in enumerate(PARTS[:2]):
+        e = f"world/heat_axes/{key}"
+        assert e in chunks and all(c.is_static for c in chunks[e])
+        strips = [s for c in chunks[e] for s in c.to_record_batch().column("LineStrips3D:strips").to_pylist()]
+        got = np.asarray(strips[0][0], dtype=np.float64)
+        radius = solver.models[0].parts[g].radius
+        expect = solver.heat_centre[g] + np.outer([-radius, radius], solver.heat_axis[g])
+        np.testing.assert_allclose(got, expect, atol=1e-6)

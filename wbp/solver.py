@@ -207,6 +207,11 @@ class Solver:
         self._initialise(init_pixels, fallback_point(depth, K))
         advance_seed_on(self.seed, dev)
         self.has_heat = init_pixels.has_heat.numpy().astype(bool)
+        self.heat_centre = init_pixels.heat_centre.numpy().astype(np.float64)
+        """Heat-weighted centroid of each part's heat points (camera frame), (n_parts, 3)."""
+        self.heat_axis = init_pixels.heat_axis.numpy().astype(np.float64)
+        """Observed long axis of each part used by the axis proposals, (n_parts, 3); zero where none was
+        (no long axis in the part or its heat points, or ``init_axis_frac`` 0)."""
         self.iteration = 0
         self._graph = None
         self.capture_s: float | None = None

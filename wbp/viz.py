@@ -22,6 +22,8 @@ URDF link names, escaped with ``rr.escape_entity_path_part``)::
     world/objects/<object>/<part>/mesh      static: Mesh3D in the part frame (moves with the transform above)
     world/particles/<object>/<part>         per iteration: Points3D, particle positions (<= max_points),
                                             coloured by min-max normalised log weight (viridis)
+    world/heat_axes/<object>/<part>         static, where the solver found one: LineStrips3D, the observed
+                                            long axis the axis proposals use (heat centroid +- part radius)
     world/gt/<object>/<part>                static, only with gt: Transform3D of the ground truth
     world/gt/<object>/<part>/mesh           static, only with gt: Mesh3D in grey
     metrics/<object>/<part>/max_log_weight  per iteration: Scalars, the estimate's log weight
@@ -183,7 +185,8 @@ class RerunObserver:
     # Layout.
 
     def entity(self, kind: str, part: int) -> str:
-        """Entity path of a global part's ``kind`` ("objects", "particles", "gt", "heatmaps" or "metrics")."""
+        """Entity path of a global part's ``kind`` ("objects", "particles", "gt", "heat_axes", "heatmaps" or
+        "metrics")."""
         key = self._keys[part]
         if kind == "heatmaps":
             return f"world/camera/heatmaps/{key}"
@@ -279,6 +282,7 @@ class RerunObserver:
                     rr.Image(rgba, color_model="RGBA", draw_order=1.0),
                     static=True,
                 )
+            self._log_heat_axis(g)
             mesh = solver.part_meshes[g]
             rec.log(
                 self.entity("objects", g) + "/mesh",
@@ -289,6 +293,23 @@ class RerunObserver:
             if gt_pose is not None:
                 rec.log(self.entity("gt", g), self._transform(gt_pose), static=True)
                 rec.log(self.entity("gt", g) + "/mesh", self._mesh3d(mesh, _GT_COLOR), static=True)
+
+    def _log_heat_axis(self, part: int) -> None:
+        axes = getattr(self.solver, "heat_axis", None)
+        if axes is None or not np.any(axes[part]):
+            return
+        centre = np.asarray(self.solver.heat_centre[part], dtype=np.float64)
+        model = self.solver.models[self._object_of[part]]
+        half = model.parts[self._local[part]].radius * np.asarray(axes[part], dtype=np.float64)
+        self.rec.log(
+            self.entity("heat_axes", part),
+            rr.LineStrips3D(
+                [np.stack([centre - half, centre + half]).astype(np.float32)],
+                colors=[tuple(int(c) for c in self._part_colors[part])],
+                radii=rr.Radius.ui_points(_POINT_RADIUS_UI),
+            ),
+            static=True,
+        )
 
     @staticmethod
     def _mesh3d(mesh: Any, color: tuple[int, ...]) -> rr.Mesh3D:
