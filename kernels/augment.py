@@ -325,18 +325,18 @@ def init_unary_kernel(
         use_axis = False
         if axis_frac > 0.0 and wp.length_sq(heat_axis[p]) > 0.0 and wp.length_sq(model_axis[p]) > 0.0:
             use_axis = wp.randf(state) < axis_frac
+        x = wp.transform_identity()
+        pix = int(0)
         if use_axis:
             point, pix, state = heat_point(pixel_cdf, depth, p, fx, fy, cx, cy, state)
             x, state = axis_proposal(
                 point, heat_centre[p], heat_axis[p], model_axis[p], model_centre[p], state
             )
-            poses_out[p, i] = x
-            src_out[p, i] = pix
         else:
             x, pix, state = unary_proposal(pixel_cdf, depth, p, center, fx, fy, cx, cy, state)
-            poses_out[p, i] = x
-            src_out[p, i] = pix
+        poses_out[p, i] = x
         kind_out[p, i] = AUG_UNARY
+        src_out[p, i] = pix
     else:
         rot, state = random_unit_quat(state)
         point = fallback_point + wp.vec3(wp.randn(state), wp.randn(state), wp.randn(state)) * fallback_std

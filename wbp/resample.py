@@ -456,7 +456,10 @@ class PixelProposals:
                 heat_centre[p], h_axis = principal_axis(points[on], weights[p][on], min_ratio=axis_ratio)
                 if m_axis is not None and h_axis is not None:
                     model_axis[p], heat_axis[p] = m_axis, h_axis
-        vec3 = lambda a: wp.array(a.astype(np.float32), dtype=wp.vec3, device=device)  # noqa: E731
+
+        def vec3(a: np.ndarray) -> wp.array:
+            return wp.array(a.astype(np.float32), dtype=wp.vec3, device=device)
+
         return cls(
             cdf=wp.array(cdf, dtype=float, device=device),
             valid=wp.array(valid.astype(np.int32), dtype=int, device=device),
