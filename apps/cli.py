@@ -16,7 +16,9 @@ def _add_run_options(p: argparse.ArgumentParser, *, device_default: str | None =
     p.add_argument("--device", default=device_default, help="Warp device (default: cuda:0 if present)")
     p.add_argument("--particles", type=int, default=None, help="particles per part (300; fewer on cpu)")
     p.add_argument("--iterations", type=int, default=None, help="NBP iterations (100; fewer on cpu)")
-    p.add_argument("--seed", type=int, default=0, help="random seed")
+    p.add_argument(
+        "--seed", type=int, default=0, help="random seed of the solver (demo: and of the synthesised scene)"
+    )
     p.add_argument(
         "--method",
         default="MP+RGB-D",
