@@ -50,7 +50,11 @@ def test_icp_recovers_small_perturbations(device, rng):
     for k in range(4):
         part = parts[k % 2]
         gt = _pose(rng, rng.uniform(0, np.pi), [rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), 0.7])
-        delta = _pose(rng, np.deg2rad(rng.uniform(5, 10)), rng.normal(size=3) * 0.01 / np.sqrt(3))
+        start = 0.0
+        while start < 0.002:  # a rotation and a shift that nearly cancel are not a perturbation
+            delta = _pose(rng, np.deg2rad(rng.uniform(5, 10)), rng.normal(size=3) * 0.01 / np.sqrt(3))
+            moved = part.points @ (gt @ delta)[:3, :3].T + (gt @ delta)[:3, 3]
+            start = np.linalg.norm(moved - (part.points @ gt[:3, :3].T + gt[:3, 3]), axis=1).mean()
         gts.append(gt)
         clouds.append(part.points @ gt[:3, :3].T + gt[:3, 3])
         inits.append(gt @ delta)  # about the part frame, so the displacement stays ~1 cm
@@ -61,9 +65,5 @@ def test_icp_recovers_small_perturbations(device, rng):
         err = np.linalg.norm(
             pts @ (res.poses[k][:3, :3] - gts[k][:3, :3]).T + res.poses[k][:3, 3] - gts[k][:3, 3], axis=1
         )
-        start = np.linalg.norm(
-            pts @ (inits[k][:3, :3] - gts[k][:3, :3]).T + inits[k][:3, 3] - gts[k][:3, 3], axis=1
-        )
-        assert start.mean() > 0.002
         assert err.mean() < 1e-3, (k, err.mean())
         assert res.fitness[k] > 0.99

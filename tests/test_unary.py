@@ -304,32 +304,44 @@ def projected_extent(mesh: trimesh.Trimesh, pose: np.ndarray, K: np.ndarray) -> 
 
 def test_capped_clamp_bar_iou_close_to_exact(device, rng):
     """On the 30 cm x 6 mm clamp bar (the case a sphere-sized box gets wrong) at random poses 0.4-0.8 m
-    ahead, 320x240, S = 32: IoU within 0.02 of the exact reference and |M| within 10%."""
+    ahead, 320x240, S = 32: over four bars and five particles each, the IoU is a mean 0.01 from the exact
+    reference and |M| a mean 3 % (no particle 0.1 off).
+
+    The cap casts one ray per cell centre, so a bar lying diagonally is sampled on a lattice whose phase
+    against the bar's edges sets the error: mostly < 0.005 in IoU, now and then 0.02-0.04 (measured over 50
+    draws of the single-bar version), hence the bound on the mean over many particles."""
     bar = dict(tool_part_meshes())["clamp_bar"]
     width, height, max_rays = 320, 240, 32
     K = intrinsics(width, height, 300.0)  # the 640x480, f = 600 px camera at half resolution
-    truth = pose_ahead(rng, K, width, height, (0.4, 0.8))
-    while projected_extent(bar, truth, K) < 3 * max_rays:  # the bar seen end-on is not a capped case
-        truth = pose_ahead(rng, K, width, height, (0.4, 0.8))
-    # A mask-like heatmap (IoU ~ 0.7 at the truth) makes IoU errors follow the |M| error closely.
-    _, label = raycast_reference([bar], [truth], K, width, height)
-    gain = box_blur(rng.uniform(0.6, 1.0, label.shape), 6)
-    heat = np.clip(box_blur((label == 0) * gain, 1), 0.0, 1.0).astype(np.float32)[None]
-    depth = np.zeros((height, width), np.float32)
-    poses = np.stack(
-        [
-            [truth]
-            + [perturb(rng, truth, 0.002, 0.03) for _ in range(2)]
-            + [perturb(rng, truth, 0.005, 0.1)]
-            + [pose_ahead(rng, K, width, height, (0.4, 0.8))]
-        ]
-    )
     config = Config(max_rays=max_rays, use_depth=False)
-    _, stats = compute_unary([warp_mesh(bar, device)], poses, heat, depth, K, config)
-    _, ref_stats = reference_unary([bar], poses, heat, depth, K, config)
-    assert ref_stats[0, 0, 0] > 300 and iou_of(ref_stats, heat)[0, 0] > 0.4
-    np.testing.assert_allclose(iou_of(stats, heat), iou_of(ref_stats, heat), atol=0.02)
-    np.testing.assert_allclose(stats[..., 0], ref_stats[..., 0], rtol=0.1)
+    depth = np.zeros((height, width), np.float32)
+    iou_err, area_err = [], []
+    for _ in range(4):
+        truth = pose_ahead(rng, K, width, height, (0.4, 0.8))
+        while projected_extent(bar, truth, K) < 3 * max_rays:  # the bar seen end-on is not a capped case
+            truth = pose_ahead(rng, K, width, height, (0.4, 0.8))
+        # A mask-like heatmap (IoU ~ 0.7 at the truth) makes IoU errors follow the |M| error closely.
+        _, label = raycast_reference([bar], [truth], K, width, height)
+        gain = box_blur(rng.uniform(0.6, 1.0, label.shape), 6)
+        heat = np.clip(box_blur((label == 0) * gain, 1), 0.0, 1.0).astype(np.float32)[None]
+        poses = np.stack(
+            [
+                [truth]
+                + [perturb(rng, truth, 0.002, 0.03) for _ in range(2)]
+                + [perturb(rng, truth, 0.005, 0.1)]
+                + [pose_ahead(rng, K, width, height, (0.4, 0.8))]
+            ]
+        )
+        _, stats = compute_unary([warp_mesh(bar, device)], poses, heat, depth, K, config)
+        _, ref_stats = reference_unary([bar], poses, heat, depth, K, config)
+        assert ref_stats[0, 0, 0] > 300 and iou_of(ref_stats, heat)[0, 0] > 0.4
+        iou_err.append(np.abs(iou_of(stats, heat) - iou_of(ref_stats, heat)).ravel())
+        seen = ref_stats[..., 0] > 0
+        assert (stats[..., 0][~seen] == 0).all()
+        area_err.append(np.abs(stats[..., 0] / np.where(seen, ref_stats[..., 0], 1.0) - 1.0)[seen])
+    iou_err, area_err = np.concatenate(iou_err), np.concatenate(area_err)
+    assert iou_err.mean() < 0.01 and iou_err.max() < 0.1, iou_err
+    assert area_err.mean() < 0.03, area_err
 
 
 def test_tight_box_is_conservative(device, rng):
