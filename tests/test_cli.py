@@ -141,6 +141,22 @@ def test_eval_bad_config_stops_before_scenes(tmp_path, capsys):
     assert not (tmp_path / "c").exists()
 
 
+@pytest.mark.parametrize(
+    ("option", "message"),
+    [
+        (["--particles", "0"], "n_particles must be >= 1, got 0"),
+        (["--iterations", "-2"], "n_iterations must be >= 0, got -2"),
+        (["--config", "aug_axis_frac=1.5"], "aug_axis_frac must be in [0, 1]"),
+    ],
+)
+def test_demo_out_of_range_options_exit_with_one_line(capsys, option, message):
+    """`wbp demo` with an out-of-range particle count, iteration count or Config value exits 2 with the
+    field named on one line (a ConfigError is a WbpError), before any scene is made."""
+    assert main(["demo", "--device", "cpu", *option]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("wbp demo: error: ") and message in err[0], err
+
+
 def test_localize_config_applies_after_method():
     """`wbp localize --method MP+RGB --config ...` sets the fields after the method's own settings."""
     from wbp.apps.cli import build_parser

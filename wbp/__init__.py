@@ -1,6 +1,6 @@
 """wbp: GPU nonparametric belief propagation for articulated object localisation in RGB-D, in NVIDIA Warp."""
 
-from .types import Config, Frame, JointType, ModelError, Scene, SceneError, SceneObject, WbpError
+from .types import Config, ConfigError, Frame, JointType, ModelError, Scene, SceneError, SceneObject, WbpError
 
 __version__ = "0.1.0"
 
@@ -18,6 +18,7 @@ def quiet_warp() -> None:
 __all__ = [
     "quiet_warp",
     "Config",
+    "ConfigError",
     "Frame",
     "JointType",
     "ModelError",

@@ -32,6 +32,10 @@ class SceneError(WbpError):
     """A scene folder is malformed; the message names the file and what is wrong."""
 
 
+class ConfigError(WbpError, ValueError):
+    """A Config field is out of its range; the message names the field and the value."""
+
+
 @dataclasses.dataclass
 class Config:
     """Every number of the method; defaults are the paper's (MP+RGB-D, 300 particles, 100 iterations).
@@ -146,6 +150,9 @@ class Config:
     """Standard deviation [m] of the random proposal's position noise."""
     aug_rand_rot: float = 0.3
     """Standard deviation [rad] of the random proposal's rotation noise."""
+    aug_axis_frac: float = 0.0
+    """Share of the augmentation's unary proposals that are axis proposals (as ``init_axis_frac`` describes
+    for the initialisation, with the same ``init_axis_ratio``); 0 = the paper's uniform orientations."""
 
     # Initialisation.
     init_heat_threshold: float = 0.5
@@ -166,24 +173,26 @@ class Config:
 
     def __post_init__(self) -> None:
         if self.n_particles < 1:
-            raise ValueError(f"n_particles must be >= 1, got {self.n_particles}")
+            raise ConfigError(f"n_particles must be >= 1, got {self.n_particles}")
         if self.n_iterations < 0:
-            raise ValueError(f"n_iterations must be >= 0, got {self.n_iterations}")
+            raise ConfigError(f"n_iterations must be >= 0, got {self.n_iterations}")
         if self.alpha < 1.0:
-            raise ValueError(f"alpha must be >= 1, got {self.alpha}")
+            raise ConfigError(f"alpha must be >= 1, got {self.alpha}")
         if self.object_flip_every < 0 or self.object_flip_refine < 0:
-            raise ValueError("object_flip_every and object_flip_refine must be >= 0")
+            raise ConfigError("object_flip_every and object_flip_refine must be >= 0")
         if self.object_flip_jitter < 1 or self.object_flip_refine_samples < 1:
-            raise ValueError("object_flip_jitter and object_flip_refine_samples must be >= 1")
-        if not 0.0 <= self.init_axis_frac <= 1.0 or self.init_axis_ratio < 1.0:
-            raise ValueError(
-                f"init_axis_frac must be in [0, 1] and init_axis_ratio >= 1, got {self.init_axis_frac} and "
-                f"{self.init_axis_ratio}"
+            raise ConfigError("object_flip_jitter and object_flip_refine_samples must be >= 1")
+        if not (0.0 <= self.init_axis_frac <= 1.0 and 0.0 <= self.aug_axis_frac <= 1.0):
+            raise ConfigError(
+                f"init_axis_frac and aug_axis_frac must be in [0, 1], got {self.init_axis_frac} and "
+                f"{self.aug_axis_frac}"
             )
+        if self.init_axis_ratio < 1.0:
+            raise ConfigError(f"init_axis_ratio must be >= 1, got {self.init_axis_ratio}")
         if self.max_rays < 0:
-            raise ValueError(f"max_rays must be >= 0, got {self.max_rays}")
+            raise ConfigError(f"max_rays must be >= 0, got {self.max_rays}")
         if self.sigma_t <= 0 or self.sigma_r <= 0 or self.depth_sigma <= 0:
-            raise ValueError("sigma_t, sigma_r and depth_sigma must be positive")
+            raise ConfigError("sigma_t, sigma_r and depth_sigma must be positive")
 
     @property
     def n_capacity(self) -> int:
