@@ -183,6 +183,37 @@ def quat_between_units(a: wp.vec3, b: wp.vec3) -> wp.quat:
 
 
 @wp.func
+def heat_proposal(
+    pixel_cdf: wp.array2d(dtype=float),
+    depth: wp.array2d(dtype=float),
+    p: int,
+    center: wp.vec3,
+    fx: float,
+    fy: float,
+    cx: float,
+    cy: float,
+    axis_frac: float,
+    heat_centre: wp.vec3,
+    heat_axis: wp.vec3,
+    model_axis: wp.vec3,
+    model_centre: wp.vec3,
+    state: wp.uint32,
+):
+    """A pose at one of part p's heat pixels: with probability axis_frac, where the part and its heat points
+    both have a long axis (non-zero model_axis and heat_axis), an ``axis_proposal``, else the paper's
+    ``unary_proposal``. axis_frac = 0 (or no axes) draws exactly the paper's stream. Returns (pose, pixel
+    index, advanced state)."""
+    use_axis = False
+    if axis_frac > 0.0 and wp.length_sq(heat_axis) > 0.0 and wp.length_sq(model_axis) > 0.0:
+        use_axis = wp.randf(state) < axis_frac
+    if use_axis:
+        point, pix, state = heat_point(pixel_cdf, depth, p, fx, fy, cx, cy, state)
+        x, state = axis_proposal(point, heat_centre, heat_axis, model_axis, model_centre, state)
+        return x, pix, state
+    return unary_proposal(pixel_cdf, depth, p, center, fx, fy, cx, cy, state)
+
+
+@wp.func
 def random_proposal(x: wp.transform, sigma_pos: float, sigma_rot: float, state: wp.uint32):
     """x with position + N(0, sigma_pos^2 I) and rotation perturbed by sigma_rot. Returns (pose, state)."""
     dp = wp.vec3(wp.randn(state), wp.randn(state), wp.randn(state)) * sigma_pos
@@ -217,6 +248,11 @@ def augment_kernel(
     cx: float,
     cy: float,
     part_center: wp.array(dtype=wp.vec3),
+    axis_frac: float,
+    heat_centre: wp.array(dtype=wp.vec3),
+    heat_axis: wp.array(dtype=wp.vec3),
+    model_axis: wp.array(dtype=wp.vec3),
+    model_centre: wp.array(dtype=wp.vec3),
     # Data out:
     poses_out: wp.array2d(dtype=wp.transform),
     kind_out: wp.array2d(dtype=int),
@@ -226,8 +262,9 @@ def augment_kernel(
     """Fill slots n_keep..n_cap-1 of every part with proposals; reads slots < n_keep of poses_out.
 
     Of the n_aug = n_cap - n_keep augmented slots, the first round(f_u * n_aug) are unary, the next
-    round(f_p * n_aug) pairwise, the rest random, with (f_u, f_p, f_r) = aug_frac[0]. A pairwise slot of a
-    part without joints, or a unary slot of a part without valid pixels, falls back to random. Per slot:
+    round(f_p * n_aug) pairwise, the rest random, with (f_u, f_p, f_r) = aug_frac[0]. A unary slot is a
+    ``heat_proposal`` (an axis proposal with probability axis_frac where the part has axes). A pairwise slot
+    of a part without joints, or a unary slot of a part without valid pixels, falls back to random. Per slot:
     kind_out (AUG_*), src_out (the source particle index, or the pixel index for unary) and joint_out (the
     joint of a pairwise proposal, else -1). Launch (n_parts, n_aug).
     """
@@ -256,7 +293,22 @@ def augment_kernel(
     src = wp.int32(-1)
     joint = wp.int32(-1)
     if kind == AUG_UNARY:
-        x, src, state = unary_proposal(pixel_cdf, depth, p, part_center[p], fx, fy, cx, cy, state)
+        x, src, state = heat_proposal(
+            pixel_cdf,
+            depth,
+            p,
+            part_center[p],
+            fx,
+            fy,
+            cx,
+            cy,
+            axis_frac,
+            heat_centre[p],
+            heat_axis[p],
+            model_axis[p],
+            model_centre[p],
+            state,
+        )
     elif kind == AUG_PAIR:
         joint = part_adj_joint[adj_begin + wp.randi(state, 0, n_adj)]
         is_child = joint_child[joint] == p
@@ -322,18 +374,22 @@ def init_unary_kernel(
     center = part_center[p]
     joint_out[p, i] = -1
     if pixel_valid[p] != 0:
-        use_axis = False
-        if axis_frac > 0.0 and wp.length_sq(heat_axis[p]) > 0.0 and wp.length_sq(model_axis[p]) > 0.0:
-            use_axis = wp.randf(state) < axis_frac
-        x = wp.transform_identity()
-        pix = int(0)
-        if use_axis:
-            point, pix, state = heat_point(pixel_cdf, depth, p, fx, fy, cx, cy, state)
-            x, state = axis_proposal(
-                point, heat_centre[p], heat_axis[p], model_axis[p], model_centre[p], state
-            )
-        else:
-            x, pix, state = unary_proposal(pixel_cdf, depth, p, center, fx, fy, cx, cy, state)
+        x, pix, state = heat_proposal(
+            pixel_cdf,
+            depth,
+            p,
+            center,
+            fx,
+            fy,
+            cx,
+            cy,
+            axis_frac,
+            heat_centre[p],
+            heat_axis[p],
+            model_axis[p],
+            model_centre[p],
+            state,
+        )
         poses_out[p, i] = x
         kind_out[p, i] = AUG_UNARY
         src_out[p, i] = pix

@@ -10,6 +10,7 @@ import warp as wp
 from scipy.spatial.transform import Rotation
 
 from wbp import resample as R
+from wbp.geometry import back_project
 from wbp.kernels import augment as aug_k
 from wbp.kernels.common import advance_seed
 from wbp.model import joint_motion
@@ -74,11 +75,11 @@ def make_graph(n_parts: int, joints: list[tuple[int, int, JointType, float, floa
     parent = np.array([j[0] for j in joints], dtype=np.int32)
     child = np.array([j[1] for j in joints], dtype=np.int32)
     jtype = np.array([int(j[2]) for j in joints], dtype=np.int32)
-    limits = np.array([[j[3], j[4]] for j in joints], dtype=np.float64)
+    limits = np.array([[j[3], j[4]] for j in joints], dtype=np.float64).reshape(-1, 2)
     axis = rng.normal(size=(len(joints), 3))
     axis /= np.linalg.norm(axis, axis=1, keepdims=True)
-    origin = np.stack([random_pose(rng) for _ in joints])
-    child_offset = np.stack([random_pose(rng) for _ in joints])
+    origin = np.array([random_pose(rng) for _ in joints]).reshape(-1, 4, 4)
+    child_offset = np.array([random_pose(rng) for _ in joints]).reshape(-1, 4, 4)
     adj = [[] for _ in range(n_parts)]
     for j, (p, c, *_) in enumerate(joints):
         adj[p].append(j)
@@ -87,9 +88,8 @@ def make_graph(n_parts: int, joints: list[tuple[int, int, JointType, float, floa
     flat = np.array([j for a in adj for j in a], dtype=np.int32)
 
     def tf(ms):
-        return wp.array(
-            np.stack([matrix_to_pq(m) for m in ms]).astype(np.float32), dtype=wp.transform, device=device
-        )
+        pq = np.array([matrix_to_pq(m) for m in ms], dtype=np.float32).reshape(-1, 7)
+        return wp.array(pq, dtype=wp.transform, device=device)
 
     return Graph(
         parent=parent,
@@ -521,7 +521,7 @@ def test_heat_axis_of_a_strip(device, rng):
     assert abs(pixels.heat_axis.numpy()[0].astype(np.float64) @ axis) > 1 - 1e-5
     np.testing.assert_allclose(np.abs(pixels.model_axis.numpy()[0]), [1, 0, 0], atol=0.02)
     np.testing.assert_allclose(pixels.model_centre.numpy()[0], rod.mean(0), atol=1e-6)
-    pts = R.back_project(depth, K)[heat[0] > THRESHOLD]
+    pts = back_project(depth, K)[heat[0] > THRESHOLD]
     np.testing.assert_allclose(pixels.heat_centre.numpy()[0], pts.mean(0), atol=1e-6)
     assert not pixels_have_axis(axis_setup(device, rod, strip=False)[0])
     ball = rng.normal(size=(300, 3)) * 0.02
@@ -533,20 +533,34 @@ def pixels_have_axis(pixels) -> bool:
     return bool(np.any(pixels.heat_axis.numpy()) or np.any(pixels.model_axis.numpy()))
 
 
-def test_axis_proposals(device, rng):
-    """With init_axis_frac, that share of the init slots turn the model axis onto +-the observed one (signs
-    and rolls spread), with the model's point centroid on the observed line at the drawn pixel's position
-    along it; the rest are the paper's uniform proposals. A part without axes gets none."""
+def draw_heat_proposals(path, pixels, n, frac, seed_value, device):
+    """n heat proposals of part 0 through the initialisation or the augmentation (all of its slots unary):
+    (poses (n, 7) float64, kind, src)."""
+    seed = wp.array([seed_value], dtype=int, device=device)
+    if path == "init":
+        poses_w = wp.zeros((1, n), dtype=wp.transform, device=device)
+        buf = R.AugmentBuffers.allocate(1, n, device)
+        R.init_unary(poses_w, seed, pixels, np.zeros(3), 0.0, buf, device, axis_frac=frac)
+        return poses_w.numpy().astype(np.float64)[0], buf.kind.numpy()[0], buf.src.numpy()[0]
+    graph = make_graph(1, [], np.random.default_rng(0), device)
+    poses_w = wp.zeros((1, n + 1), dtype=wp.transform, device=device)
+    buf = R.AugmentBuffers.allocate(1, n + 1, device)
+    unary_only = wp.array([wp.vec3(1.0, 0.0, 0.0)], dtype=wp.vec3, device=device)
+    R.augment(poses_w, 1, seed, unary_only, graph, pixels, 0.02, 0.3, buf, device, axis_frac=frac)
+    return poses_w.numpy().astype(np.float64)[0, 1:], buf.kind.numpy()[0, 1:], buf.src.numpy()[0, 1:]
+
+
+@pytest.mark.parametrize("path", ["init", "augment"])
+def test_axis_proposals(device, rng, path):
+    """With init_axis_frac (aug_axis_frac), that share of the init slots (augmentation unary slots) turn the
+    model axis onto +-the observed one (signs and rolls spread), with the model's point centroid on the
+    observed line at the drawn pixel's position along it; the rest are the paper's uniform proposals. A part
+    without axes gets none."""
     rod = np.stack([rng.uniform(-0.05, 0.08, 300), rng.normal(0, 0.004, 300), rng.normal(0, 0.004, 300)], 1)
     pixels, heat, depth, _ = axis_setup(device, rod)
     n, frac = 4000, 0.3
-    poses_w = wp.zeros((1, n), dtype=wp.transform, device=device)
-    buf = R.AugmentBuffers.allocate(1, n, device)
-    seed = wp.array([int(rng.integers(1 << 30))], dtype=int, device=device)
-    R.init_unary(poses_w, seed, pixels, np.zeros(3), 0.0, buf, device, axis_frac=frac)
-    poses = poses_w.numpy().astype(np.float64)[0]
-    src = buf.src.numpy()[0]
-    assert (buf.kind.numpy()[0] == int(aug_k.AUG_UNARY)).all()
+    poses, kind, src = draw_heat_proposals(path, pixels, n, frac, int(rng.integers(1 << 30)), device)
+    assert (kind == int(aug_k.AUG_UNARY)).all()
     m_axis = pixels.model_axis.numpy()[0].astype(np.float64)
     m_centre = pixels.model_centre.numpy()[0].astype(np.float64)
     h_axis = pixels.heat_axis.numpy()[0].astype(np.float64)
@@ -565,37 +579,27 @@ def test_axis_proposals(device, rng):
         np.testing.assert_allclose(roll[sign].mean(axis=0), 0.0, atol=5 / np.sqrt(sign.sum()))
     # Position: the point centroid lies on the observed line, at the drawn pixel's coordinate along it.
     centre = rot[aligned].apply(m_centre) + poses[aligned, :3]
-    pts = R.back_project(depth, K).reshape(-1, 3)[src[aligned]]
+    pts = back_project(depth, K).reshape(-1, 3)[src[aligned]]
     expect = h_centre + np.outer((pts - h_centre) @ h_axis, h_axis)
     np.testing.assert_allclose(centre, expect, atol=2e-5)
     assert (heat[0].ravel()[src] > THRESHOLD).all()
     # The other slots keep the paper's proposal: part centre (here the origin) on the drawn pixel.
     np.testing.assert_allclose(
-        poses[~aligned, :3], R.back_project(depth, K).reshape(-1, 3)[src[~aligned]], atol=1e-5
+        poses[~aligned, :3], back_project(depth, K).reshape(-1, 3)[src[~aligned]], atol=1e-5
     )
     # A part without a model axis gets no axis proposals, even at axis_frac 1.
     ball_pixels = axis_setup(device, rng.normal(size=(300, 3)) * 0.02)[0]
-    R.init_unary(poses_w, seed, ball_pixels, np.zeros(3), 0.0, buf, device, axis_frac=1.0)
-    np.testing.assert_allclose(
-        buf_points(poses_w), R.back_project(depth, K).reshape(-1, 3)[buf.src.numpy()[0]], atol=1e-5
-    )
+    poses, _, src = draw_heat_proposals(path, ball_pixels, n, 1.0, 7, device)
+    np.testing.assert_allclose(poses[:, :3], back_project(depth, K).reshape(-1, 3)[src], atol=1e-5)
 
 
-def buf_points(poses_w) -> np.ndarray:
-    """Positions of the (1, n) poses (the part centre is the origin in these tests)."""
-    return poses_w.numpy().astype(np.float64)[0, :, :3]
-
-
-def test_axis_frac_zero_is_the_paper_init(device, rng):
-    """init_axis_frac 0 draws exactly what the paper's init draws (same seed, same stream)."""
+@pytest.mark.parametrize("path", ["init", "augment"])
+def test_axis_frac_zero_is_the_paper_init(device, rng, path):
+    """init_axis_frac (aug_axis_frac) 0 draws exactly what the paper's init (augmentation) draws (same seed,
+    same stream), with axes or without."""
     rod = np.stack([rng.uniform(-0.05, 0.08, 300), rng.normal(0, 0.004, 300), rng.normal(0, 0.004, 300)], 1)
-    with_axes = axis_setup(device, rod)[0]
-    heat, depth = axis_setup(device, rod)[1:3]
+    with_axes, heat, depth, _ = axis_setup(device, rod)
     without = R.PixelProposals.build(heat, depth, K, np.zeros((1, 3)), THRESHOLD, device)
-    out = []
-    for pixels in (with_axes, without):
-        poses_w = wp.zeros((1, 256), dtype=wp.transform, device=device)
-        buf = R.AugmentBuffers.allocate(1, 256, device)
-        R.init_unary(poses_w, wp.array([3], dtype=int, device=device), pixels, np.zeros(3), 0.0, buf, device)
-        out.append(poses_w.numpy())
-    np.testing.assert_array_equal(out[0], out[1])
+    out = [draw_heat_proposals(path, pixels, 256, 0.0, 3, device) for pixels in (with_axes, without)]
+    for a, b in zip(out[0], out[1], strict=True):
+        np.testing.assert_array_equal(a, b)

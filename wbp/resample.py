@@ -17,7 +17,7 @@ from typing import Protocol
 import numpy as np
 import warp as wp
 
-from .geometry import principal_axis
+from .geometry import back_project, principal_axis
 from .kernels import augment as aug_k
 from .kernels import resample as res_k
 from .types import Config
@@ -477,15 +477,6 @@ class PixelProposals:
         )
 
 
-def back_project(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Camera-frame point of every pixel centre at its depth, (H, W, 3) float64 (missing depth: z = 0)."""
-    depth = np.nan_to_num(np.asarray(depth, dtype=np.float64), nan=0.0, posinf=0.0)
-    v, u = np.mgrid[0 : depth.shape[0], 0 : depth.shape[1]]
-    x = (u + 0.5 - K[0, 2]) / K[0, 0] * depth
-    y = (v + 0.5 - K[1, 2]) / K[1, 1] * depth
-    return np.stack([x, y, depth], axis=-1)
-
-
 @dataclasses.dataclass
 class AugmentBuffers:
     """Per-slot provenance of the proposals (traces and tests), allocated once."""
@@ -547,6 +538,7 @@ def augment(
     rand_rot: float,
     buffers: AugmentBuffers,
     device: str,
+    axis_frac: float = 0.0,
 ) -> None:
     """Fill slots n_keep..n_cap-1 of every part with unary / pairwise / random proposals (in place).
 
@@ -561,6 +553,8 @@ def augment(
         rand_rot: Random proposal rotation std [rad] (Config.aug_rand_rot).
         buffers: Provenance outputs.
         device: Warp device.
+        axis_frac: Share of the unary slots of a part with axes in ``pixels`` that are axis proposals, in
+            [0, 1] (``Config.aug_axis_frac``; 0: the paper's unary proposals exactly).
     """
     n_parts, n_cap = poses.shape
     if n_cap == n_keep:
@@ -583,6 +577,11 @@ def augment(
             pixels.cx,
             pixels.cy,
             pixels.part_center,
+            float(axis_frac),
+            pixels.heat_centre,
+            pixels.heat_axis,
+            pixels.model_axis,
+            pixels.model_centre,
         ],
         outputs=[poses, buffers.kind, buffers.src, buffers.joint],
         device=device,

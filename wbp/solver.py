@@ -189,6 +189,7 @@ class Solver:
 
         # Initialisation (paper): positions from high-heat pixels at their depth, orientations uniform; a part
         # without heat gets poses through a joint from a neighbour with heat.
+        part_points = [p.points for m in self.models for p in m.parts]
         init_pixels = PixelProposals.build(
             heat_np,
             depth,
@@ -197,12 +198,19 @@ class Solver:
             cfg.init_heat_threshold,
             dev,
             part_object=self.part_object,
-            part_points=[p.points for m in self.models for p in m.parts] if cfg.init_axis_frac > 0 else None,
+            part_points=part_points if cfg.init_axis_frac > 0 else None,
             axis_ratio=cfg.init_axis_ratio,
         )
         if cfg.use_augmentation:
             self.aug_pixels = PixelProposals.build(
-                heat_np, depth, K, np.asarray(centers), cfg.heat_threshold, dev
+                heat_np,
+                depth,
+                K,
+                np.asarray(centers),
+                cfg.heat_threshold,
+                dev,
+                part_points=part_points if cfg.aug_axis_frac > 0 else None,
+                axis_ratio=cfg.init_axis_ratio,
             )
         self._initialise(init_pixels, fallback_point(depth, K))
         advance_seed_on(self.seed, dev)
@@ -254,6 +262,7 @@ class Solver:
                 cfg.aug_rand_rot,
                 self.aug_buffers,
                 self.device,
+                cfg.aug_axis_frac,
             )
 
     def _unary(self, poses: wp.array2d, log_unary_out: wp.array2d, stats_out: wp.array2d) -> None:
