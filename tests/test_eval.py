@@ -142,3 +142,32 @@ def test_benchmark_scenes_cached_and_manifest_written_only_on_change(tmp_path):
     assert two[0].folder == one[0].folder
     assert sorted(json.loads(manifest.read_text())["scenes"]) == ["uncluttered_000", "uncluttered_001"]
     assert not list(manifest.parent.glob("*.tmp"))
+
+
+def test_part_clouds_back_project_heat_pixel_centres(rng):
+    """Every ICP cloud point is a heat pixel (> threshold, with depth) back-projected through its centre: it
+    projects to (u + 0.5, v + 0.5) and keeps the pixel's depth; on noise-free synthetic depth it lies on the
+    part's surface at the ground truth."""
+    import trimesh
+
+    from wbp.eval import EvalSettings, part_clouds
+    from wbp.synth import SynthConfig, generate_scene
+
+    result = generate_scene(3, SynthConfig(tools=("clamp",), width=160, height=120), "cpu")
+    scene, model = result.scene, tool_model("clamp")
+    settings = EvalSettings(icp_points=200)
+    clouds = part_clouds(scene, {"clamp": model}, settings, rng)
+    frame, K = scene.frame, np.asarray(scene.frame.K)
+    assert len(clouds) >= 2
+    for (_, name), pts in clouds.items():
+        assert settings.min_points <= len(pts) <= settings.icp_points
+        uv = pts[:, :2] / pts[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2] - 0.5
+        np.testing.assert_allclose(uv, np.round(uv), atol=1e-6)
+        u, v = np.round(uv).astype(int).T
+        np.testing.assert_allclose(pts[:, 2], frame.depth[v, u], rtol=1e-6)
+        assert (frame.heatmaps["clamp"][name][v, u] > settings.heat_threshold).all()
+        part = next(p for p in model.parts if p.name == name)
+        gt = scene.gt["clamp"][name]
+        local = (pts - gt[:3, 3]) @ gt[:3, :3]
+        _, dist, _ = trimesh.proximity.closest_point(part.mesh, local)
+        assert np.median(dist) < 1e-3, np.median(dist)

@@ -33,7 +33,7 @@ import numpy as np
 import warp as wp
 from tqdm import tqdm
 
-from .geometry import quat_to_matrix
+from .geometry import back_project, quat_to_matrix
 from .icp import icp
 from .io import load_scene_models, read_scene, write_scene
 from .localize import METHODS, PASS_THRESHOLD, localize, method_config
@@ -232,14 +232,15 @@ def benchmark_scenes(
 def part_clouds(
     scene: Scene, models: dict[str, ObjectModel], settings: EvalSettings, rng: np.random.Generator
 ) -> dict[tuple[str, str], np.ndarray]:
-    """Heatmap-masked depth (heat > threshold, depth > 0) of each part, back-projected to camera-frame points.
+    """Heatmap-masked depth (heat > threshold, depth > 0) of each part, back-projected to camera-frame points
+    through the pixel centres (``wbp.geometry.back_project``, as the unary's rays and the initialisation).
 
     Parts with fewer than ``settings.min_points`` points are left out; clouds are subsampled (seeded) to
     at most ``settings.icp_points`` points.
     """
     frame = scene.frame
-    K = np.asarray(frame.K, dtype=np.float64)
     depth = np.asarray(frame.depth, dtype=np.float64)
+    points = back_project(depth, np.asarray(frame.K, dtype=np.float64))
     out = {}
     for obj in scene.objects:
         for part in models[obj.name].parts:
@@ -252,10 +253,7 @@ def part_clouds(
             if len(v) > settings.icp_points:
                 keep = rng.choice(len(v), settings.icp_points, replace=False)
                 v, u = v[np.sort(keep)], u[np.sort(keep)]
-            z = depth[v, u]
-            x = (u + 0.0 - K[0, 2]) * z / K[0, 0]
-            y = (v + 0.0 - K[1, 2]) * z / K[1, 1]
-            out[(obj.name, part.name)] = np.stack([x, y, z], axis=1)
+            out[(obj.name, part.name)] = points[v, u]
     return out
 
 

@@ -2,7 +2,9 @@
 
 A pose vector ``pq`` has 7 entries ``(px, py, pz, qx, qy, qz, qw)``, the layout of ``wp.transform``, so
 ``wp.array(pq.astype(np.float32), dtype=wp.transform)`` uploads poses for the kernels. Every function is
-vectorised over leading dimensions.
+vectorised over leading dimensions. Also the point-set helpers the loader, the unary and the proposals share:
+bounding box and sphere, principal axis, and the back-projection of a depth image through the pixel centres
+(the convention of the renderer and the unary's rays).
 """
 
 from __future__ import annotations
@@ -153,3 +155,12 @@ def principal_axis(
     if evals[2] <= 0 or evals[2] < min_ratio**2 * max(evals[1], 0.0):
         return centroid, None
     return centroid, evecs[:, 2]
+
+
+def back_project(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Camera-frame point of every pixel centre at its depth, (H, W, 3) float64 (missing depth: z = 0)."""
+    depth = np.nan_to_num(np.asarray(depth, dtype=np.float64), nan=0.0, posinf=0.0)
+    v, u = np.mgrid[0 : depth.shape[0], 0 : depth.shape[1]]
+    x = (u + 0.5 - K[0, 2]) / K[0, 0] * depth
+    y = (v + 0.5 - K[1, 2]) / K[1, 1] * depth
+    return np.stack([x, y, depth], axis=-1)
