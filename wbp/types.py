@@ -152,7 +152,9 @@ class Config:
     """Standard deviation [rad] of the random proposal's rotation noise."""
     aug_axis_frac: float = 0.0
     """Share of the augmentation's unary proposals that are axis proposals (as ``init_axis_frac`` describes
-    for the initialisation, with the same ``init_axis_ratio``); 0 = the paper's uniform orientations."""
+    for the initialisation, with the same ``init_axis_ratio``); 0 = the paper's uniform orientations. 0.8
+    measured worse on MP+RGB-D+Aug (+0.13 ± 0.06 cm mean ADD over 374 CPU benchmark instances,
+    benchmarks/ACCURACY.md), hence 0."""
 
     # Initialisation.
     init_heat_threshold: float = 0.5
