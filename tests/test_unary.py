@@ -305,11 +305,12 @@ def projected_extent(mesh: trimesh.Trimesh, pose: np.ndarray, K: np.ndarray) -> 
 def test_capped_clamp_bar_iou_close_to_exact(device, rng):
     """On the 30 cm x 6 mm clamp bar (the case a sphere-sized box gets wrong) at random poses 0.4-0.8 m
     ahead, 320x240, S = 32: over four bars and five particles each, the IoU is a mean 0.01 from the exact
-    reference and |M| a mean 3 % (no particle 0.1 off).
+    reference and |M| a mean 3 % (no particle 0.1 off in IoU, 15 % in |M|).
 
     The cap casts one ray per cell centre, so a bar lying diagonally is sampled on a lattice whose phase
-    against the bar's edges sets the error: mostly < 0.005 in IoU, now and then 0.02-0.04 (measured over 50
-    draws of the single-bar version), hence the bound on the mean over many particles."""
+    against the bar's edges sets the error: mostly < 0.005 in IoU, now and then 0.02-0.04, and up to 7 % in
+    |M| (measured over 50 draws of a single-bar version), hence the bounds on the mean over many particles
+    (at most 0.002 and 0.5 % over 13 draws of this test)."""
     bar = dict(tool_part_meshes())["clamp_bar"]
     width, height, max_rays = 320, 240, 32
     K = intrinsics(width, height, 300.0)  # the 640x480, f = 600 px camera at half resolution
@@ -341,7 +342,7 @@ def test_capped_clamp_bar_iou_close_to_exact(device, rng):
         area_err.append(np.abs(stats[..., 0] / np.where(seen, ref_stats[..., 0], 1.0) - 1.0)[seen])
     iou_err, area_err = np.concatenate(iou_err), np.concatenate(area_err)
     assert iou_err.mean() < 0.01 and iou_err.max() < 0.1, iou_err
-    assert area_err.mean() < 0.03, area_err
+    assert area_err.mean() < 0.03 and area_err.max() < 0.15, area_err
 
 
 def test_tight_box_is_conservative(device, rng):
