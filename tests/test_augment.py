@@ -568,9 +568,18 @@ def test_axis_proposals(device, rng, path):
     rot = Rotation.from_quat(poses[:, 3:])
     turned = rot.apply(m_axis)
     along = turned @ h_axis
-    aligned = np.abs(along) > 1 - 1e-5
+    # The paper's proposal puts the part centre (here the origin) on the drawn pixel; an axis proposal puts
+    # the point centroid (1.5 cm from the origin along the model axis) on the observed line instead. Sorting
+    # the slots by position, not by orientation, leaves uniform draws that happen to lie along the axis
+    # (about 1e-5 of them within the tolerance below) with the paper's.
+    pixel_points = back_project(depth, K).reshape(-1, 3)[src]
+    paper = np.linalg.norm(poses[:, :3] - pixel_points, axis=1) < 1e-5
+    aligned = ~paper
     k = aligned.sum()
     assert abs(k - frac * n) < 5 * np.sqrt(n * frac * (1 - frac))
+    assert (np.abs(along[aligned]) > 1 - 1e-5).all()
+    # The paper's slots have uniform orientations: the turned model axis averages to zero.
+    np.testing.assert_allclose(turned[paper].mean(axis=0), 0.0, atol=5 / np.sqrt(3 * paper.sum()))
     # Both signs, and rolls spread about the axis: a model vector normal to the axis turns all around it.
     assert abs(np.mean(along[aligned] > 0) - 0.5) < 5 * 0.5 / np.sqrt(k)
     normal = np.cross(m_axis, [0.0, 0.0, 1.0])
@@ -579,14 +588,9 @@ def test_axis_proposals(device, rng, path):
         np.testing.assert_allclose(roll[sign].mean(axis=0), 0.0, atol=5 / np.sqrt(sign.sum()))
     # Position: the point centroid lies on the observed line, at the drawn pixel's coordinate along it.
     centre = rot[aligned].apply(m_centre) + poses[aligned, :3]
-    pts = back_project(depth, K).reshape(-1, 3)[src[aligned]]
-    expect = h_centre + np.outer((pts - h_centre) @ h_axis, h_axis)
+    expect = h_centre + np.outer((pixel_points[aligned] - h_centre) @ h_axis, h_axis)
     np.testing.assert_allclose(centre, expect, atol=2e-5)
     assert (heat[0].ravel()[src] > THRESHOLD).all()
-    # The other slots keep the paper's proposal: part centre (here the origin) on the drawn pixel.
-    np.testing.assert_allclose(
-        poses[~aligned, :3], back_project(depth, K).reshape(-1, 3)[src[~aligned]], atol=1e-5
-    )
     # A part without a model axis gets no axis proposals, even at axis_frac 1.
     ball_pixels = axis_setup(device, rng.normal(size=(300, 3)) * 0.02)[0]
     poses, _, src = draw_heat_proposals(path, ball_pixels, n, 1.0, 7, device)
