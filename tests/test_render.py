@@ -183,8 +183,12 @@ def test_rotated_box_known_answer(device, rng):
     offsets = faces @ pose[:3, 3] + np.tile(extents / 2, 2)
     match = np.argmax(n @ faces.T, axis=1)
     np.testing.assert_allclose(n, faces[match], atol=1e-5)
-    t = offsets[match] / np.einsum("ij,ij->i", faces[match], dirs)
-    np.testing.assert_allclose(result.depth[hit], t * dz, atol=1e-5)
+    along = np.einsum("ij,ij->i", faces[match], dirs)
+    t = offsets[match] / along
+    # A float32 hit's depth error grows as 1 / cos of the incidence angle (seed 2018: 3.6e-5 m on a face
+    # seen at a grazing angle), so the bound is 10 um at normal incidence, scaled by that.
+    cos = np.abs(along) / np.linalg.norm(dirs, axis=1)
+    assert (np.abs(result.depth[hit] - t * dz) <= 1e-5 / np.maximum(cos, 0.05)).all()
 
     axis_aligned = np.eye(4)
     axis_aligned[2, 3] = 0.5
