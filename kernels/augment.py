@@ -105,28 +105,6 @@ def pixel_from_cdf(pixel_cdf: wp.array2d(dtype=float), p: int, u: float) -> int:
 
 
 @wp.func
-def unary_proposal(
-    pixel_cdf: wp.array2d(dtype=float),
-    depth: wp.array2d(dtype=float),
-    p: int,
-    center: wp.vec3,
-    fx: float,
-    fy: float,
-    cx: float,
-    cy: float,
-    state: wp.uint32,
-):
-    """A pose whose bounding-sphere centre sits on a heat pixel back-projected with its depth.
-
-    The pixel is drawn from part p's CDF, the orientation uniformly; the position is point - R * center.
-    Returns (pose, pixel index, advanced state).
-    """
-    point, pix, state = heat_point(pixel_cdf, depth, p, fx, fy, cx, cy, state)
-    rot, state = random_unit_quat(state)
-    return wp.transform(point - wp.quat_rotate(rot, center), rot), pix, state
-
-
-@wp.func
 def heat_point(
     pixel_cdf: wp.array2d(dtype=float),
     depth: wp.array2d(dtype=float),
@@ -199,18 +177,20 @@ def heat_proposal(
     model_centre: wp.vec3,
     state: wp.uint32,
 ):
-    """A pose at one of part p's heat pixels: with probability axis_frac, where the part and its heat points
-    both have a long axis (non-zero model_axis and heat_axis), an ``axis_proposal``, else the paper's
-    ``unary_proposal``. axis_frac = 0 (or no axes) draws exactly the paper's stream. Returns (pose, pixel
-    index, advanced state)."""
+    """A pose at a heat pixel of part p drawn from its CDF and back-projected with its depth: with probability
+    axis_frac, where the part and its heat points both have a long axis (non-zero model_axis and heat_axis),
+    an ``axis_proposal``; else the paper's unary proposal, a uniform orientation with the bounding-sphere
+    centre on the point (position point - R * center). axis_frac = 0 (or no axes) draws exactly the paper's
+    stream. Returns (pose, pixel index, advanced state)."""
     use_axis = False
     if axis_frac > 0.0 and wp.length_sq(heat_axis) > 0.0 and wp.length_sq(model_axis) > 0.0:
         use_axis = wp.randf(state) < axis_frac
+    point, pix, state = heat_point(pixel_cdf, depth, p, fx, fy, cx, cy, state)
     if use_axis:
-        point, pix, state = heat_point(pixel_cdf, depth, p, fx, fy, cx, cy, state)
         x, state = axis_proposal(point, heat_centre, heat_axis, model_axis, model_centre, state)
         return x, pix, state
-    return unary_proposal(pixel_cdf, depth, p, center, fx, fy, cx, cy, state)
+    rot, state = random_unit_quat(state)
+    return wp.transform(point - wp.quat_rotate(rot, center), rot), pix, state
 
 
 @wp.func
