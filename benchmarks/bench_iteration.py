@@ -247,12 +247,32 @@ def part_bboxes(solver) -> np.ndarray:
     return np.stack([p.bbox for m in solver.models for p in m.parts]).astype(np.float64)
 
 
-def cell_rays(box: dict[str, np.ndarray], idx: np.ndarray) -> tuple[np.ndarray, ...]:
+JITTER_SALT = 0x6A09E667
+"""``wbp.kernels.unary.JITTER_SALT``."""
+
+
+def hash_u32(x) -> np.ndarray:
+    """NumPy twin of ``wbp.kernels.common.hash_u32`` (xor-shift / multiply avalanche of 32-bit integers)."""
+    x = np.asarray(x).astype(np.uint64) & 0xFFFFFFFF  # uint64 products, cut to 32 bits: no overflow warnings
+    x ^= x >> 16
+    x = (x * 0x85EBCA6B) & 0xFFFFFFFF
+    x ^= x >> 13
+    x = (x * 0xC2B2AE35) & 0xFFFFFFFF
+    return (x ^ (x >> 16)).astype(np.uint32)
+
+
+def cell_rays(
+    box: dict[str, np.ndarray], idx: np.ndarray, part: int = 0, seed: int = 0, jitter: bool = False
+) -> tuple[np.ndarray, ...]:
     """The rays of particles ``idx`` of one part: (particle, u, v, weight) per ray, as the kernel orders them.
 
     Args:
         box: ``ray_boxes`` output sliced to one part (arrays of shape (n,)).
         idx: Particle indices.
+        part: The part's index in the launch (the jitter hashes it).
+        seed: The device seed of the launch (``Config.ray_jitter``).
+        jitter: Each cell of more than one pixel casts through the pixel its hash draws
+            (``Config.ray_jitter``) instead of its centre pixel.
 
     Returns:
         (pid, u, v, w): int64 arrays, one entry per ray; w is the number of box pixels the ray stands for.
@@ -266,7 +286,14 @@ def cell_rays(box: dict[str, np.ndarray], idx: np.ndarray) -> tuple[np.ndarray, 
     us, vs = box["u0"][pid] + col * kx, box["v0"][pid] + row * ky
     cell_w = np.minimum(kx, box["u0"][pid] + box["bw"][pid] - us)
     cell_h = np.minimum(ky, box["v0"][pid] + box["bh"][pid] - vs)
-    return pid, us + cell_w // 2, vs + cell_h // 2, cell_w * cell_h
+    u, v = us + cell_w // 2, vs + cell_h // 2
+    if jitter:
+        h = hash_u32(hash_u32(np.uint32(seed & 0xFFFFFFFF) ^ np.uint32(JITTER_SALT)) ^ np.uint32(part))
+        h = hash_u32(hash_u32(h ^ pid.astype(np.uint32)) ^ r.astype(np.uint32))
+        many = cell_w * cell_h > 1
+        u = np.where(many, us + h % cell_w.astype(np.uint32), u)
+        v = np.where(many, vs + hash_u32(h) % cell_h.astype(np.uint32), v)
+    return pid, u.astype(np.int64), v.astype(np.int64), cell_w * cell_h
 
 
 # ----------------------------------------------------------------------------------------------- peer
@@ -289,6 +316,7 @@ class Open3DUnary:
         config: ``wbp.types.Config`` (max_rays, heat_threshold, depth terms, weights, iou_floor).
         nthreads: Embree threads; 0 = all.
         chunk_rays: Rays per ``cast_rays`` call.
+        seed: Seed of the cell jitter, when ``config.ray_jitter`` (the kernel's device seed).
     """
 
     def __init__(
@@ -303,6 +331,7 @@ class Open3DUnary:
         config: Config,
         nthreads: int = 0,
         chunk_rays: int = 1 << 20,
+        seed: int = 0,
     ) -> None:
         import open3d as o3d
 
@@ -320,7 +349,7 @@ class Open3DUnary:
         self.heat_total = self.heat.reshape(len(meshes), -1).sum(axis=1, dtype=np.float64)
         self.depth = np.asarray(depth, np.float32)
         self.K, self.config = np.asarray(K, np.float64), config
-        self.nthreads, self.chunk_rays = int(nthreads), int(chunk_rays)
+        self.nthreads, self.chunk_rays, self.seed = int(nthreads), int(chunk_rays), int(seed)
         self.bboxes = np.asarray(bboxes, np.float64).reshape(-1, 2, 3)
 
     @property
@@ -351,7 +380,7 @@ class Open3DUnary:
             while lo < n:  # chunks of whole particles with at most chunk_rays rays (at least one particle)
                 base = ends[lo - 1] if lo else 0
                 hi = max(lo + 1, int(np.searchsorted(ends, base + self.chunk_rays, side="right")))
-                pid, u, v, w = cell_rays(box, np.arange(lo, hi))
+                pid, u, v, w = cell_rays(box, np.arange(lo, hi), s, self.seed, cfg.ray_jitter)
                 lo = hi
                 if not len(pid):
                     continue

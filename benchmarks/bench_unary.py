@@ -232,6 +232,7 @@ def bench(
         heatmaps=wp.array(heat, dtype=float, device=device),
         heat_total=wp.array(heat.reshape(N_PARTS, -1).sum(axis=1), dtype=float, device=device),
         depth=wp.array(depth, dtype=float, device=device),
+        seed=wp.zeros(1, dtype=int, device=device),
         fx=K[0, 0],
         fy=K[1, 1],
         cx=K[0, 2],

@@ -1,4 +1,5 @@
-"""Warp functions shared by several kernel modules: joint motions, random rotations, pinhole projection."""
+"""Warp functions shared by several kernel modules: joint motions, random rotations, pinhole projection,
+integer hashing."""
 
 import warp as wp
 
@@ -62,6 +63,20 @@ def stage_rng(seed: int, stage: int, tid: int) -> wp.uint32:
     graph draws fresh numbers on every replay.
     """
     return wp.rand_init(seed * 7919 + stage * 104729, tid)
+
+
+@wp.func
+def hash_u32(x: wp.uint32) -> wp.uint32:
+    """Avalanche mix of a 32-bit integer (xor-shift / multiply, the constants of MurmurHash3's finaliser).
+
+    Stateless, so any thread can draw the value of any index without an RNG stream;
+    ``benchmarks/bench_iteration.py`` has its NumPy twin (the tests check them equal).
+    """
+    x = x ^ (x >> wp.uint32(16))
+    x = x * wp.uint32(0x85EBCA6B)
+    x = x ^ (x >> wp.uint32(13))
+    x = x * wp.uint32(0xC2B2AE35)
+    return x ^ (x >> wp.uint32(16))
 
 
 @wp.kernel

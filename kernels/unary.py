@@ -49,6 +49,13 @@ Design:
   pixels as that part of the cell holds (kx * ky inside, fewer at the border). The heatmap and depth are
   read at that pixel. With kx = ky = 1 every pixel of the box is cast once with weight 1, so the unary is
   exact.
+- Jittered cells (``ray_jitter``): the centre pixel of a cell is a lattice locked to the particle's box, so
+  its error is a fixed function of the pose (a thin diagonal part can be off by a few hundredths of IoU at
+  S = 32, always the same way at that pose). With ``ray_jitter`` each cell instead casts through a pixel
+  drawn uniformly from the part of the cell inside the box, by a stateless hash of (seed[0], part,
+  particle, cell) (``hash_u32``): every sum is then an unbiased estimate of its exact value (stratified
+  sampling), and the error is noise that changes with the device seed, i.e. every iteration. Cells of one
+  pixel are cast as without it, so the exact case stays exact.
 - Rays: the ray through pixel (u, v) has camera direction d = ((u + 0.5 - cx) / fx, (v + 0.5 - cy) / fy, 1).
   Because d has unit z and rigid transforms keep the ray parameter, the hit parameter t of
   ``wp.mesh_query_ray`` in the part frame is the camera-frame depth z of the hit. Only the part's own mesh is
@@ -64,6 +71,8 @@ import functools
 
 import warp as wp
 
+from .common import hash_u32
+
 NEAR = wp.constant(1.0e-3)
 """Near plane [m]: a bounding sphere or box corner reaching z <= NEAR is not projected (whole image)."""
 
@@ -72,6 +81,9 @@ RADIUS_PAD_REL = wp.constant(1.0e-4)
 
 RADIUS_PAD_ABS = wp.constant(1.0e-6)
 """Absolute padding [m] of bounding-sphere radii and bounding boxes."""
+
+JITTER_SALT = wp.constant(wp.uint32(0x6A09E667))
+"""Mixed into the seed of the cell jitter, so its stream differs from any other hash of the same seed."""
 
 SCAN_FACTOR = wp.constant(4)
 """Strides are at least ceil(extent / (SCAN_FACTOR * S)): at most (SCAN_FACTOR * S)² cells per particle."""
@@ -254,6 +266,7 @@ def make_unary_kernel(use_depth: bool):
         heatmaps: wp.array3d(dtype=float),
         heat_total: wp.array(dtype=float),
         depth: wp.array2d(dtype=float),
+        seed: wp.array(dtype=int),
         # Camera:
         fx: float,
         fy: float,
@@ -269,6 +282,7 @@ def make_unary_kernel(use_depth: bool):
         iou_floor: float,
         iou_eps: float,
         occlusion_margin: float,
+        ray_jitter: int,
         # Data out:
         log_unary_out: wp.array2d(dtype=float),
         stats_out: wp.array2d(dtype=wp.vec4),
@@ -300,6 +314,12 @@ def make_unary_kernel(use_depth: bool):
         n_cols = (box_w + kx - 1) // kx
         n_rays = n_cols * ((box_h + ky - 1) // ky)
 
+        # Per-particle hash of the cell jitter; each cell mixes in its index.
+        particle_hash = wp.uint32(0)
+        if ray_jitter != 0:
+            particle_hash = hash_u32(hash_u32(wp.uint32(seed[0]) ^ JITTER_SALT) ^ wp.uint32(s))
+            particle_hash = hash_u32(particle_hash ^ wp.uint32(i))
+
         inv = wp.transform_inverse(pose)
         origin = wp.transform_get_translation(inv)
         mesh = mesh_ids[s]
@@ -317,6 +337,10 @@ def make_unary_kernel(use_depth: bool):
             cell_h = wp.min(ky, v0 + box_h - vs)
             u = us + cell_w // 2
             v = vs + cell_h // 2
+            if ray_jitter != 0 and cell_w * cell_h > 1:
+                h = hash_u32(particle_hash ^ wp.uint32(r))
+                u = us + int(h % wp.uint32(cell_w))
+                v = vs + int(hash_u32(h) % wp.uint32(cell_h))
             d = wp.vec3((float(u) + 0.5 - cx) / fx, (float(v) + 0.5 - cy) / fy, 1.0)
             d_part = wp.transform_vector(inv, d)
             # Rays have unit camera z, so t is the camera depth; nothing of the part lies beyond t_max.

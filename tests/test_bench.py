@@ -121,6 +121,124 @@ def test_ray_cells_tile_the_box(rng, max_rays):
             assert (wgt == 1).all()
 
 
+def test_hash_matches_numpy_twin(device, rng):
+    """The kernels' ``hash_u32`` equals the NumPy twin on random and edge 32-bit inputs."""
+    import warp as wp
+
+    from wbp.kernels.common import hash_u32
+
+    @wp.kernel
+    def hash_all(x: wp.array(dtype=wp.uint32), out: wp.array(dtype=wp.uint32)):
+        i = wp.tid()
+        out[i] = hash_u32(x[i])
+
+    x = np.concatenate([[0, 1, 0xFFFFFFFF, 0x80000000], rng.integers(0, 2**32, 4096)]).astype(np.uint32)
+    out = wp.zeros(len(x), dtype=wp.uint32, device=device)
+    wp.launch(hash_all, dim=len(x), inputs=[wp.array(x, dtype=wp.uint32, device=device)], outputs=[out],
+              device=device)  # fmt: skip
+    np.testing.assert_array_equal(out.numpy(), bench.hash_u32(x))
+    assert len(np.unique(bench.hash_u32(np.arange(1 << 16)))) == 1 << 16  # a bijection: no collisions
+
+
+def test_jittered_cell_pixels_uniform(rng):
+    """``cell_rays`` with jitter draws each cell's pixel uniformly from the cell (chi-square over the 5 x 3
+    pixels of full cells and the 2 x 3 of the border cells, over seeds), independently of the centre pixel."""
+    box = {k: np.array([v]) for k, v in dict(u0=3, v0=7, bw=5 * 9 + 2, bh=3 * 11, kx=5, ky=3).items()}
+    box |= {"cols": np.array([10]), "rows": np.array([11])}
+    box["n_rays"] = box["cols"] * box["rows"]
+    counts = {}
+    for seed in rng.integers(0, 2**31, 40):
+        pid, u, v, w = bench.cell_rays(box, np.array([0]), int(rng.integers(0, 18)), int(seed), True)
+        col, row = (u - 3) // 5, (v - 7) // 3
+        for full in (True, False):
+            on = (col < 9) == full
+            key = (5, 3) if full else (2, 3)
+            du, dv = u[on] - 3 - 5 * col[on], v[on] - 7 - 3 * row[on]
+            assert (du < key[0]).all() and (dv < key[1]).all() and (w[on] == key[0] * key[1]).all()
+            counts.setdefault(key, []).append(np.bincount(du * key[1] + dv, minlength=key[0] * key[1]))
+    for (cw, ch), c in counts.items():
+        c = np.sum(c, axis=0)
+        expected = c.sum() / (cw * ch)
+        chi2 = ((c - expected) ** 2 / expected).sum()
+        dof = cw * ch - 1  # bound: p < 2e-5 for a uniform draw; a wrong draw (say, half the cell) is far off
+        assert chi2 < dof + 8.0 * np.sqrt(2.0 * dof), (cw, ch, c)
+
+
+@pytest.mark.parametrize("jitter", [False, True])
+def test_capped_sums_match_cell_reference(device, rng, jitter):
+    """Capped (S = 8) sums equal a float64 reference that reads full-resolution renders at the pixels of
+    ``cell_rays`` with the cells' weights: the kernel casts the rays the replica says, centre or jittered
+    (up to one grazing ray of one particle that Warp and trimesh decide differently)."""
+    import trimesh
+    from reference import raycast_reference
+
+    from wbp.geometry import bounding_box, bounding_sphere
+    from wbp.types import Config
+    from wbp.unary import compute_unary
+
+    W, H, max_rays, seed = 120, 90, 8, int(rng.integers(0, 2**31))
+    K = np.array([[140.0, 0.0, W / 2 + 0.3], [0.0, 142.0, H / 2 - 0.2], [0.0, 0.0, 1.0]])
+    meshes = [
+        trimesh.creation.box(extents=rng.uniform(0.02, 0.08, 3)),
+        trimesh.creation.cylinder(radius=rng.uniform(0.005, 0.015), height=rng.uniform(0.08, 0.15)),
+    ]
+    n = 4
+    poses = np.zeros((2, n, 4, 4))
+    for s in range(2):
+        for i in range(n):
+            q = rng.normal(size=4)
+            poses[s, i] = pq_to_matrix(
+                np.concatenate([[*rng.uniform(-0.04, 0.04, 2), rng.uniform(0.2, 0.4)], q])
+            )
+    heat = rng.uniform(0.0, 1.0, (2, H, W)).astype(np.float32)
+    depth = np.where(rng.random((H, W)) < 0.8, rng.uniform(0.15, 0.45, (H, W)), 0.0).astype(np.float32)
+    config = Config(max_rays=max_rays, ray_jitter=jitter, occlusion_margin=0.02)
+    spheres = [bounding_sphere(m.vertices) for m in meshes]
+    centers, radii = np.array([c for c, _ in spheres]), np.array([r for _, r in spheres])
+    bboxes = np.stack([bounding_box(m.vertices) for m in meshes])
+    import warp as wp
+
+    wmeshes = [
+        wp.Mesh(
+            points=wp.array(m.vertices.astype(np.float32), dtype=wp.vec3, device=device),
+            indices=wp.array(m.faces.astype(np.int32).ravel(), dtype=int, device=device),
+        )
+        for m in meshes
+    ]
+    _, stats = compute_unary(
+        wmeshes, poses, heat, depth, K, config, centers=centers, radii=radii, bboxes=bboxes, seed=seed
+    )
+    boxes = bench.ray_boxes(poses, centers, radii, bboxes, K, W, H, max_rays)
+    assert (boxes["kx"] * boxes["ky"] > 1).all()  # every particle is capped
+    ref = np.zeros((2, n, 4))
+    moved = 0
+    for s in range(2):
+        box = {k: v[s] for k, v in boxes.items()}
+        pid, u, v, w = bench.cell_rays(box, np.arange(n), s, seed, jitter)
+        centre = bench.cell_rays(box, np.arange(n))
+        moved += np.sum((u != centre[1]) | (v != centre[2]))
+        for i in range(n):
+            z, label = raycast_reference([meshes[s]], [poses[s, i]], K, W, H)
+            on = pid == i
+            ui, vi, wi = u[on], v[on], w[on].astype(np.float64)
+            zr, zo, hz = z[vi, ui], depth[vi, ui].astype(np.float64), heat[s, vi, ui].astype(np.float64)
+            mask = (label[vi, ui] == 0) & ~((zo > 0) & (zo < zr - 0.02))
+            both = mask & (hz > 0.5) & (zo > 0)
+            ref[s, i] = (
+                (wi * mask).sum(),
+                (wi * mask * hz).sum(),
+                (wi * both * np.abs(zr - zo)).sum(),
+                (wi * both).sum(),
+            )
+    assert ref[..., 0].min() > 0
+    assert (moved > 0) == jitter  # the jitter moves rays off the cell centres, and only with it on
+    close = np.isclose(stats, ref, rtol=1e-4, atol=1e-4).all(axis=-1)
+    bad = np.argwhere(~close)
+    assert len(bad) <= 1, f"{len(bad)} particles differ: {bad.tolist()}"
+    for s, i in bad:  # one grazing ray: |M| by at most one cell's weight
+        assert abs(stats[s, i, 0] - ref[s, i, 0]) <= boxes["kx"][s, i] * boxes["ky"][s, i]
+
+
 def test_ray_box_known_cases():
     """A centred sphere gets half-width f r / sqrt(z^2 - r^2); a camera-facing cube its front face's box."""
     K = np.array([[100.0, 0.0, 50.0], [0.0, 100.0, 40.0], [0.0, 0.0, 1.0]])
@@ -145,10 +263,13 @@ def test_ray_box_known_cases():
     assert boxes["kx"][0, 0] == boxes["ky"][0, 0] == k
 
 
-@pytest.mark.parametrize(("max_rays", "occlusion"), [(8, 0.0), (32, 0.0), (32, 0.01)])
-def test_peer_unary_matches_wbp(rng, max_rays, occlusion):
+@pytest.mark.parametrize(
+    ("max_rays", "occlusion", "jitter"),
+    [(8, 0.0, False), (32, 0.0, False), (32, 0.01, False), (8, 0.0, True)],
+)
+def test_peer_unary_matches_wbp(rng, max_rays, occlusion, jitter):
     """The Open3D peer's IoU, depth error and log unary match wbp's kernel on clamp particles near and far
-    (also with the occlusion-aware mask and the undetected-part IoU)."""
+    (also with the occlusion-aware mask and the undetected-part IoU, and with jittered cells)."""
     pytest.importorskip("open3d")
     from wbp.render import build_warp_mesh
     from wbp.synth import SynthConfig, generate_scene, tool_model
@@ -165,15 +286,18 @@ def test_peer_unary_matches_wbp(rng, max_rays, occlusion):
     heat[-1] = 0.0  # one part undetected (iou_eps applies to it)
     t = gt[:, :3, 3]  # the last particle of each part 4 cm farther along its ray: behind the observed surface
     poses[:, -1, :3, 3] = t * (1.0 + 0.04 / np.linalg.norm(t, axis=1, keepdims=True))
-    config = Config(max_rays=max_rays, occlusion_margin=occlusion, iou_eps=5.0 if occlusion else 0.0)
+    config = Config(
+        max_rays=max_rays, occlusion_margin=occlusion, iou_eps=5.0 if occlusion else 0.0, ray_jitter=jitter
+    )
+    seed = int(rng.integers(0, 2**31))
     centers = np.array([p.center for p in parts])
     radii = np.array([p.radius for p in parts])
     bboxes = np.stack([p.bbox for p in parts])
     meshes = [build_warp_mesh(p.mesh, "cpu") for p in parts]
     kw = {"centers": centers, "radii": radii, "bboxes": bboxes}
-    wbp_out = compute_unary(meshes, poses, heat, frame.depth, frame.K, config, **kw)
+    wbp_out = compute_unary(meshes, poses, heat, frame.depth, frame.K, config, seed=seed, **kw)
     peer = bench.Open3DUnary(
-        [p.mesh for p in parts], centers, radii, bboxes, heat, frame.depth, frame.K, config
+        [p.mesh for p in parts], centers, radii, bboxes, heat, frame.depth, frame.K, config, seed=seed
     )
     peer_out = peer(poses)
     assert wbp_out[1][:, 0, 0].min() > 0  # the true poses are seen: the comparison covers real overlaps

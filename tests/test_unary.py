@@ -348,6 +348,38 @@ def test_capped_clamp_bar_iou_close_to_exact(device, rng):
     assert area_err.mean() < 0.03 and area_err.max() < 0.15, area_err
 
 
+def test_jittered_cells_are_unbiased(device, rng):
+    """With ``ray_jitter`` the capped |M| and |M∩Z| of the clamp bar, averaged over device seeds, converge to
+    the exact sums (within 4 standard errors of the mean over 48 seeds), seed after seed they vary, and the
+    centre-pixel cap gives one fixed value; one-pixel cells (S = 0) are the same with and without it."""
+    bar = dict(tool_part_meshes())["clamp_bar"]
+    width, height, max_rays, n_seeds = 320, 240, 32, 48
+    K = intrinsics(width, height, 300.0)
+    truth = pose_ahead(rng, K, width, height, (0.3, 0.5))
+    while projected_extent(bar, truth, K) < 4 * max_rays:
+        truth = pose_ahead(rng, K, width, height, (0.3, 0.5))
+    _, label = raycast_reference([bar], [truth], K, width, height)
+    heat = np.clip(box_blur((label == 0) * rng.uniform(0.5, 1.0, label.shape), 2), 0.0, 1.0)[None]
+    heat = heat.astype(np.float32)
+    depth = np.zeros((height, width), np.float32)
+    poses = np.stack([[truth, perturb(rng, truth, 0.003, 0.05)]])
+    wmesh = [warp_mesh(bar, device)]
+    jitter = Config(max_rays=max_rays, use_depth=False, ray_jitter=True)
+    _, ref = reference_unary([bar], poses, heat, depth, K, jitter)
+    runs = np.stack(
+        [compute_unary(wmesh, poses, heat, depth, K, jitter, seed=k)[1][0] for k in range(n_seeds)]
+    )
+    mean, se = runs.mean(axis=0), runs.std(axis=0, ddof=1) / np.sqrt(n_seeds)
+    assert (se[:, :2] > 0).all()  # the draws differ from seed to seed
+    np.testing.assert_array_less(np.abs(mean[:, :2] - ref[0, :, :2]), 4.0 * se[:, :2] + 1e-3 * ref[0, :, :2])
+    centre = Config(max_rays=max_rays, use_depth=False)
+    fixed = [compute_unary(wmesh, poses, heat, depth, K, centre, seed=k)[1] for k in range(3)]
+    assert all(np.array_equal(f, fixed[0]) for f in fixed)
+    exact = [compute_unary(wmesh, poses, heat, depth, K, dataclasses.replace(c, max_rays=0), seed=5)[1]
+             for c in (centre, jitter)]  # fmt: skip
+    np.testing.assert_array_equal(exact[0], exact[1])
+
+
 def test_tight_box_is_conservative(device, rng):
     """Exact mode (S = 0): the tight pixel box and the per-ray box test drop no hit; sums and log unary equal
     those of a whole-image run (no box, no culling) for random poses of all 18 tool parts, near ones (box
@@ -404,6 +436,7 @@ def test_launch_rejects_mismatched_shapes(device):
         heatmaps=wp.zeros((1, 8, 10), dtype=float, device=device),
         heat_total=wp.zeros(1, dtype=float, device=device),
         depth=wp.zeros((8, 10), dtype=float, device=device),
+        seed=wp.zeros(1, dtype=int, device=device),
         fx=10.0,
         fy=10.0,
         cx=5.0,
@@ -418,6 +451,7 @@ def test_launch_rejects_mismatched_shapes(device):
         ("log_unary_out", wp.zeros((1, 2), dtype=float, device=device)),
         ("heatmaps", wp.zeros((2, 8, 10), dtype=float, device=device)),
         ("depth", wp.zeros((8, 9), dtype=float, device=device)),
+        ("seed", wp.zeros(2, dtype=int, device=device)),
     ]
     for name, value in bad:
         with pytest.raises(ValueError):

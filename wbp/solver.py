@@ -276,6 +276,7 @@ class Solver:
             self.heatmaps,
             self.heat_total,
             self.depth,
+            self.seed,
             fx,
             fy,
             cx,

@@ -87,6 +87,10 @@ class Config:
     max_rays: int = 32
     """S: about S x S rays fall on the part's projected box per particle (per-particle pixel strides), with at
     most (4 S)^2 cells scanned; a box within S x S pixels, or S = 0, casts every pixel (exact)."""
+    ray_jitter: bool = False
+    """Cast each ray cell through a pixel drawn at random within it, afresh every iteration, instead of its
+    centre pixel: the capped sums become unbiased, their error noise instead of a fixed function of the pose
+    (False: the centre pixel; one-pixel cells, and so the exact case, are the same either way)."""
 
     # Pairwise.
     sigma_t: float = 0.01

@@ -36,6 +36,7 @@ def launch_unary(
     heatmaps: wp.array,
     heat_total: wp.array,
     depth: wp.array,
+    seed: wp.array,
     fx: float,
     fy: float,
     cx: float,
@@ -59,12 +60,14 @@ def launch_unary(
         heatmaps: Part heatmaps in [0, 1], shape (n_parts, H, W), float.
         heat_total: Sum |Z| of each heatmap, shape (n_parts,), float.
         depth: Observed depth [m], 0 = missing, shape (H, W), float (read only when ``config.use_depth``).
+        seed: Device-side seed, shape (1,), int: with ``config.ray_jitter`` it draws the ray pixel of each
+            cell (read on the device, so a captured graph draws fresh pixels when the solver bumps it).
         fx: Focal length along x [px].
         fy: Focal length along y [px].
         cx: Principal point x [px] (pixel (u, v) has its centre at (u + 0.5, v + 0.5)).
         cy: Principal point y [px].
         config: Supplies max_rays, heat_threshold, depth_max_error, depth_sigma, rgb_weight, depth_weight,
-            iou_floor, iou_eps, occlusion_margin and use_depth.
+            iou_floor, iou_eps, occlusion_margin, ray_jitter and use_depth.
         log_unary_out: Log unary of each particle, shape (n_parts, n_cap), float.
         stats_out: Per particle (|M|, |M∩Z|, depth error sum [m px], overlap count) in pixel units, shape
             (n_parts, n_cap), vec4; the depth sums are 0 without ``use_depth``.
@@ -86,6 +89,8 @@ def launch_unary(
         raise ValueError(f"part_bbox must have shape (n_parts, 2), got {part_bbox.shape}")
     if config.use_depth and tuple(depth.shape) != tuple(heatmaps.shape[1:]):
         raise ValueError(f"depth {depth.shape} and heatmaps {heatmaps.shape} image sizes differ")
+    if seed.shape != (1,):
+        raise ValueError(f"seed must have shape (1,), got {seed.shape}")
     if log_unary_out.shape != poses.shape or stats_out.shape != poses.shape:
         raise ValueError(f"outputs must have the shape of poses {poses.shape}")
     wp.launch_tiled(
@@ -100,6 +105,7 @@ def launch_unary(
             heatmaps,
             heat_total,
             depth,
+            seed,
             float(fx),
             float(fy),
             float(cx),
@@ -113,6 +119,7 @@ def launch_unary(
             float(config.iou_floor),
             float(config.iou_eps),
             float(config.occlusion_margin) if config.use_depth else 0.0,
+            int(bool(config.ray_jitter)),
         ],
         outputs=[log_unary_out, stats_out],
         block_dim=block_dim,
@@ -131,6 +138,7 @@ def compute_unary(
     centers: np.ndarray | None = None,
     radii: np.ndarray | None = None,
     bboxes: np.ndarray | None = None,
+    seed: int = 0,
     device: wp.context.Device | str | None = None,
     block_dim: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -148,6 +156,7 @@ def compute_unary(
         radii: Bounding-sphere radii (n_parts,); computed with ``centers`` when None.
         bboxes: Part-frame axis-aligned boxes (n_parts, 2, 3), rows (min, max); computed from the mesh
             vertices when None.
+        seed: Seed of the cell jitter (``config.ray_jitter``; ``cell_pixels`` gives the pixels it picks).
         device: Warp device; defaults to that of the first mesh.
         block_dim: Lanes per particle; defaults to ``default_block_dim(device)``.
 
@@ -183,6 +192,7 @@ def compute_unary(
             heatmaps.reshape(n_parts, -1).sum(axis=1, dtype=np.float64).astype(np.float32), device=device
         ),
         wp.array(np.asarray(depth, dtype=np.float32), dtype=float, device=device),
+        wp.array([seed], dtype=int, device=device),
         K[0, 0],
         K[1, 1],
         K[0, 2],
