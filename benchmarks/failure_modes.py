@@ -6,9 +6,12 @@ ground truth with the solver's own kernels: the sum over parts of log phi (the u
 joints of log psi at the pose pair (the pairwise at the implied joint value). A failure (ADD >= 4 cm)
 whose ground truth scores higher was lost by the search (more particles, iterations or better moves would
 help); one whose estimate scores at least as high is a failure of the likelihood (the observation, as the
-unary sees it, prefers the wrong pose). ADD-S < 1 cm on a failure marks a symmetric twin.
+unary sees it, prefers the wrong pose). ADD-S < 1 cm on a failure marks a symmetric twin. Each part's row
+also says how much of its heat lies on its own visible pixels (``heat_own``; the simulated heatmaps, like a
+network's, put some of a part's heat on look-alike parts of other tools).
 
     python benchmarks/failure_modes.py --cluttered 6 --uncluttered 6 --seeds 0 1 --out /tmp/fm.json
+    python benchmarks/failure_modes.py --annotate /tmp/fm.json    # add heat_own to an older file's rows
 
 Prints a per-class summary and writes one JSON row per instance and seed.
 """
@@ -29,6 +32,7 @@ from wbp.eval import EvalSettings, benchmark_scenes
 from wbp.geometry import matrix_to_pq
 from wbp.messages import launch_joint_state
 from wbp.metrics import object_errors
+from wbp.render import Renderer
 from wbp.solver import Solver
 
 
@@ -51,6 +55,51 @@ def pose_scores(solver: Solver, poses: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return lu.numpy()[:, 0], st.numpy()[:, 0], psi.numpy()[: solver.joints.n_joints]
 
 
+def heat_on_own_pixels(scene, models: dict, names: list[str], device: str) -> dict[str, dict[str, float]]:
+    """Fraction of each part's heat on the pixels where that part is visible, by object and part name.
+
+    The ground-truth poses of every localised object are rendered together, so a tool hides another; the
+    distractors are not rendered, so the pixels they hide count as the part's own (an upper bound there).
+    A part with no heat gets 0.
+    """
+    keys = [(n, p.name) for n in names for p in models[n].parts]
+    renderer = Renderer([p.mesh for n in names for p in models[n].parts], device)
+    poses = np.stack([scene.gt[n][part] for n, part in keys])
+    f = scene.frame
+    label = np.asarray(renderer.render(poses, f.K, f.width, f.height).label).reshape(f.height, f.width)
+    out: dict[str, dict[str, float]] = collections.defaultdict(dict)
+    for g, (n, part) in enumerate(keys):
+        heat = f.heatmaps.get(n, {}).get(part)
+        total = 0.0 if heat is None else float(np.sum(heat, dtype=np.float64))
+        out[n][part] = float(np.sum(heat[label == g], dtype=np.float64)) / total if total > 0 else 0.0
+    return dict(out)
+
+
+def annotate(path: Path, device: str) -> None:
+    """Add ``heat_own`` to the part rows of an existing rows file (no solver runs), in place."""
+    data = json.loads(path.read_text())
+    a = data["args"]
+    scenes = benchmark_scenes(
+        a["cache"],
+        a["first"] + a["uncluttered"],
+        a["first"] + a["cluttered"],
+        width=a["width"],
+        height=a["height"],
+        device=device,
+        progress=False,
+    )
+    own = {}
+    for bs in scenes:
+        if any(r["scene"] == bs.name for r in data["rows"]):
+            scene, models = bs.load()
+            own[bs.name] = heat_on_own_pixels(scene, models, [o.name for o in scene.objects], device)
+    for r in data["rows"]:
+        for part, v in r["parts"].items():
+            v["heat_own"] = own[r["scene"]][r["object"]][part]
+    path.write_text(json.dumps(data, indent=1))
+    summarise(data["rows"])
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--uncluttered", type=int, default=6)
@@ -66,8 +115,12 @@ def main() -> None:
     ap.add_argument("--cache", default=str(Path.home() / ".cache" / "wbp"))
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--out", default=None, help="write the rows here (JSON)")
+    ap.add_argument("--annotate", type=Path, default=None, help="add heat_own to this rows file and stop")
     args = ap.parse_args()
     quiet_warp()
+    if args.annotate:
+        annotate(args.annotate, args.device)
+        return
     scenes = benchmark_scenes(
         args.cache,
         args.first + args.uncluttered,
@@ -95,6 +148,7 @@ def main() -> None:
             gt_poses = np.stack([scene.gt[n][p.name] for n in names for p in models[n].parts])
             lu_e, st_e, psi_e = pose_scores(solver, est_poses)
             lu_g, st_g, psi_g = pose_scores(solver, gt_poses)
+            own = heat_on_own_pixels(scene, models, names, args.device)
             p0 = j0 = 0
             for n in names:
                 m = models[n]
@@ -116,6 +170,7 @@ def main() -> None:
                                 "add_cm": 100 * err["parts"][p.name]["add"],
                                 "visible": meta["visible_fraction"][n][p.name],
                                 "heat": float(np.sum(heat[p.name])) if p.name in heat else 0.0,
+                                "heat_own": own[n][p.name],
                                 "log_phi_est": float(lu_e[p0 + i]),
                                 "log_phi_gt": float(lu_g[p0 + i]),
                                 "mask_est": float(st_e[p0 + i][0]),
@@ -168,7 +223,7 @@ def summarise(rows: list[dict]) -> None:
         if r["add_cm"] >= 4.0:
             parts = ", ".join(
                 f"{p.split('_')[-1]} {v['add_cm']:.1f}cm vis {v['visible']:.2f} heat {v['heat']:.0f} "
-                f"phi {v['log_phi_est']:.2f}/{v['log_phi_gt']:.2f}"
+                f"own {v.get('heat_own', float('nan')):.2f} phi {v['log_phi_est']:.2f}/{v['log_phi_gt']:.2f}"
                 for p, v in r["parts"].items()
             )
             print(

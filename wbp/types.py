@@ -90,7 +90,8 @@ class Config:
     ray_jitter: bool = False
     """Cast each ray cell through a pixel drawn at random within it, afresh every iteration, instead of its
     centre pixel: the capped sums become unbiased, their error noise instead of a fixed function of the pose
-    (False: the centre pixel; one-pixel cells, and so the exact case, are the same either way)."""
+    (False: the centre pixel; one-pixel cells, and so the exact case, are the same either way). Measured
+    worse on the CPU benchmark sample (+0.16 ± 0.08 cm mean ADD, benchmarks/ACCURACY.md), hence off."""
 
     # Pairwise.
     sigma_t: float = 0.01
