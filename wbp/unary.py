@@ -156,7 +156,8 @@ def compute_unary(
         radii: Bounding-sphere radii (n_parts,); computed with ``centers`` when None.
         bboxes: Part-frame axis-aligned boxes (n_parts, 2, 3), rows (min, max); computed from the mesh
             vertices when None.
-        seed: Seed of the cell jitter (``config.ray_jitter``; ``cell_pixels`` gives the pixels it picks).
+        seed: Seed of the cell jitter (``config.ray_jitter``; ``cell_rays`` in benchmarks/bench_iteration.py
+            gives the pixels it picks).
         device: Warp device; defaults to that of the first mesh.
         block_dim: Lanes per particle; defaults to ``default_block_dim(device)``.
 
