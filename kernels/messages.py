@@ -12,7 +12,8 @@ part drawn by weight) sum log psi alone over the M drawn particles, the draw hav
 Two launch shapes of the same loop (a static choice in ``make_message_kernel``):
 
 - per-receiver (``tiled=False``, ``wp.launch(dim=(n_msgs, n_cap))``): one thread loops over every sender.
-  Used on CPU, where Warp runs one thread per block anyway.
+  Used on CPU, where Warp runs one thread per block anyway, split into receiver slices launched from
+  several host threads at once (``receiver_offset``; tile-free, so the launches may overlap).
 - split-sender (``tiled=True``, ``wp.launch_tiled(dim=(n_msgs, n_cap), block_dim=B)``): the B lanes of a
   block share one receiver particle, lane l takes senders l, l + B, ..., and the per-lane (max, sum) pairs
   are combined by two block reductions (``tile_max``, then ``tile_sum`` of the rescaled sums). This is the
@@ -137,7 +138,9 @@ def make_message_kernel(subsampled: bool, tiled: bool) -> wp.Kernel:
     Returns:
         A kernel with inputs (joint_parent, joint_child, joint_type, joint_axis, joint_limits, joint_origin,
         joint_child_offset, part_pose (n_parts, n_cap), log_unary (n_parts, n_cap), sender_idx (n_parts, M),
-        sigma_t, sigma_r) and output log_msg_out (n_msgs, n_cap).
+        sigma_t, sigma_r, receiver_offset) and output log_msg_out (n_msgs, n_cap). A launch of dim
+        (n_msgs, n) computes receivers receiver_offset .. receiver_offset + n - 1 (host threads each take a
+        slice on CPU, ``wbp.parallel``).
     """
 
     @wp.kernel(enable_backward=False, module="unique")
@@ -156,6 +159,7 @@ def make_message_kernel(subsampled: bool, tiled: bool) -> wp.Kernel:
         sender_idx: wp.array2d(dtype=int),
         sigma_t: float,
         sigma_r: float,
+        receiver_offset: int,
         # Data out:
         log_msg_out: wp.array2d(dtype=float),
     ):
@@ -166,6 +170,7 @@ def make_message_kernel(subsampled: bool, tiled: bool) -> wp.Kernel:
             m, i = wp.tid()
             lane = int(0)
             stride = int(1)
+        i += receiver_offset
 
         j = m // 2
         d = m - 2 * j

@@ -53,9 +53,10 @@ Design:
   its error is a fixed function of the pose (a thin diagonal part can be off by a few hundredths of IoU at
   S = 32, always the same way at that pose). With ``ray_jitter`` each cell instead casts through a pixel
   drawn uniformly from the part of the cell inside the box, by a stateless hash of (seed[0], part,
-  particle, cell) (``hash_u32``): every sum is then an unbiased estimate of its exact value (stratified
-  sampling), and the error is noise that changes with the device seed, i.e. every iteration. Cells of one
-  pixel are cast as without it, so the exact case stays exact.
+  particle, cell) (``hash_u32``; the particle index plus ``particle_offset``, so that a launch split into
+  particle slices draws what one launch would): every sum is then an unbiased estimate of its exact value
+  (stratified sampling), and the error is noise that changes with the device seed, i.e. every iteration.
+  Cells of one pixel are cast as without it, so the exact case stays exact.
 - Rays: the ray through pixel (u, v) has camera direction d = ((u + 0.5 - cx) / fx, (v + 0.5 - cy) / fy, 1).
   Because d has unit z and rigid transforms keep the ray parameter, the hit parameter t of
   ``wp.mesh_query_ray`` in the part frame is the camera-frame depth z of the hit. Only the part's own mesh is
@@ -242,14 +243,17 @@ def ray_box_far(origin: wp.vec3, d: wp.vec3, lo: wp.vec3, hi: wp.vec3) -> float:
 
 
 @functools.cache
-def make_unary_kernel(use_depth: bool):
-    """The unary kernel, specialised on whether the depth term is computed.
+def make_unary_kernel(use_depth: bool, tiled: bool = True):
+    """The unary kernel, specialised on whether the depth term is computed and on the block reduction.
 
-    Launch with ``wp.launch_tiled(kernel, dim=(n_parts, n_cap), block_dim=B)``; any B works (on CPU Warp runs
-    B = 1 unless ``wp.config.enable_cpu_blocks`` is set).
+    Launch with ``wp.launch_tiled(kernel, dim=(n_parts, n_cap), block_dim=B)``; any B works for the tiled
+    kernel (on CPU Warp runs B = 1 unless ``wp.config.enable_cpu_blocks`` is set), B = 1 for the other.
 
     Args:
         use_depth: Compute the depth sums and add the depth term; False reads no depth image.
+        tiled: Reduce the lanes' sums with ``wp.tile_sum``. False (block_dim 1 only) keeps the one lane's
+            sums and uses no tile: Warp's CPU backend keeps tile storage in one arena per process, so only
+            tile-free launches may run on several host threads at once (``wbp.parallel``).
 
     Returns:
         The Warp kernel.
@@ -267,6 +271,7 @@ def make_unary_kernel(use_depth: bool):
         heat_total: wp.array(dtype=float),
         depth: wp.array2d(dtype=float),
         seed: wp.array(dtype=int),
+        particle_offset: int,
         # Camera:
         fx: float,
         fy: float,
@@ -318,7 +323,7 @@ def make_unary_kernel(use_depth: bool):
         particle_hash = wp.uint32(0)
         if ray_jitter != 0:
             particle_hash = hash_u32(hash_u32(wp.uint32(seed[0]) ^ JITTER_SALT) ^ wp.uint32(s))
-            particle_hash = hash_u32(particle_hash ^ wp.uint32(i))
+            particle_hash = hash_u32(particle_hash ^ wp.uint32(i + particle_offset))
 
         inv = wp.transform_inverse(pose)
         origin = wp.transform_get_translation(inv)
@@ -365,8 +370,10 @@ def make_unary_kernel(use_depth: bool):
                     area += w
                     heat += w * heatmaps[s, v, u]
 
-        # Cooperative: every lane reaches the reduction (no early return above).
-        sums = wp.tile_sum(wp.tile(wp.vec4(area, heat, err, overlap), preserve_type=True))[0]
+        sums = wp.vec4(area, heat, err, overlap)
+        if wp.static(tiled):
+            # Cooperative: every lane reaches the reduction (no early return above).
+            sums = wp.tile_sum(wp.tile(sums, preserve_type=True))[0]
         if lane == 0:
             eps = float(0.0)
             if heat_total[s] < iou_eps:  # undetected part: it scores best where nothing of it is visible

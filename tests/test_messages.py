@@ -119,7 +119,7 @@ def dense_reference(models, poses, log_unary, sender_idx=None):
     return out
 
 
-def run_messages(joints, poses, log_unary, device, sender_idx=None, tiled=False, block_dim=64):
+def run_messages(joints, poses, log_unary, device, sender_idx=None, tiled=False, block_dim=64, threads=None):
     """Launch the message kernel on NumPy inputs; returns the (n_msgs, n) messages."""
     n = poses.shape[1]
     log_msg = wp.full((joints.n_msgs, n), 123.0, dtype=float, device=device)
@@ -135,6 +135,7 @@ def run_messages(joints, poses, log_unary, device, sender_idx=None, tiled=False,
         sender_idx=idx,
         tiled=tiled,
         block_dim=block_dim,
+        threads=threads,
     )
     return log_msg.numpy()
 
@@ -213,6 +214,19 @@ def test_subsampled_messages_match_chosen_columns(device, problem, rng, tiled):
     np.testing.assert_allclose(msg, ref, rtol=1e-4, atol=1e-4)
     # log phi is ignored: the all-empty part's message is informative here.
     assert np.all(msg[5] != 0.0) and msg[5].std() > 0.1
+
+
+def test_cpu_threads_match_one_launch(problem, rng):
+    """On the CPU the per-receiver messages split over 1, 2 or 3 host threads (receiver slices) are bitwise
+    those of one launch, full and subsampled, and every receiver is written."""
+    models, poses, log_unary = problem
+    joints = JointArrays.from_models(models, device="cpu")
+    sender_idx = rng.integers(0, poses.shape[1], size=(5, 24))
+    for idx in (None, sender_idx):
+        runs = [run_messages(joints, poses, log_unary, "cpu", sender_idx=idx, threads=t) for t in (1, 2, 3)]
+        assert not np.any(runs[0] == 123.0)  # the fill value of run_messages' output
+        for msg in runs[1:]:
+            np.testing.assert_array_equal(msg, runs[0])
 
 
 @pytest.mark.parametrize("use_messages", [True, False])

@@ -282,6 +282,25 @@ def test_block_dim_invariant_and_deterministic(device, rng):
     assert runs[1][1][..., 0].min() > 0
 
 
+@pytest.mark.parametrize("jitter", [False, True])
+def test_cpu_threads_match_one_launch(rng, jitter):
+    """On the CPU a launch split over 1, 2 or 3 host threads (particle slices) gives bitwise the sums and
+    log unary of one launch, jittered cells included (each slice hashes its global particle index)."""
+    width, height = 96, 72
+    K = intrinsics(width, height, 110.0)
+    meshes = [random_primitive(rng) for _ in range(2)]
+    truth = [pose_ahead(rng, K, width, height, (0.2, 0.4)) for _ in meshes]
+    depth, heat = observation(rng, meshes, truth, K, width, height)
+    poses = np.stack([[perturb(rng, t, 0.01, 0.2) for _ in range(100)] for t in truth])
+    wmeshes = [warp_mesh(m, "cpu") for m in meshes]
+    config = Config(max_rays=8, ray_jitter=jitter)
+    runs = [compute_unary(wmeshes, poses, heat, depth, K, config, seed=7, threads=t) for t in (1, 2, 3)]
+    for log_unary, stats in runs[1:]:
+        np.testing.assert_array_equal(log_unary, runs[0][0])
+        np.testing.assert_array_equal(stats, runs[0][1])
+    assert np.mean(runs[0][1][..., 0] > 0) > 0.8  # the particles see their parts (a thin one may slip cells)
+
+
 def test_bounding_sphere_and_box_contain_points(rng):
     """bounding_sphere's radius reaches the farthest point from its centre (the box centre); bounding_box
     is the (min, max) corner pair of the points."""

@@ -19,6 +19,7 @@ from .geometry import matrix_to_pq
 from .kernels.messages import make_message_kernel, make_reweight_kernel
 from .kernels.pairwise import joint_state_kernel, pairwise_kernel
 from .model import ObjectModel
+from .parallel import cpu_threads, run_slices, slices
 
 DEFAULT_BLOCK_DIM = 64
 """Lanes per receiver particle of the split-sender message kernel on CUDA."""
@@ -225,6 +226,7 @@ def launch_messages(
     sender_idx: wp.array | None = None,
     tiled: bool | None = None,
     block_dim: int = DEFAULT_BLOCK_DIM,
+    threads: int | None = None,
 ) -> None:
     """Compute every directed message at every receiver particle: log m_ts(X_s^i), shape (n_msgs, n_cap).
 
@@ -242,6 +244,8 @@ def launch_messages(
         tiled: Split each receiver's sender loop over ``block_dim`` lanes (see kernels/messages.py). None
             picks it on CUDA and the one-thread-per-receiver shape on CPU.
         block_dim: Lanes per receiver particle of the tiled shape.
+        threads: CPU, per-receiver shape: host threads, each launching a slice of the receivers (the same
+            numbers as one launch); defaults to ``wbp.parallel.cpu_threads()``.
     """
     device = wp.get_device(device)
     if tiled is None:
@@ -253,13 +257,24 @@ def launch_messages(
         wp.launch_tiled(
             kernel,
             dim=(joints.n_msgs, n_cap),
-            inputs=inputs,
+            inputs=[*inputs, 0],
             outputs=[log_msg_out],
             block_dim=block_dim,
             device=device,
         )
-    else:
-        wp.launch(kernel, dim=(joints.n_msgs, n_cap), inputs=inputs, outputs=[log_msg_out], device=device)
+        return
+    ranges = [(0, n_cap)]
+    if device.is_cpu:
+        ranges = slices(n_cap, cpu_threads() if threads is None else threads)
+        if len(ranges) > 1:  # compile / load the module here, not in several pool threads at once
+            wp.load_module(kernel.module, device=device)
+
+    def launch(i0: int, i1: int) -> None:
+        wp.launch(
+            kernel, dim=(joints.n_msgs, i1 - i0), inputs=[*inputs, i0], outputs=[log_msg_out], device=device
+        )
+
+    run_slices(launch, ranges)
 
 
 def launch_reweight(

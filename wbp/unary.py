@@ -12,6 +12,7 @@ import warp as wp
 
 from wbp.geometry import bounding_box, bounding_sphere, matrix_to_pq
 from wbp.kernels.unary import make_unary_kernel
+from wbp.parallel import cpu_threads, run_slices, slices
 from wbp.types import Config
 
 DEFAULT_BLOCK_DIM_CUDA = 128
@@ -47,8 +48,12 @@ def launch_unary(
     *,
     device: wp.context.Device | str | None = None,
     block_dim: int | None = None,
+    threads: int | None = None,
 ) -> None:
     """Launch the unary of every particle of every part (one tiled launch; no allocation).
+
+    On the CPU the particles are split into ``threads`` slices launched from as many host threads at once
+    (``wbp.parallel``; the same numbers as one launch); on CUDA it is one launch.
 
     Args:
         mesh_ids: ``wp.Mesh.id`` of each part's mesh (part frame, metres), shape (n_parts,), uint64.
@@ -73,6 +78,8 @@ def launch_unary(
             (n_parts, n_cap), vec4; the depth sums are 0 without ``use_depth``.
         device: Warp device of every array; defaults to that of ``poses``.
         block_dim: Lanes per particle; defaults to ``default_block_dim(device)``.
+        threads: CPU only: host threads (particle slices of at least 32); defaults to
+            ``wbp.parallel.cpu_threads()``.
 
     Raises:
         ValueError: The array shapes disagree.
@@ -93,38 +100,44 @@ def launch_unary(
         raise ValueError(f"seed must have shape (1,), got {seed.shape}")
     if log_unary_out.shape != poses.shape or stats_out.shape != poses.shape:
         raise ValueError(f"outputs must have the shape of poses {poses.shape}")
-    wp.launch_tiled(
-        make_unary_kernel(bool(config.use_depth)),
-        dim=(n_parts, n_cap),
-        inputs=[
-            mesh_ids,
-            part_center,
-            part_radius,
-            part_bbox,
-            poses,
-            heatmaps,
-            heat_total,
-            depth,
-            seed,
-            float(fx),
-            float(fy),
-            float(cx),
-            float(cy),
-            int(config.max_rays),
-            float(config.heat_threshold),
-            float(config.depth_max_error),
-            float(config.depth_sigma),
-            float(config.rgb_weight),
-            float(config.depth_weight),
-            float(config.iou_floor),
-            float(config.iou_eps),
-            float(config.occlusion_margin) if config.use_depth else 0.0,
-            int(bool(config.ray_jitter)),
-        ],
-        outputs=[log_unary_out, stats_out],
-        block_dim=block_dim,
-        device=device,
-    )
+    # One lane per particle needs no block reduction; without tiles a CPU launch may be split over threads.
+    kernel = make_unary_kernel(bool(config.use_depth), tiled=block_dim > 1)
+    head = [mesh_ids, part_center, part_radius, part_bbox]
+    image = [heatmaps, heat_total, depth, seed]
+    params = [
+        float(fx),
+        float(fy),
+        float(cx),
+        float(cy),
+        int(config.max_rays),
+        float(config.heat_threshold),
+        float(config.depth_max_error),
+        float(config.depth_sigma),
+        float(config.rgb_weight),
+        float(config.depth_weight),
+        float(config.iou_floor),
+        float(config.iou_eps),
+        float(config.occlusion_margin) if config.use_depth else 0.0,
+        int(bool(config.ray_jitter)),
+    ]
+    ranges = [(0, n_cap)]
+    if device.is_cpu and block_dim == 1:
+        ranges = slices(n_cap, cpu_threads() if threads is None else threads)
+        if len(ranges) > 1:  # compile / load the module here, not in several pool threads at once
+            wp.load_module(kernel.module, device=device, block_dim=block_dim)
+
+    def launch(i0: int, i1: int) -> None:
+        whole = (i0, i1) == (0, n_cap)
+        wp.launch_tiled(
+            kernel,
+            dim=(n_parts, i1 - i0),
+            inputs=[*head, poses if whole else poses[:, i0:i1], *image, i0, *params],
+            outputs=[log_unary_out, stats_out] if whole else [log_unary_out[:, i0:i1], stats_out[:, i0:i1]],
+            block_dim=block_dim,
+            device=device,
+        )
+
+    run_slices(launch, ranges)
 
 
 def compute_unary(
@@ -141,6 +154,7 @@ def compute_unary(
     seed: int = 0,
     device: wp.context.Device | str | None = None,
     block_dim: int | None = None,
+    threads: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Unary of every particle from NumPy inputs (allocates; for tests and benchmarks, not the solver loop).
 
@@ -160,6 +174,7 @@ def compute_unary(
             gives the pixels it picks).
         device: Warp device; defaults to that of the first mesh.
         block_dim: Lanes per particle; defaults to ``default_block_dim(device)``.
+        threads: CPU host threads (see ``launch_unary``).
 
     Returns:
         (log_unary, stats): shapes (n_parts, n_cap) and (n_parts, n_cap, 4), float32; stats columns are |M|,
@@ -203,5 +218,6 @@ def compute_unary(
         stats,
         device=device,
         block_dim=block_dim,
+        threads=threads,
     )
     return log_unary.numpy(), stats.numpy().reshape(n_parts, n_cap, 4)

@@ -1,0 +1,77 @@
+"""Host threads for Warp's CPU backend: one launch split into slices that run at the same time.
+
+Warp runs each CPU launch on the calling thread and releases the GIL while the kernel runs, so a launch
+over independent items, split into T slices launched from T Python threads, runs on T cores at once
+(measured: two threads, two cores, 2.0x on a compute-bound kernel). ``launch_unary`` splits its particles
+this way on the CPU; on CUDA nothing changes (one launch, graph-capturable).
+
+The thread count is ``cpu_threads()``: the cores this process may run on, or ``WBP_CPU_THREADS`` when set
+(1 restores one launch per call).
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import os
+import threading
+from collections.abc import Callable
+
+__all__ = ["cpu_threads", "run_slices", "slices"]
+
+_pool: concurrent.futures.ThreadPoolExecutor | None = None
+_pool_workers = 0
+_pool_lock = threading.Lock()
+
+
+def cpu_threads() -> int:
+    """Threads for CPU launches: ``WBP_CPU_THREADS`` if set, else the cores this process may use.
+
+    Raises:
+        ValueError: ``WBP_CPU_THREADS`` is not a positive integer.
+    """
+    env = os.environ.get("WBP_CPU_THREADS", "").strip()
+    if env:
+        if not env.isdigit() or int(env) < 1:
+            raise ValueError(f"WBP_CPU_THREADS must be a positive integer, got {env!r}")
+        return int(env)
+    if hasattr(os, "sched_getaffinity"):
+        return max(1, len(os.sched_getaffinity(0)))
+    return max(1, os.cpu_count() or 1)
+
+
+def slices(n: int, threads: int, min_items: int = 32) -> list[tuple[int, int]]:
+    """Split items 0 .. n-1 into at most ``threads`` contiguous half-open ranges of at least ``min_items``
+    items each (fewer ranges when n is small; one range (0, n) for n <= min_items or threads <= 1), sizes
+    differing by at most one."""
+    k = max(1, min(int(threads), n // max(1, int(min_items))))
+    bounds = [n * j // k for j in range(k + 1)]
+    return [(bounds[j], bounds[j + 1]) for j in range(k)]
+
+
+def _executor(workers: int) -> concurrent.futures.ThreadPoolExecutor:
+    """The shared pool, grown to at least ``workers`` threads."""
+    global _pool, _pool_workers
+    with _pool_lock:
+        if _pool is None or _pool_workers < workers:
+            if _pool is not None:
+                _pool.shutdown(wait=True)
+            _pool = concurrent.futures.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="wbp-cpu")
+            _pool_workers = workers
+        return _pool
+
+
+def run_slices(fn: Callable[[int, int], None], ranges: list[tuple[int, int]]) -> None:
+    """Call ``fn(start, stop)`` for every range: the first on this thread, the others on pool threads at the
+    same time; returns when all are done and re-raises the first error."""
+    if len(ranges) == 1:
+        fn(*ranges[0])
+        return
+    pool = _executor(len(ranges) - 1)
+    futures = [pool.submit(fn, a, b) for a, b in ranges[1:]]
+    try:
+        fn(*ranges[0])
+    finally:
+        errors = [f.exception() for f in futures]
+    for e in errors:
+        if e is not None:
+            raise e
