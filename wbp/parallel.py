@@ -39,7 +39,7 @@ def cpu_threads() -> int:
     return max(1, os.cpu_count() or 1)
 
 
-def slices(n: int, threads: int, min_items: int = 32) -> list[tuple[int, int]]:
+def slices(n: int, threads: int, min_items: int = 8) -> list[tuple[int, int]]:
     """Split items 0 .. n-1 into at most ``threads`` contiguous half-open ranges of at least ``min_items``
     items each (fewer ranges when n is small; one range (0, n) for n <= min_items or threads <= 1), sizes
     differing by at most one."""

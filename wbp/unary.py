@@ -78,7 +78,7 @@ def launch_unary(
             (n_parts, n_cap), vec4; the depth sums are 0 without ``use_depth``.
         device: Warp device of every array; defaults to that of ``poses``.
         block_dim: Lanes per particle; defaults to ``default_block_dim(device)``.
-        threads: CPU only: host threads (particle slices of at least 32); defaults to
+        threads: CPU only: host threads (particle slices of at least 8); defaults to
             ``wbp.parallel.cpu_threads()``.
 
     Raises:
