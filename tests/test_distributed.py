@@ -20,7 +20,15 @@ def _probe(item, device):
     if item < 0:
         raise ValueError(f"negative item {item}")
     time.sleep(0.3)  # long enough that both workers take items
-    return {"square": item * item, "pid": os.getpid(), "device": device, "warp": wp.is_cpu_available()}
+    from wbp.parallel import cpu_threads
+
+    return {
+        "square": item * item,
+        "pid": os.getpid(),
+        "device": device,
+        "warp": wp.is_cpu_available(),
+        "threads": cpu_threads(),
+    }
 
 
 @pytest.fixture(scope="module")
@@ -74,6 +82,10 @@ def test_two_workers_order_and_failure_capture():
     pids = {r.value["pid"] for r in good}
     assert len(pids) == 2 and os.getpid() not in pids  # two fresh processes, not this one
     assert all(r.value["warp"] and r.value["device"] == "cpu" for r in good)
+    if "WBP_CPU_THREADS" not in os.environ:  # the two CPU workers share the cores
+        from wbp.parallel import cpu_threads
+
+        assert all(r.value["threads"] == max(1, cpu_threads() // 2) for r in good)
 
 
 def test_batch_two_workers_identical(scenes, single, tmp_path, capsys):

@@ -8,7 +8,9 @@
   "spawn" context and one worker per device. Each worker takes one device from a queue when it starts and
   keeps it; items are handed to whichever worker is idle by the executor's own call queue (no scheduler
   of ours). A CUDA worker is pinned through ``CUDA_VISIBLE_DEVICES`` before Warp initialises, so inside it
-  the device is ``cuda:0``; the ``Result`` records the device as given (``cuda:1``);
+  the device is ``cuda:0``; the ``Result`` records the device as given (``cuda:1``). CPU workers share
+  the cores: each launches with cores // (CPU workers) host threads (``WBP_CPU_THREADS``, wbp.parallel)
+  unless that is set;
 - Ray tasks (``ray_address``): ``ray.remote(num_gpus=1)`` for CUDA work, else ``num_cpus=1``, on the
   cluster at ``ray_address`` (``"local"`` starts a local instance; an already initialised Ray is reused).
   Ray pins a GPU task through ``CUDA_VISIBLE_DEVICES`` and, by default, runs each GPU task in a fresh
@@ -159,9 +161,11 @@ def _pin_cuda(device: str) -> str:
 _WORKER: dict[str, Any] = {}
 
 
-def _pool_init(device_queue) -> None:
+def _pool_init(device_queue, cpu_threads: int | None = None) -> None:
     device = device_queue.get()
     _WORKER["label"] = device
+    if device == "cpu" and cpu_threads and "WBP_CPU_THREADS" not in os.environ:
+        os.environ["WBP_CPU_THREADS"] = str(cpu_threads)  # CPU workers share the cores (wbp.parallel)
     try:
         _WORKER["device"] = _pin_cuda(device)
         _init_warp(_WORKER["device"])
@@ -180,6 +184,8 @@ def _ray_run(fn: Callable, index: int, item: Any, use_gpu: bool) -> Result:
     # Ray has set CUDA_VISIBLE_DEVICES to the task's GPU, so it is cuda:0 here.
     device = "cuda:0" if use_gpu else "cpu"
     label = "ray:cuda" if use_gpu else "ray:cpu"
+    if not use_gpu and "WBP_CPU_THREADS" not in os.environ:
+        os.environ["WBP_CPU_THREADS"] = "1"  # the task holds num_cpus=1 (wbp.parallel)
     try:
         _init_warp(device)
     except Exception as e:
@@ -212,14 +218,20 @@ def _process_pool(fn, items, devices, progress, on_result) -> list[Result]:
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
+    from .parallel import cpu_threads
+
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()
     for d in devices:
         queue.put(d)
+    n_cpu = sum(d == "cpu" for d in devices)
+    threads = max(1, cpu_threads() // n_cpu) if n_cpu else None
     out: list[Result | None] = [None] * len(items)
     desc = f"scenes on {len(devices)} workers"
     with (
-        ProcessPoolExecutor(len(devices), mp_context=ctx, initializer=_pool_init, initargs=(queue,)) as pool,
+        ProcessPoolExecutor(
+            len(devices), mp_context=ctx, initializer=_pool_init, initargs=(queue, threads)
+        ) as pool,
         _bar(len(items), progress, desc) as bar,
     ):
         futures = {pool.submit(_pool_run, fn, i, item): i for i, item in enumerate(items)}

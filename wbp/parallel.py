@@ -49,14 +49,13 @@ def slices(n: int, threads: int, min_items: int = 8) -> list[tuple[int, int]]:
 
 
 def _executor(workers: int) -> concurrent.futures.ThreadPoolExecutor:
-    """The shared pool, grown to at least ``workers`` threads."""
+    """The shared pool, with at least ``workers`` threads (a larger one replaces it; the old one is not shut
+    down, since another thread may still be submitting to it, and its idle threads exit with the process)."""
     global _pool, _pool_workers
     with _pool_lock:
         if _pool is None or _pool_workers < workers:
-            if _pool is not None:
-                _pool.shutdown(wait=True)
-            _pool = concurrent.futures.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="wbp-cpu")
-            _pool_workers = workers
+            _pool_workers = max(workers, cpu_threads() - 1)
+            _pool = concurrent.futures.ThreadPoolExecutor(_pool_workers, thread_name_prefix="wbp-cpu")
         return _pool
 
 
