@@ -519,7 +519,10 @@ def test_heat_axis_of_a_strip(device, rng):
     rod = np.stack([rng.uniform(-0.05, 0.08, 300), rng.normal(0, 0.004, 300), rng.normal(0, 0.004, 300)], 1)
     pixels, heat, depth, axis = axis_setup(device, rod)
     assert abs(pixels.heat_axis.numpy()[0].astype(np.float64) @ axis) > 1 - 1e-5
-    np.testing.assert_allclose(np.abs(pixels.model_axis.numpy()[0]), [1, 0, 0], atol=0.02)
+    # The model axis is the rod points' principal axis (SVD reference), near x (~10x the others' spread).
+    ref_axis = np.linalg.svd(rod - rod.mean(0), full_matrices=False)[2][0]
+    assert abs(pixels.model_axis.numpy()[0].astype(np.float64) @ ref_axis) > 1 - 1e-6
+    np.testing.assert_allclose(np.abs(pixels.model_axis.numpy()[0]), [1, 0, 0], atol=0.1)
     np.testing.assert_allclose(pixels.model_centre.numpy()[0], rod.mean(0), atol=1e-6)
     pts = back_project(depth, K)[heat[0] > THRESHOLD]
     np.testing.assert_allclose(pixels.heat_centre.numpy()[0], pts.mean(0), atol=1e-6)
