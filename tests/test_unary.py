@@ -256,15 +256,21 @@ def test_occlusion_and_smoothing_match_reference(device, rng):
     assert np.all(plain[1, 1:] < expected - 1.0)  # without occlusion the same particles score far lower
 
 
-def test_block_dim_invariant_and_deterministic(device, rng):
-    """Any lane count gives the same sums (up to float32 summation order); a relaunch is bitwise equal."""
+def small_problem(rng, device, n, z_range):
+    """Two random primitives in a 96x72 view at depths z_range, their observation and n particles each near
+    the truth: (K, Warp meshes, depth, heat, poses (2, n, 4, 4))."""
     width, height = 96, 72
     K = intrinsics(width, height, 110.0)
     meshes = [random_primitive(rng) for _ in range(2)]
-    truth = [pose_ahead(rng, K, width, height, (0.3, 0.6)) for _ in meshes]
+    truth = [pose_ahead(rng, K, width, height, z_range) for _ in meshes]
     depth, heat = observation(rng, meshes, truth, K, width, height)
-    poses = np.stack([[perturb(rng, t, 0.01, 0.2) for _ in range(5)] for t in truth])
-    wmeshes = [warp_mesh(m, device) for m in meshes]
+    poses = np.stack([[perturb(rng, t, 0.01, 0.2) for _ in range(n)] for t in truth])
+    return K, [warp_mesh(m, device) for m in meshes], depth, heat, poses
+
+
+def test_block_dim_invariant_and_deterministic(device, rng):
+    """Any lane count gives the same sums (up to float32 summation order); a relaunch is bitwise equal."""
+    K, wmeshes, depth, heat, poses = small_problem(rng, device, 5, (0.3, 0.6))
     config = Config(max_rays=16)
     saved = wp.config.enable_cpu_blocks
     wp.config.enable_cpu_blocks = True  # lets CPU run several lanes per block
@@ -286,13 +292,7 @@ def test_block_dim_invariant_and_deterministic(device, rng):
 def test_cpu_threads_match_one_launch(rng, jitter):
     """On the CPU a launch split over 1, 2 or 3 host threads (particle slices) gives bitwise the sums and
     log unary of one launch, jittered cells included (each slice hashes its global particle index)."""
-    width, height = 96, 72
-    K = intrinsics(width, height, 110.0)
-    meshes = [random_primitive(rng) for _ in range(2)]
-    truth = [pose_ahead(rng, K, width, height, (0.2, 0.4)) for _ in meshes]
-    depth, heat = observation(rng, meshes, truth, K, width, height)
-    poses = np.stack([[perturb(rng, t, 0.01, 0.2) for _ in range(100)] for t in truth])
-    wmeshes = [warp_mesh(m, "cpu") for m in meshes]
+    K, wmeshes, depth, heat, poses = small_problem(rng, "cpu", 100, (0.2, 0.4))
     config = Config(max_rays=8, ray_jitter=jitter)
     runs = [compute_unary(wmeshes, poses, heat, depth, K, config, seed=7, threads=t) for t in (1, 2, 3)]
     for log_unary, stats in runs[1:]:
