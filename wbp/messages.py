@@ -19,7 +19,7 @@ from .geometry import matrix_to_pq
 from .kernels.messages import make_message_kernel, make_reweight_kernel
 from .kernels.pairwise import joint_state_kernel, pairwise_kernel
 from .model import ObjectModel
-from .parallel import cpu_threads, run_slices, slices
+from .parallel import cpu_ranges, run_slices
 
 DEFAULT_BLOCK_DIM = 64
 """Lanes per receiver particle of the split-sender message kernel on CUDA."""
@@ -263,11 +263,7 @@ def launch_messages(
             device=device,
         )
         return
-    ranges = [(0, n_cap)]
-    if device.is_cpu:
-        ranges = slices(n_cap, cpu_threads() if threads is None else threads)
-        if len(ranges) > 1:  # compile / load the module here, not in several pool threads at once
-            wp.load_module(kernel.module, device=device)
+    ranges = cpu_ranges(device, n_cap, threads, kernel)
 
     def launch(i0: int, i1: int) -> None:
         wp.launch(

@@ -2,8 +2,10 @@
 
 Warp runs each CPU launch on the calling thread and releases the GIL while the kernel runs, so a launch
 over independent items, split into T slices launched from T Python threads, runs on T cores at once
-(measured: two threads, two cores, 2.0x on a compute-bound kernel). ``launch_unary`` splits its particles
-this way on the CPU; on CUDA nothing changes (one launch, graph-capturable).
+(measured: two threads, two cores, 2.0x on a compute-bound kernel). ``launch_unary`` and ``launch_messages``
+split their particles this way on the CPU (``cpu_ranges``, ``run_slices``); on CUDA nothing changes (one
+launch, graph-capturable). Only tile-free kernels may be split: Warp's CPU backend keeps tile storage in one
+arena per process.
 
 The thread count is ``cpu_threads()``: the cores this process may run on, or ``WBP_CPU_THREADS`` when set
 (1 restores one launch per call).
@@ -16,7 +18,9 @@ import os
 import threading
 from collections.abc import Callable
 
-__all__ = ["cpu_threads", "run_slices", "slices"]
+import warp as wp
+
+__all__ = ["cpu_ranges", "cpu_threads", "run_slices", "slices"]
 
 _pool: concurrent.futures.ThreadPoolExecutor | None = None
 _pool_workers = 0
@@ -46,6 +50,28 @@ def slices(n: int, threads: int, min_items: int = 8) -> list[tuple[int, int]]:
     k = max(1, min(int(threads), n // max(1, int(min_items))))
     bounds = [n * j // k for j in range(k + 1)]
     return [(bounds[j], bounds[j + 1]) for j in range(k)]
+
+
+def cpu_ranges(
+    device, n: int, threads: int | None, kernel, block_dim: int | None = None
+) -> list[tuple[int, int]]:
+    """The item slices of a launch over n items: ``slices(n, threads or cpu_threads())`` on a CPU device, one
+    range (0, n) elsewhere. When there are several, ``kernel``'s module is loaded here first, so that the
+    pool threads do not all compile or load it at once.
+
+    Args:
+        device: The launch's Warp device.
+        n: Items (particles) of the launch.
+        threads: Host threads; None: ``cpu_threads()``.
+        kernel: The Warp kernel to be launched on the slices (tile-free).
+        block_dim: The block size it will be launched with (its module is compiled per block size).
+    """
+    if not device.is_cpu:
+        return [(0, n)]
+    ranges = slices(n, cpu_threads() if threads is None else threads)
+    if len(ranges) > 1:
+        wp.load_module(kernel.module, device=device, block_dim=block_dim)
+    return ranges
 
 
 def _executor(workers: int) -> concurrent.futures.ThreadPoolExecutor:

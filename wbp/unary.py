@@ -12,7 +12,7 @@ import warp as wp
 
 from wbp.geometry import bounding_box, bounding_sphere, matrix_to_pq
 from wbp.kernels.unary import make_unary_kernel
-from wbp.parallel import cpu_threads, run_slices, slices
+from wbp.parallel import cpu_ranges, run_slices
 from wbp.types import Config
 
 DEFAULT_BLOCK_DIM_CUDA = 128
@@ -120,11 +120,7 @@ def launch_unary(
         float(config.occlusion_margin) if config.use_depth else 0.0,
         int(bool(config.ray_jitter)),
     ]
-    ranges = [(0, n_cap)]
-    if device.is_cpu and block_dim == 1:
-        ranges = slices(n_cap, cpu_threads() if threads is None else threads)
-        if len(ranges) > 1:  # compile / load the module here, not in several pool threads at once
-            wp.load_module(kernel.module, device=device, block_dim=block_dim)
+    ranges = cpu_ranges(device, n_cap, threads, kernel, block_dim) if block_dim == 1 else [(0, n_cap)]
 
     def launch(i0: int, i1: int) -> None:
         whole = (i0, i1) == (0, n_cap)
