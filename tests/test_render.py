@@ -164,6 +164,24 @@ def test_render_matches_reference(device, rng):
     assert np.mean(agree) >= 0.99
 
 
+def test_cpu_row_bands_match_one_launch(rng, monkeypatch):
+    """On the CPU, bands of rows rendered from 2 or 3 host threads (wbp.parallel) give bitwise the images of
+    one launch, and every pixel is written."""
+    meshes, poses = random_scene(rng)
+    renderer = Renderer(meshes, "cpu")
+    images = []
+    for threads in ("1", "2", "3"):
+        monkeypatch.setenv("WBP_CPU_THREADS", threads)
+        depth, label, normal = renderer.allocate(WIDTH, HEIGHT)
+        label.fill_(7)  # no mesh has label 7: a pixel left unwritten keeps it
+        renderer.render_device(poses_to_warp(poses, "cpu"), K_SMALL, WIDTH, HEIGHT, depth, label, normal)
+        images.append((depth.numpy(), label.numpy(), normal.numpy()))
+    assert (images[0][1] >= 0).any() and not (images[0][1] == 7).any()
+    for other in images[1:]:
+        for a, b in zip(other, images[0], strict=True):
+            np.testing.assert_array_equal(a, b)
+
+
 def test_rotated_box_known_answer(device, rng):
     """Box hits have the analytic face normal and face-plane depth, camera-facing whatever the winding."""
     extents = np.array([0.12, 0.08, 0.10])

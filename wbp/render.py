@@ -18,6 +18,7 @@ import warp as wp
 from wbp.kernels.render import make_render_kernel
 
 from .geometry import bounding_sphere, matrix_to_pq
+from .parallel import cpu_ranges, run_slices
 
 
 @dataclasses.dataclass
@@ -176,22 +177,20 @@ class Renderer:
         K = np.asarray(K, dtype=np.float64)
         if K.shape != (3, 3):
             raise ValueError(f"K must have shape (3, 3), got {K.shape}")
-        wp.launch(
-            self._kernel,
-            dim=shape,
-            inputs=[
-                self.mesh_ids,
-                poses,
-                self.sphere_centres,
-                self.sphere_radii,
-                float(K[0, 0]),
-                float(K[1, 1]),
-                float(K[0, 2]),
-                float(K[1, 2]),
-            ],
-            outputs=[depth_out, label_out, normal_out],
-            device=self.device,
-        )
+        inputs = [self.mesh_ids, poses, self.sphere_centres, self.sphere_radii]
+        inputs += [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])]
+
+        def launch(r0: int, r1: int) -> None:
+            wp.launch(
+                self._kernel,
+                dim=(r1 - r0, shape[1]),
+                inputs=[*inputs, r0],
+                outputs=[depth_out, label_out, normal_out],
+                device=self.device,
+            )
+
+        # On the CPU, bands of rows from several host threads at once (wbp.parallel); on CUDA one launch.
+        run_slices(launch, cpu_ranges(self.device, shape[0], None, self._kernel))
 
     def render(self, poses: np.ndarray | wp.array, K: np.ndarray, width: int, height: int) -> RenderResult:
         """Render depth, label and normal images of the meshes at the given poses.
