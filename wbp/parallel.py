@@ -2,10 +2,10 @@
 
 Warp runs each CPU launch on the calling thread and releases the GIL while the kernel runs, so a launch
 over independent items, split into T slices launched from T Python threads, runs on T cores at once
-(measured: two threads, two cores, 2.0x on a compute-bound kernel). ``launch_unary`` and ``launch_messages``
-split their particles this way on the CPU (``cpu_ranges``, ``run_slices``); on CUDA nothing changes (one
-launch, graph-capturable). Only tile-free kernels may be split: Warp's CPU backend keeps tile storage in one
-arena per process.
+(measured: two threads, two cores, 2.0x on a compute-bound kernel). ``launch_unary`` and
+``launch_messages`` split their particles, and ``Renderer`` its image rows, this way on the CPU
+(``cpu_ranges``, ``run_slices``); on CUDA nothing changes (one launch, graph-capturable). Only tile-free
+kernels may be split: Warp's CPU backend keeps tile storage in one arena per process.
 
 The thread count is ``cpu_threads()``: the cores this process may run on, or ``WBP_CPU_THREADS`` when set
 (1 restores one launch per call).
