@@ -66,8 +66,9 @@ def cast_ray_mesh(mesh: wp.uint64, pose: wp.transform, d: wp.vec3, t_max: float)
 def make_render_kernel(cull: bool):
     """The RGB-D render kernel, specialised on whether bounding spheres cull meshes per pixel.
 
-    The kernel runs over (rows, width) from image row ``row_offset`` on (host threads each take a band of
-    rows on CPU, ``wbp.parallel``) and writes, per pixel, the depth (camera-frame z of the nearest hit,
+    The kernel runs over (rows, width), launch row r being image row ``row_offset + r * row_stride`` (on the
+    CPU each host thread takes every T-th row, ``wbp.parallel``, so that the threads share the rows that
+    hold the objects alike), and writes, per pixel, the depth (camera-frame z of the nearest hit,
     0 = none), the index of the mesh hit (-1 = none) and its camera-frame unit normal flipped to face the
     camera (0 = none).
     """
@@ -84,13 +85,14 @@ def make_render_kernel(cull: bool):
         cx: float,
         cy: float,
         row_offset: int,
+        row_stride: int,
         # Data out:
         depth_out: wp.array2d(dtype=float),
         label_out: wp.array2d(dtype=wp.int32),
         normal_out: wp.array2d(dtype=wp.vec3),
     ):
         row, col = wp.tid()
-        row += row_offset
+        row = row_offset + row * row_stride
         d = pixel_ray(float(col) + 0.5, float(row) + 0.5, fx, fy, cx, cy)
         t_best = NO_HIT_T
         label = wp.int32(-1)

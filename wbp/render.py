@@ -180,17 +180,20 @@ class Renderer:
         inputs = [self.mesh_ids, poses, self.sphere_centres, self.sphere_radii]
         inputs += [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])]
 
-        def launch(r0: int, r1: int) -> None:
+        # On the CPU, thread k of T renders rows k, k + T, ... (interleaved: the objects' rows, which hold the
+        # work, are shared alike), T being as many as wbp.parallel would slice the rows into; on CUDA T = 1.
+        n_threads = len(cpu_ranges(self.device, shape[0], None, self._kernel))
+
+        def launch(k: int, _: int) -> None:
             wp.launch(
                 self._kernel,
-                dim=(r1 - r0, shape[1]),
-                inputs=[*inputs, r0],
+                dim=((shape[0] - k + n_threads - 1) // n_threads, shape[1]),
+                inputs=[*inputs, k, n_threads],
                 outputs=[depth_out, label_out, normal_out],
                 device=self.device,
             )
 
-        # On the CPU, bands of rows from several host threads at once (wbp.parallel); on CUDA one launch.
-        run_slices(launch, cpu_ranges(self.device, shape[0], None, self._kernel))
+        run_slices(launch, [(k, k + 1) for k in range(n_threads)])
 
     def render(self, poses: np.ndarray | wp.array, K: np.ndarray, width: int, height: int) -> RenderResult:
         """Render depth, label and normal images of the meshes at the given poses.
