@@ -164,7 +164,7 @@ def test_render_matches_reference(device, rng):
     assert np.mean(agree) >= 0.99
 
 
-def test_cpu_row_bands_match_one_launch(rng, monkeypatch):
+def test_cpu_interleaved_rows_match_one_launch(rng, monkeypatch):
     """On the CPU, rows rendered from 2 or 3 host threads (wbp.parallel) give bitwise the images of
     one launch (interleaved rows), and every pixel is written."""
     meshes, poses = random_scene(rng)
