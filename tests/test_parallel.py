@@ -4,7 +4,7 @@ import threading
 
 import pytest
 
-from wbp.parallel import cpu_threads, run_slices, slices
+from wbp.parallel import cpu_threads, run_parallel, slices
 
 
 def test_slices_cover_in_order_and_balanced():
@@ -32,7 +32,7 @@ def test_cpu_threads_from_environment(monkeypatch):
     assert cpu_threads() >= 1
 
 
-def test_run_slices_calls_every_range_at_once_and_reraises():
+def test_run_parallel_calls_every_range_at_once_and_reraises():
     """Every range is called once, the first on this thread and the others concurrently; an error in any
     range is raised after all have finished."""
     barrier = threading.Barrier(3, timeout=10)  # passes only if the three calls run at the same time
@@ -44,7 +44,7 @@ def test_run_slices_calls_every_range_at_once_and_reraises():
         threads.add(threading.get_ident())
 
     ranges = [(0, 2), (2, 4), (4, 6)]
-    run_slices(fn, ranges)
+    run_parallel(fn, ranges)
     assert sorted(seen) == ranges and threading.get_ident() in threads and len(threads) == 3
 
     done = []
@@ -55,5 +55,5 @@ def test_run_slices_calls_every_range_at_once_and_reraises():
         done.append(a)
 
     with pytest.raises(RuntimeError, match="slice 2 failed"):
-        run_slices(failing, ranges)
+        run_parallel(failing, ranges)
     assert sorted(done) == [0, 4]

@@ -19,7 +19,7 @@ from .geometry import matrix_to_pq
 from .kernels.messages import make_message_kernel, make_reweight_kernel
 from .kernels.pairwise import joint_state_kernel, pairwise_kernel
 from .model import ObjectModel
-from .parallel import cpu_ranges, run_slices
+from .parallel import cpu_ranges, run_parallel
 
 DEFAULT_BLOCK_DIM = 64
 """Lanes per receiver particle of the split-sender message kernel on CUDA."""
@@ -270,7 +270,7 @@ def launch_messages(
             kernel, dim=(joints.n_msgs, i1 - i0), inputs=[*inputs, i0], outputs=[log_msg_out], device=device
         )
 
-    run_slices(launch, ranges)
+    run_parallel(launch, ranges)
 
 
 def launch_reweight(

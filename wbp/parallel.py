@@ -4,7 +4,7 @@ Warp runs each CPU launch on the calling thread and releases the GIL while the k
 over independent items, split into T slices launched from T Python threads, runs on T cores at once
 (measured: two threads, two cores, 2.0x on a compute-bound kernel). ``launch_unary`` and
 ``launch_messages`` split their particles, and ``Renderer`` its image rows, this way on the CPU
-(``cpu_ranges``, ``run_slices``); on CUDA nothing changes (one launch, graph-capturable). Only tile-free
+(``cpu_ranges``, ``run_parallel``); on CUDA nothing changes (one launch, graph-capturable). Only tile-free
 kernels may be split: Warp's CPU backend keeps tile storage in one arena per process.
 
 The thread count is ``cpu_threads()``: the cores this process may run on, or ``WBP_CPU_THREADS`` when set
@@ -20,7 +20,7 @@ from collections.abc import Callable
 
 import warp as wp
 
-__all__ = ["cpu_ranges", "cpu_threads", "run_slices", "slices"]
+__all__ = ["cpu_ranges", "cpu_threads", "run_parallel", "slices"]
 
 _pool: concurrent.futures.ThreadPoolExecutor | None = None
 _pool_workers = 0
@@ -85,16 +85,17 @@ def _executor(workers: int) -> concurrent.futures.ThreadPoolExecutor:
         return _pool
 
 
-def run_slices(fn: Callable[[int, int], None], ranges: list[tuple[int, int]]) -> None:
-    """Call ``fn(start, stop)`` for every range: the first on this thread, the others on pool threads at the
-    same time; returns when all are done and re-raises the first error."""
-    if len(ranges) == 1:
-        fn(*ranges[0])
+def run_parallel(fn: Callable[..., None], calls: list[tuple]) -> None:
+    """Call ``fn(*args)`` for every argument tuple of ``calls`` (a slice's start and stop, say): the first on
+    this thread, the others on pool threads at the same time; returns when all are done and re-raises the
+    first error."""
+    if len(calls) == 1:
+        fn(*calls[0])
         return
-    pool = _executor(len(ranges) - 1)
-    futures = [pool.submit(fn, a, b) for a, b in ranges[1:]]
+    pool = _executor(len(calls) - 1)
+    futures = [pool.submit(fn, *args) for args in calls[1:]]
     try:
-        fn(*ranges[0])
+        fn(*calls[0])
     finally:
         errors = [f.exception() for f in futures]
     for e in errors:

@@ -18,7 +18,7 @@ import warp as wp
 from wbp.kernels.render import make_render_kernel
 
 from .geometry import bounding_sphere, matrix_to_pq
-from .parallel import cpu_ranges, run_slices
+from .parallel import cpu_ranges, run_parallel
 
 
 @dataclasses.dataclass
@@ -184,7 +184,7 @@ class Renderer:
         # work, are shared alike), T being as many as wbp.parallel would slice the rows into; on CUDA T = 1.
         n_threads = len(cpu_ranges(self.device, shape[0], None, self._kernel))
 
-        def launch(k: int, _: int) -> None:
+        def launch(k: int) -> None:
             wp.launch(
                 self._kernel,
                 dim=((shape[0] - k + n_threads - 1) // n_threads, shape[1]),
@@ -193,7 +193,7 @@ class Renderer:
                 device=self.device,
             )
 
-        run_slices(launch, [(k, k + 1) for k in range(n_threads)])
+        run_parallel(launch, [(k,) for k in range(n_threads)])
 
     def render(self, poses: np.ndarray | wp.array, K: np.ndarray, width: int, height: int) -> RenderResult:
         """Render depth, label and normal images of the meshes at the given poses.

@@ -12,7 +12,7 @@ import warp as wp
 
 from wbp.geometry import bounding_box, bounding_sphere, matrix_to_pq
 from wbp.kernels.unary import make_unary_kernel
-from wbp.parallel import cpu_ranges, run_slices
+from wbp.parallel import cpu_ranges, run_parallel
 from wbp.types import Config
 
 DEFAULT_BLOCK_DIM_CUDA = 128
@@ -133,7 +133,7 @@ def launch_unary(
             device=device,
         )
 
-    run_slices(launch, ranges)
+    run_parallel(launch, ranges)
 
 
 def compute_unary(
