@@ -57,8 +57,15 @@ def _report(result, scene, models, config: Config, device: str, n_parts: int) ->
         f"{per_it:.2f} ms/iteration; set-up {result.init_seconds:.2f} s"
         + (f", graph capture {result.capture_seconds * 1e3:.1f} ms" if result.capture_seconds else "")
     )
+    if result.trace_seconds is not None and result.trace_iterations:
+        n = result.trace_iterations
+        per, render = (1e3 * t / n for t in (result.trace_seconds, result.trace_render_seconds))
+        print(
+            f"of which the trace {result.trace_seconds:.2f} s: {n} iterations recorded, "
+            f"{per:.1f} ms each ({render:.1f} ms rendering the estimate's mask)"
+        )
     if result.profile:
-        print(format_profile(result.profile, n_parts, config.n_particles))
+        print(format_profile(result.profile, n_parts, config.n_particles, config.object_flip_every))
 
 
 def _is_batch(folder: Path) -> bool:

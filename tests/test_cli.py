@@ -1,6 +1,7 @@
 """The command line: help, synth -> localize round trip through a scene folder, one-line errors (exit 2)."""
 
 import json
+import re
 import shutil
 
 import numpy as np
@@ -93,12 +94,24 @@ def test_bad_scene_one_line_exit_2(scene_dir, tmp_path, capsys, what, edit, mess
     assert message in err
 
 
-def test_localize_trace_records_real_solver(scene_dir, tmp_path):
-    """`wbp localize --trace` records the real solver: entities for every part, iterations 0..K-1."""
+def test_localize_trace_records_real_solver(scene_dir, tmp_path, capsys):
+    """`wbp localize --trace` records the real solver: entities for every part, iterations 0..K-1; the
+    summary says what share of the run the trace took, for the four iterations recorded."""
     rr = pytest.importorskip("rerun")
     out = tmp_path / "out"
     args = ["localize", str(scene_dir), "--out", str(out), "--device", "cpu", "--trace"]
     assert main([*args, "--particles", "30", "--iterations", "4"]) == 0
+    text = capsys.readouterr().out
+    run_s = float(re.search(r"iterations on cpu \(eager launches\): ([0-9.]+) s", text).group(1))
+    trace = re.search(
+        r"of which the trace ([0-9.]+) s: 4 iterations recorded, ([0-9.]+) ms each \(([0-9.]+) ms", text
+    )
+    assert trace, text
+    trace_s, each_ms, render_ms = map(float, trace.groups())
+    assert 0 < render_ms <= each_ms and each_ms == pytest.approx(
+        trace_s * 1e3 / 4, abs=5 / 4 + 0.05
+    )  # printed to 10 ms, 0.1 ms
+    assert trace_s <= run_s + 0.01
     entities: dict[str, list] = {}
     for chunk in rr.chunk.RrdReader(out / "trace.rrd").store().stream():
         entities.setdefault(chunk.entity_path.lstrip("/"), []).append(chunk)

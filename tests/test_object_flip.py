@@ -13,8 +13,9 @@ from test_solver import CONFIG, make_frame
 from wbp import metrics
 from wbp.geometry import matrix_to_pq, pq_to_matrix
 from wbp.kernels import object_flip as flip_k
+from wbp.localize import format_profile
 from wbp.object_flip import ObjectFlipBuffers, n_candidates
-from wbp.solver import Solver
+from wbp.solver import STAGES, Solver
 
 
 def random_pq(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
@@ -359,3 +360,41 @@ def test_refinement_keeps_a_better_sample_only(device, rng, settle):
         assert_same_pose(flip[2], motions[2, M + 1])
     else:
         assert_same_pose(flip[1], np.eye(4))
+
+
+def test_profiled_steps_are_the_steps_with_flips_timed_apart(device):
+    """Solver.step_profiled runs the same iteration as step (the same particles, estimate and flip record
+    after four iterations with flips every 2; bitwise on the CPU), times the flips apart under
+    "object_flip" on the iterations they follow only, and "total" is the sum of the stages."""
+    model, frame, _, _ = make_frame("hammer", seed=3, device=device)
+    cfg = dataclasses.replace(CONFIG, n_iterations=4, object_flip_every=2)
+    plain, profiled = Solver([model], frame, cfg, device), Solver([model], frame, cfg, device)
+    rows = []
+    for _ in range(4):
+        plain.step()
+        rows.append(profiled.step_profiled())
+    assert ["object_flip" in r for r in rows] == [False, True, False, True]
+    for r in rows:
+        assert set(r) - {"object_flip"} == {*STAGES, "total"}
+        assert r["total"] == pytest.approx(sum(r[s] for s in STAGES))
+        assert all(v >= 0 for v in r.values())
+    assert plain.iteration == profiled.iteration == 4
+    assert plain.last_flip()["iteration"] == profiled.last_flip()["iteration"] == 4
+    a, b = plain.poses.numpy(), profiled.poses.numpy()
+    if wp.get_device(device).is_cpu:
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(plain.res.best_pose.numpy(), profiled.res.best_pose.numpy())
+    else:
+        np.testing.assert_allclose(a, b, atol=1e-4)
+
+
+def test_profile_text_amortises_the_flips():
+    """format_profile: the stages' shares of the total, and the flips per call amortised over their
+    period (total + flip / every)."""
+    prof = {"augment": 0.0, "unary": 6.0, "messages": 3.0, "resample": 1.0, "total": 10.0, "object_flip": 9.0}
+    text = format_profile(prof, n_parts=4, n_particles=300, flip_every=3)
+    assert "unary          6.000   60.0%" in text and "messages       3.000   30.0%" in text
+    assert "object flips 9.000 ms per call, every 3 iterations: 13.000 ms per iteration" in text
+    assert "object flips" not in format_profile(
+        {k: v for k, v in prof.items() if k != "object_flip"}, 4, 300, 3
+    )

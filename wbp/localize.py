@@ -16,7 +16,7 @@ import warp as wp
 
 from . import metrics
 from .model import ObjectModel
-from .solver import Estimate, Solver
+from .solver import STAGES, Estimate, Solver
 from .types import Config, Scene
 
 METHODS = ("MP+RGB-D", "MP+RGB", "MP+RGB-D+Aug", "Parts-PF")
@@ -77,6 +77,12 @@ class LocalizeResult:
     """Whether the iterations replayed a captured CUDA graph."""
     capture_seconds: float | None = None
     """Time to capture the CUDA graph, when one was captured."""
+    trace_seconds: float | None = None
+    """The part of ``seconds`` spent recording the trace, when one was written."""
+    trace_render_seconds: float | None = None
+    """The part of ``trace_seconds`` spent rendering the estimate's mask."""
+    trace_iterations: int = 0
+    """Iterations recorded in the trace."""
 
 
 def localize(
@@ -101,7 +107,8 @@ def localize(
         trace_every: Record every k-th iteration (and the last).
         trace_points: Cap on particles drawn per part and iteration.
         progress: Show a progress bar.
-        profile: After the timed run, time ``min(20, iterations)`` extra iterations stage by stage.
+        profile: After the timed run, time ``min(20, iterations)`` extra iterations stage by stage (at least
+            one object-flip period, when flips are on), the flips apart (``object_flip``, per call).
 
     Returns:
         Estimates, timings and the optional per-stage profile.
@@ -127,8 +134,12 @@ def localize(
             observer.close()
     stages = None
     if profile:
-        rows = [solver.step_profiled() for _ in range(min(20, max(1, config.n_iterations)))]
-        stages = {k: float(np.median([r[k] for r in rows])) for k in rows[0]}
+        n = max(min(20, max(1, config.n_iterations)), config.object_flip_every)
+        rows = [solver.step_profiled() for _ in range(n)]
+        stages = {k: float(np.median([r[k] for r in rows])) for k in (*STAGES, "total")}
+        flips = [r["object_flip"] for r in rows if "object_flip" in r]
+        if flips:
+            stages["object_flip"] = float(np.median(flips))
     return LocalizeResult(
         estimates=estimates,
         seconds=seconds,
@@ -137,6 +148,9 @@ def localize(
         profile=stages,
         graph=solver.use_graph,
         capture_seconds=solver.capture_s,
+        trace_seconds=None if observer is None else observer.seconds,
+        trace_render_seconds=None if observer is None else observer.render_seconds,
+        trace_iterations=0 if observer is None else len(observer.recorded),
     )
 
 
@@ -176,14 +190,21 @@ def format_error_table(rows: list[dict], seconds: float | None = None) -> str:
     return "\n".join(lines)
 
 
-def format_profile(profile: dict[str, float], n_parts: int, n_particles: int) -> str:
-    """The per-stage breakdown (median ms per iteration) as text."""
-    total = profile.get("total", sum(v for k, v in profile.items() if k != "total"))
+def format_profile(profile: dict[str, float], n_parts: int, n_particles: int, flip_every: int = 0) -> str:
+    """The per-stage breakdown (median ms per iteration) as text; ``object_flip`` (ms per call, every
+    ``flip_every`` iterations) on a line of its own, amortised."""
+    total = profile.get("total", sum(v for k, v in profile.items() if k in STAGES))
     lines = [f"per-iteration profile ({n_parts} parts x {n_particles} particles), median ms:"]
     for k, v in profile.items():
-        if k == "total":
+        if k in ("total", "object_flip"):
             continue
         share = 100 * v / total if total > 0 else 0.0
         lines.append(f"  {k:<10} {v:9.3f}  {share:5.1f}%")
     lines.append(f"  {'total':<10} {total:9.3f}")
+    flip = profile.get("object_flip")
+    if flip is not None and flip_every > 0:
+        lines.append(
+            f"  object flips {flip:.3f} ms per call, every {flip_every} iterations: "
+            f"{total + flip / flip_every:.3f} ms per iteration with them"
+        )
     return "\n".join(lines)

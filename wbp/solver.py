@@ -14,6 +14,7 @@ arrays that one-thread kernels advance, so every replay sees fresh values.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from collections.abc import Callable
 
@@ -338,9 +339,10 @@ class Solver:
             "settled": on == 2,
         }
 
-    def _object_flip(self) -> None:
+    def _object_flip(self, after: int | None = None) -> None:
+        """The object flips that follow iteration ``after`` (1-based; default: the last one run)."""
         cfg = self.config
-        self.flip_iteration = self.iteration
+        self.flip_iteration = self.iteration if after is None else after
         object_flip(
             self.res.best_pose,
             self.part_center,
@@ -389,18 +391,13 @@ class Solver:
     def step_profiled(self) -> dict[str, float]:
         """One iteration run stage by stage with device timing; returns milliseconds per stage and in total.
 
-        Stages run eagerly (no graph), so on CUDA their sum includes launch gaps that the graph removes. On
-        the iterations followed by object flips, "resample" includes them.
+        Stages run eagerly (no graph), so on CUDA their sum includes launch gaps that the graph removes.
+        ``total`` is the sum of ``STAGES``; on the iterations followed by object flips, the flips are timed
+        apart, under ``object_flip`` (absent on the others).
         """
         stages = self._stages()
         if self._flip_due(self.iteration + 1):
-            resample = stages["resample"]
-
-            def resample_and_flip() -> None:
-                resample()
-                self._object_flip()
-
-            stages["resample"] = resample_and_flip
+            stages["object_flip"] = functools.partial(self._object_flip, self.iteration + 1)
         out = {}
         dev = wp.get_device(self.device)
         if dev.is_cuda:

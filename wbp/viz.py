@@ -43,6 +43,7 @@ of the metrics.
 from __future__ import annotations
 
 import math
+import time
 import uuid
 from pathlib import Path
 from types import TracebackType
@@ -158,6 +159,10 @@ class RerunObserver:
         self.solver = solver
         self.recorded: list[int] = []
         """Iteration numbers recorded so far, in order."""
+        self.seconds = 0.0
+        """Host time spent recording so far (snapshots, estimate renders, logging) [s]."""
+        self.render_seconds = 0.0
+        """The part of ``seconds`` spent rendering the estimate's mask [s]."""
         self._last: tuple[int, float | None] | None = None
         self._closed = False
 
@@ -347,6 +352,7 @@ class RerunObserver:
             self.log_iteration(solver, int(iteration), iteration_ms)
         # The flips followed this iteration: copy their results (only then, they are device arrays).
         if getattr(solver, "flip_iteration", None) == int(iteration) + 1:
+            t0 = time.perf_counter()
             flip = solver.last_flip()
             self.rec.set_time(TIMELINE, sequence=int(iteration))
             esc = rr.escape_entity_path_part
@@ -354,6 +360,7 @@ class RerunObserver:
                 self.rec.log(f"metrics/{esc(name)}/flip_gain", rr.Scalars(float(flip["gain"][o])))
                 self.rec.log(f"metrics/{esc(name)}/flip_taken", rr.Scalars(float(flip["taken"][o])))
                 self.rec.log(f"metrics/{esc(name)}/flip_settled", rr.Scalars(float(flip["settled"][o])))
+            self.seconds += time.perf_counter() - t0
 
     def finish(self, solver: Any) -> None:
         """Record the last iteration when it was skipped (no-op when already recorded).
@@ -375,6 +382,7 @@ class RerunObserver:
         """
         if self._closed:
             raise RuntimeError(f"RerunObserver for {self.path} is closed")
+        t0 = time.perf_counter()
         snap = solver.snapshot()
         rec = self.rec
         rec.set_time(TIMELINE, sequence=int(iteration))
@@ -403,14 +411,17 @@ class RerunObserver:
                 )
 
         frame = solver.frame
+        t1 = time.perf_counter()
         result = self._renderer.render(best, np.asarray(frame.K, dtype=np.float64), frame.width, frame.height)
         label = _host(result.label).reshape(frame.height, frame.width).astype(np.int64)
+        self.render_seconds += time.perf_counter() - t1
         dtype = np.uint8 if len(self._keys) < 255 else np.uint16
         mask = np.where(label >= 0, label + 1, 0).astype(dtype)
         rec.log("world/camera/estimate_mask", rr.SegmentationImage(mask, opacity=0.5, draw_order=2.0))
         if iteration_ms is not None and math.isfinite(float(iteration_ms)):
             rec.log("metrics/iteration_ms", rr.Scalars(float(iteration_ms)))
         self.recorded.append(int(iteration))
+        self.seconds += time.perf_counter() - t0
 
     # File.
 
