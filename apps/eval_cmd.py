@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import time
@@ -57,6 +58,14 @@ def add_eval_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
     p.add_argument("--icp-points", type=int, default=1000, help="ICP points per part (default: 1000)")
     p.add_argument("--icp-iterations", type=int, default=25, help="ICP iterations (default: 25)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument(
+        "--merge",
+        nargs="+",
+        metavar="DIR",
+        default=None,
+        help="run nothing: write the tables of these earlier --out folders together under --out (methods "
+        "or scenes run apart; a run cut short gives the scenes it finished)",
+    )
     from wbp.distributed import add_scaleout_options
 
     add_scaleout_options(p)
@@ -94,6 +103,9 @@ def run_eval_cmd(args: argparse.Namespace) -> int:
     from wbp.distributed import parse_devices
     from wbp.eval import EVAL_METHODS, EvalSettings, benchmark_scenes, run_eval
     from wbp.localize import default_device
+
+    if args.merge:
+        return _merge(args)
 
     methods = list(EVAL_METHODS) if args.methods is None else [m.strip() for m in args.methods.split(",")]
     unknown = [m for m in methods if m not in EVAL_METHODS]
@@ -145,7 +157,12 @@ def run_eval_cmd(args: argparse.Namespace) -> int:
         f"{'' if args.heatmaps == 'learned' else f' (quality {args.quality})'}, "
         f"{where}, {seconds:.1f} s ({len(scenes) / seconds:.2f} scenes/s)"
     )
-    for m, splits in result["table1"].items():
+    _print_table1(result["table1"], args.out)
+    return 0
+
+
+def _print_table1(t1: dict, out: str) -> None:
+    for m, splits in t1.items():
         o = splits["overall"]
         add = o["add_cm"][0]
         print(
@@ -153,5 +170,21 @@ def run_eval_cmd(args: argparse.Namespace) -> int:
             if not math.isnan(add)
             else f"  {m}: no instances"
         )
-    print(f"wbp eval: wrote {args.out}/table1.md, table2.md, pass_rate.png, results.jsonl")
+    print(f"wbp eval: wrote {out}/table1.md, table2.md, pass_rate.png, results.jsonl")
+
+
+def _merge(args: argparse.Namespace) -> int:
+    """``wbp eval --merge DIR ... --out OUT``: the tables of earlier runs together."""
+    from wbp.eval import merge_runs
+
+    missing = [d for d in args.merge if not Path(d).is_dir()]
+    if missing:
+        raise WbpError(f"--merge: no such folder: {', '.join(missing)}")
+    try:
+        result = merge_runs(args.merge, args.out)
+    except (ValueError, KeyError, json.JSONDecodeError) as e:
+        raise WbpError(f"--merge: {e}") from None
+    scenes = len({r["scene"] for r in result["rows"]})
+    print(f"wbp eval: merged {len(args.merge)} runs: {scenes} scenes, {len(result['rows'])} rows")
+    _print_table1(result["table1"], args.out)
     return 0

@@ -1,6 +1,7 @@
 """The evaluation (wbp.eval): the no-heat joint rule, table aggregation, and a CPU smoke run of `wbp eval`."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 
@@ -95,6 +96,56 @@ def test_cli_smoke_eval(tmp_path):
     assert {"device", "classes"} <= set(t2)
     assert all(set(v) == {"DRN+ICP", "Parts-PF"} for v in t2["classes"].values())
     assert (out / "pass_rate.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_merge_of_runs_apart_equals_one_run(tmp_path, capsys):
+    """`wbp eval --merge`: methods run apart, and scenes run apart with one run cut short (it left only its
+    results.partial.jsonl), give the tables of one run of everything (the same JSON, settings included);
+    overlapping rows and other settings are refused with one line and exit code 2."""
+    common = ["--particles", "20", "--iterations", "3", "--width", "160", "--height", "120"]
+    common += ["--cache", str(tmp_path / "c"), "--icp-points", "150", "--icp-iterations", "10"]
+    common += ["--device", "cpu", "--quiet"]
+
+    def run(name: str, *extra: str) -> Path:
+        assert main(["eval", "--out", str(tmp_path / name), *extra, *common]) == 0
+        return tmp_path / name
+
+    whole = run("whole", "--scenes", "2", "--methods", "DRN+ICP,Parts-PF")
+    icp = run("icp", "--scenes", "2", "--methods", "DRN+ICP")
+    first = run("pf0", "--uncluttered", "1", "--cluttered", "0", "--methods", "Parts-PF")
+    cut = run("pf1", "--uncluttered", "0", "--cluttered", "1", "--methods", "Parts-PF")
+    (cut / "results.jsonl").rename(cut / "results.partial.jsonl")  # as a run cut short leaves it
+    for f in ("table1.json", "table1.md", "table2.json", "table2.md"):
+        (cut / f).unlink()
+    capsys.readouterr()
+    assert main(["eval", "--merge", str(icp), str(first), str(cut), "--out", str(tmp_path / "m")]) == 0
+    assert "merged 3 runs: 2 scenes" in capsys.readouterr().out
+    merged = tmp_path / "m"
+    for f in ("table1.json", "table2.json"):
+        a, b = (json.loads((d / f).read_text()) for d in (whole, merged))
+        assert a == b, f
+    assert "pf1 (partial, cpu (CPU)): scenes per method: Parts-PF 1" in (merged / "table1.md").read_text()
+    assert timeless(read_rows(merged)) == timeless(read_rows(whole))
+
+    assert main(["eval", "--merge", str(whole), str(icp), "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "DRN+ICP on " in err and "is in both" in err and len(err.splitlines()) == 1
+    other = tmp_path / "other"
+    assert (
+        main(["eval", "--out", str(other), "--scenes", "1", "--methods", "DRN+ICP", "--seed", "1", *common])
+        == 0
+    )
+    assert main(["eval", "--merge", str(first), str(other), "--out", str(tmp_path / "y")]) == 2
+    assert "other settings (seed: 0 vs 1)" in capsys.readouterr().err
+
+
+def read_rows(folder: Path) -> list[dict]:
+    return [json.loads(x) for x in (folder / "results.jsonl").read_text().splitlines()]
+
+
+def timeless(rows: list[dict]) -> set[str]:
+    """The rows without their wall times, as comparable strings."""
+    return {json.dumps({k: v for k, v in r.items() if k != "seconds"}, sort_keys=True) for r in rows}
 
 
 def test_cli_eval_learned_heatmaps(tmp_path):

@@ -16,7 +16,8 @@
   neighbour with an estimate, through the joint at a joint value drawn uniformly within the limits.
   MP+RGB+ICP: ICP of each part of the MP+RGB estimate against its masked depth (parts without masked
   depth keep the MP+RGB pose, which the solver already placed through the joints).
-- ``run_eval`` writes ``table1.md/json``, ``table2.md/json``, ``pass_rate.png`` and ``results.jsonl``.
+- ``run_eval`` writes ``table1.md/json``, ``table2.md/json``, ``pass_rate.png`` and ``results.jsonl``;
+  ``merge_runs`` writes them for several runs together (methods or scenes run apart, runs cut short).
 """
 
 from __future__ import annotations
@@ -55,6 +56,7 @@ __all__ = [
     "eval_scene",
     "fill_missing_parts",
     "icp_refine",
+    "merge_runs",
     "object_errors",
     "part_clouds",
     "pass_rate",
@@ -63,6 +65,7 @@ __all__ = [
     "run_method",
     "table1",
     "table2",
+    "write_tables",
 ]
 
 EVAL_METHODS = ("DRN+ICP", "Parts-PF", "MP+RGB", "MP+RGB+ICP", "MP+RGB-D+Aug", "MP+RGB-D")
@@ -70,6 +73,10 @@ EVAL_METHODS = ("DRN+ICP", "Parts-PF", "MP+RGB", "MP+RGB+ICP", "MP+RGB-D+Aug", "
 
 BENCH_SEED = 2019
 """Data-set seed of the benchmark (fixed: every run evaluates the same scenes)."""
+
+RUN_FILE = "run.json"
+"""What ``run_eval`` writes first under its output folder: {"device", "settings", "methods", "excluded":
+{scene: objects left out}}, so that a run cut short still says how it was made (``merge_runs``)."""
 
 UNCLUTTERED_TOOLS = 3
 """Tools per uncluttered scene: 20 x 3 + 17 x 8 = 196 instances, the paper's count."""
@@ -500,17 +507,18 @@ def table2(rows: Sequence[dict], methods: Sequence[str]) -> dict:
     }
 
 
-def _header(title: str, device: str, settings: dict) -> list[str]:
+def _header(title: str, device: str, settings: dict, notes: Sequence[str] = ()) -> list[str]:
     s = ", ".join(f"{k}={v}" for k, v in settings.items())
     if settings.get("heatmaps") == "learned":
         heat = f"Heatmaps: learned (wbp.seg, weights {settings.get('seg_weights') or 'shipped'})"
     else:
         heat = f"Heatmaps: simulated (wbp.synth_sensor), quality {settings.get('quality')}"
-    return [f"# {title}", "", f"Device: {device}", "", heat, "", f"Settings: {s}", ""]
+    lines = [f"# {title}", "", f"Device: {device}", "", heat, "", f"Settings: {s}", ""]
+    return lines + ([*notes, ""] if notes else [])
 
 
-def _table1_md(t1: dict, device: str, settings: dict) -> str:
-    lines = _header("Table 1: ADD / ADD-S [cm], mean ± std", device, settings)
+def _table1_md(t1: dict, device: str, settings: dict, notes: Sequence[str] = ()) -> str:
+    lines = _header("Table 1: ADD / ADD-S [cm], mean ± std", device, settings, notes)
     lines.append("| method | split | n | ADD cm | ADD-S cm | <4 cm |")
     lines.append("|---|---|---|---|---|---|")
     for m, splits in t1.items():
@@ -524,8 +532,10 @@ def _table1_md(t1: dict, device: str, settings: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _table2_md(t2: dict, methods: Sequence[str], device: str, settings: dict) -> str:
-    lines = _header("Table 2: fraction of instances with ADD < 4 cm, per class", device, settings)
+def _table2_md(
+    t2: dict, methods: Sequence[str], device: str, settings: dict, notes: Sequence[str] = ()
+) -> str:
+    lines = _header("Table 2: fraction of instances with ADD < 4 cm, per class", device, settings, notes)
     lines.append("| class | " + " | ".join(methods) + " |")
     lines.append("|---" * (len(methods) + 1) + "|")
     for c, v in t2["classes"].items():
@@ -633,7 +643,8 @@ def run_eval(
 ) -> dict:
     """Evaluate methods on benchmark scenes and write the tables, the plot and the per-instance rows.
 
-    Writes under ``out_dir``: ``table1.md``, ``table1.json`` ({"device", "settings", "methods": {method:
+    Writes under ``out_dir``: ``run.json`` first (``RUN_FILE``), ``table1.md``, ``table1.json`` ({"device",
+    "settings", "methods": {method:
     {split: {"add_cm": [mean, std], "adds_cm": [mean, std], "n"}}}}), ``table2.md``, ``table2.json``
     ({"device", "classes": {class: {method: fraction under 4 cm}}, "screwdriver_adds_cm",
     "screwdriver_adds_pass"}), ``pass_rate.png`` and ``results.jsonl`` (one row per method and instance).
@@ -674,7 +685,14 @@ def run_eval(
         dev = device_name(devices[0] if devices else device)
     sett = dataclasses.asdict(settings)
     excluded = sum(len(s.excluded) for s in scenes)
-    sett.update({"scenes": len(scenes), "excluded_instances": excluded})
+    sett.update({"image": _image_size(scenes), "scenes": len(scenes), "excluded_instances": excluded})
+    run = {
+        "device": dev,
+        "settings": sett,
+        "methods": list(methods),
+        "excluded": {bs.name: len(bs.excluded) for bs in scenes},
+    }
+    (out / RUN_FILE).write_text(json.dumps(run, indent=1))
     jobs = [SceneJob(scene=bs, methods=list(methods), settings=settings) for bs in scenes]
     partial = out / "results.partial.jsonl"
     partial.write_text("")
@@ -697,17 +715,149 @@ def run_eval(
         for row in rows:
             f.write(json.dumps(row) + "\n")
     partial.unlink()
+    t1, t2 = write_tables(rows, methods, out, dev, sett)
+    return {"table1": t1, "table2": t2, "rows": rows, "excluded": excluded}
+
+
+def _image_size(scenes: Sequence[BenchScene]) -> str:
+    """ "WxH" of the scenes' camera.json (sizes joined by "," where they differ)."""
+    sizes = []
+    for bs in scenes:
+        cam = json.loads((Path(bs.folder) / "camera.json").read_text())
+        size = f"{cam['width']}x{cam['height']}"
+        if size not in sizes:
+            sizes.append(size)
+    return ",".join(sizes)
+
+
+def write_tables(
+    rows: Sequence[dict],
+    methods: Sequence[str],
+    out_dir: str | Path,
+    device: str,
+    settings: dict,
+    notes: Sequence[str] = (),
+) -> tuple[dict, dict]:
+    """Write ``table1.md/json``, ``table2.md/json`` and ``pass_rate.png`` of ``rows`` under ``out_dir``.
+
+    Args:
+        rows: ``results.jsonl`` rows.
+        methods: Methods in table order.
+        out_dir: Output folder (exists).
+        device: Device line of the headers.
+        settings: Settings line of the headers and ``table1.json["settings"]``.
+        notes: Extra header lines of the Markdown tables (e.g. what a merge was made of).
+
+    Returns:
+        ``(table1(rows, methods), table2(rows, methods))``.
+    """
+    out = Path(out_dir)
     t1 = table1(rows, methods)
     t2 = table2(rows, methods)
-    (out / "table1.json").write_text(json.dumps({"device": dev, "settings": sett, "methods": t1}, indent=1))
-    (out / "table2.json").write_text(json.dumps({"device": dev, **t2}, indent=1))
+    (out / "table1.json").write_text(
+        json.dumps({"device": device, "settings": settings, "methods": t1}, indent=1)
+    )
+    (out / "table2.json").write_text(json.dumps({"device": device, **t2}, indent=1))
+    shown = {m: dict(splits) for m, splits in t1.items()}
     for m in methods:  # the md also shows the pass rate; the json keeps the required shape
-        for split in t1[m]:
+        for split in shown[m]:
             sel = [
                 r["add"] for r in rows if r["method"] == m and (split == "overall" or r["clutter"] == split)
             ]
-            t1[m][split] = {**t1[m][split], "pass": pass_rate(sel)}
-    (out / "table1.md").write_text(_table1_md(t1, dev, sett))
-    (out / "table2.md").write_text(_table2_md(t2, methods, dev, sett))
-    _plot(rows, methods, out / "pass_rate.png", dev)
-    return {"table1": table1(rows, methods), "table2": t2, "rows": rows, "excluded": excluded}
+            shown[m][split] = {**shown[m][split], "pass": pass_rate(sel)}
+    (out / "table1.md").write_text(_table1_md(shown, device, settings, notes))
+    (out / "table2.md").write_text(_table2_md(t2, methods, device, settings, notes))
+    _plot(rows, methods, out / "pass_rate.png", device)
+    return t1, t2
+
+
+def _run_of(folder: Path) -> tuple[dict, list[dict], bool]:
+    """The run description, the rows and whether the run is partial, of one ``run_eval`` output folder."""
+    if (folder / RUN_FILE).is_file():
+        run = json.loads((folder / RUN_FILE).read_text())
+    elif (folder / "table1.json").is_file():  # a run written before run.json existed
+        t1 = json.loads((folder / "table1.json").read_text())
+        run = {"device": t1["device"], "settings": t1["settings"], "methods": list(t1["methods"])}
+    else:
+        raise ValueError(f"{folder}: neither {RUN_FILE} nor table1.json (not a `wbp eval` output folder)")
+    for name, partial in (("results.jsonl", False), ("results.partial.jsonl", True)):
+        file = folder / name
+        if file.is_file():
+            rows = [json.loads(line) for line in file.read_text().splitlines() if line.strip()]
+            return run, rows, partial
+    raise ValueError(f"{folder}: no results.jsonl or results.partial.jsonl")
+
+
+MERGE_FREE = ("scenes", "excluded_instances")
+"""Settings that may differ between merged runs (they are recounted for the merge)."""
+
+
+def merge_runs(folders: Sequence[str | Path], out_dir: str | Path) -> dict:
+    """Tables of several ``run_eval`` outputs together: methods run apart, or scenes run apart (a run cut
+    short contributes its ``results.partial.jsonl``, the scenes it finished).
+
+    The runs must share every setting but the scene count (``MERGE_FREE``), and no (method, scene, object)
+    may come twice. Writes the tables, the plot and ``results.jsonl`` of the union under ``out_dir``, with a
+    header line naming each input and how many scenes it gave each of its methods.
+
+    Args:
+        folders: ``wbp eval --out`` folders.
+        out_dir: Output folder (created).
+
+    Returns:
+        ``{"table1": ..., "table2": ..., "rows": [...], "excluded": n}``.
+
+    Raises:
+        ValueError: A folder is not an eval output, the settings differ or rows overlap.
+    """
+    if not folders:
+        raise ValueError("nothing to merge")
+    runs = [(Path(f), *_run_of(Path(f))) for f in folders]
+    base = {k: v for k, v in runs[0][1]["settings"].items() if k not in MERGE_FREE}
+    for folder, run, _, _ in runs[1:]:
+        other = {k: v for k, v in run["settings"].items() if k not in MERGE_FREE}
+        diff = sorted(k for k in set(base) | set(other) if base.get(k) != other.get(k))
+        if diff:
+            what = ", ".join(f"{k}: {base.get(k)!r} vs {other.get(k)!r}" for k in diff)
+            raise ValueError(f"{runs[0][0]} and {folder} were run with other settings ({what})")
+    rows: list[dict] = []
+    seen: dict[tuple, Path] = {}
+    notes = []
+    excluded: dict[str, int] = {}
+    for folder, run, run_rows, partial in runs:
+        for r in run_rows:
+            key = (r["method"], r["scene"], r["object"])
+            if key in seen:
+                raise ValueError(f"{key[0]} on {key[1]} ({key[2]}) is in both {seen[key]} and {folder}")
+            seen[key] = folder
+        rows += run_rows
+        excluded.update(run.get("excluded", {}))
+        counts = ", ".join(
+            f"{m} {len({r['scene'] for r in run_rows if r['method'] == m})}"
+            for m in EVAL_METHODS
+            if any(r["method"] == m for r in run_rows)
+        )
+        state = "partial" if partial else "complete"
+        notes.append(f"- {folder} ({state}, {run['device']}): scenes per method: {counts or 'none'}")
+    methods = [m for m in EVAL_METHODS if any(r["method"] == m for r in rows)]
+    devices = list(dict.fromkeys(run["device"] for _, run, _, _ in runs))
+    scenes = sorted({r["scene"] for r in rows})
+    n_excluded = (
+        sum(excluded.get(s, 0) for s in scenes)
+        if excluded
+        else runs[0][1]["settings"].get("excluded_instances", 0)
+    )
+    sett = {**base, "scenes": len(scenes), "excluded_instances": n_excluded}
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    order = {m: i for i, m in enumerate(EVAL_METHODS)}
+    # A run's order: its scenes as benchmark_scenes lists them (uncluttered first), each scene's methods.
+    rows.sort(key=lambda r: (r["clutter"] != "uncluttered", r["scene"], order[r["method"]]))
+    with open(out / "results.jsonl", "w") as f:
+        f.writelines(json.dumps(r) + "\n" for r in rows)
+    dev = " + ".join(devices)
+    (out / RUN_FILE).write_text(
+        json.dumps({"device": dev, "settings": sett, "methods": methods, "excluded": excluded}, indent=1)
+    )
+    t1, t2 = write_tables(rows, methods, out, dev, sett, ["Merged from:", *notes])
+    return {"table1": t1, "table2": t2, "rows": rows, "excluded": n_excluded}
