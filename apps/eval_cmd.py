@@ -59,6 +59,12 @@ def add_eval_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
     p.add_argument("--icp-iterations", type=int, default=25, help="ICP iterations (default: 25)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the run of the same methods and settings cut short in --out: the scenes it finished "
+        "are kept, the others run",
+    )
+    p.add_argument(
         "--merge",
         nargs="+",
         metavar="DIR",
@@ -146,7 +152,15 @@ def run_eval_cmd(args: argparse.Namespace) -> int:
     scenes = benchmark_scenes(cache, u, c, args.quality, args.width, args.height, device, progress)
     start = time.perf_counter()
     result = run_eval(
-        methods, scenes, device, settings, args.out, progress=progress, devices=devices, ray_address=args.ray
+        methods,
+        scenes,
+        device,
+        settings,
+        args.out,
+        progress=progress,
+        devices=devices,
+        ray_address=args.ray,
+        resume=args.resume,
     )
     seconds = time.perf_counter() - start
     where = f"ray {args.ray}" if args.ray else ", ".join(devices) if devices else device
@@ -156,6 +170,7 @@ def run_eval_cmd(args: argparse.Namespace) -> int:
         f"({result['excluded']} with no visible part left out), heatmaps {args.heatmaps}"
         f"{'' if args.heatmaps == 'learned' else f' (quality {args.quality})'}, "
         f"{where}, {seconds:.1f} s ({len(scenes) / seconds:.2f} scenes/s)"
+        + (f"; {result['resumed']} scenes kept from the run resumed" if result["resumed"] else "")
     )
     _print_table1(result["table1"], args.out)
     return 0

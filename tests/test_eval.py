@@ -1,6 +1,7 @@
 """The evaluation (wbp.eval): the no-heat joint rule, table aggregation, and a CPU smoke run of `wbp eval`."""
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -137,6 +138,53 @@ def test_merge_of_runs_apart_equals_one_run(tmp_path, capsys):
     )
     assert main(["eval", "--merge", str(first), str(other), "--out", str(tmp_path / "y")]) == 2
     assert "other settings (seed: 0 vs 1)" in capsys.readouterr().err
+
+
+def test_resume_runs_only_the_scenes_left(tmp_path, capsys):
+    """`wbp eval --resume` on a run cut short in the middle of its second scene's rows (and of a line) keeps
+    the first scene's rows as they were and runs the second again: the tables of one uninterrupted run. A
+    finished run resumes to itself; a run of other settings is refused with one line and exit code 2."""
+    common = ["--scenes", "2", "--methods", "Parts-PF", "--particles", "20", "--iterations", "3"]
+    common += [
+        "--width",
+        "160",
+        "--height",
+        "120",
+        "--cache",
+        str(tmp_path / "c"),
+        "--device",
+        "cpu",
+        "--quiet",
+    ]
+    whole, cut = tmp_path / "whole", tmp_path / "cut"
+    assert main(["eval", "--out", str(whole), *common]) == 0
+    rows = read_rows(whole)
+    first = rows[0]["scene"]
+    shutil.copytree(whole, cut)
+    for f in ("results.jsonl", "table1.json", "table1.md", "table2.json", "table2.md", "pass_rate.png"):
+        (cut / f).unlink()
+    kept = [{**r, "seconds": -1.0} for r in rows if r["scene"] == first]  # marks rows not run again
+    rest = [r for r in rows if r["scene"] != first]
+    assert len(rest) >= 2
+    cut_off = [json.dumps(r) + "\n" for r in [*kept, {**rest[0], "seconds": -2.0}]] + [
+        json.dumps(rest[1])[:40]
+    ]
+    (cut / "results.partial.jsonl").write_text("".join(cut_off))  # the second scene's rows cut short
+    capsys.readouterr()
+    assert main(["eval", "--out", str(cut), "--resume", *common]) == 0
+    assert "; 1 scenes kept from the run resumed" in capsys.readouterr().out
+    again = read_rows(cut)
+    assert [r["seconds"] for r in again if r["scene"] == first] == [-1.0] * len(kept)
+    assert all(r["seconds"] > 0 for r in again if r["scene"] != first)  # run again, the cut-off row too
+    assert timeless(again) == timeless(rows)
+    assert [r["scene"] for r in again] == [r["scene"] for r in rows]
+    for f in ("table1.json", "table2.json"):
+        assert json.loads((cut / f).read_text()) == json.loads((whole / f).read_text()), f
+    assert main(["eval", "--out", str(cut), "--resume", *common]) == 0
+    assert "; 2 scenes kept" in capsys.readouterr().out
+    assert main(["eval", "--out", str(cut), "--resume", "--seed", "1", *common]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "cannot resume" in err and "seed: 0 vs 1" in err and len(err.splitlines()) == 1
 
 
 def read_rows(folder: Path) -> list[dict]:

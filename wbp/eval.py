@@ -41,7 +41,7 @@ from .localize import METHODS, PASS_THRESHOLD, localize, method_config
 from .metrics import add, add_s, object_errors, pass_rate, pass_rate_curve
 from .model import ObjectModel
 from .render import build_warp_mesh
-from .types import Config, JointType, Scene
+from .types import Config, ConfigError, JointType, Scene
 
 __all__ = [
     "BENCH_SEED",
@@ -640,6 +640,7 @@ def run_eval(
     progress: bool = True,
     devices: list[str] | None = None,
     ray_address: str | None = None,
+    resume: bool = False,
 ) -> dict:
     """Evaluate methods on benchmark scenes and write the tables, the plot and the per-instance rows.
 
@@ -663,12 +664,15 @@ def run_eval(
         progress: Show a progress bar over the scenes.
         devices: Spread the scenes over these devices, one worker process each.
         ray_address: Run the scenes as Ray tasks on this cluster (``"local"`` starts one).
+        resume: Continue a run of the same methods and settings cut short in ``out_dir``: the scenes in its
+            ``results.partial.jsonl`` are kept, not run again (a complete ``results.jsonl`` is kept whole).
 
     Returns:
-        ``{"table1": ..., "table2": ..., "rows": [...], "excluded": n}``.
+        ``{"table1": ..., "table2": ..., "rows": [...], "excluded": n, "resumed": scenes kept}``.
 
     Raises:
         RuntimeError: A scene failed (after all the others ran); the message lists each failure.
+        ConfigError: ``resume`` with a run of other methods or settings in ``out_dir``.
     """
     from .distributed import map_scenes
 
@@ -692,31 +696,79 @@ def run_eval(
         "methods": list(methods),
         "excluded": {bs.name: len(bs.excluded) for bs in scenes},
     }
-    (out / RUN_FILE).write_text(json.dumps(run, indent=1))
-    jobs = [SceneJob(scene=bs, methods=list(methods), settings=settings) for bs in scenes]
     partial = out / "results.partial.jsonl"
-    partial.write_text("")
+    kept = _resumable_rows(out, run, scenes) if resume else []
+    (out / RUN_FILE).write_text(json.dumps(run, indent=1))
+    done = {r["scene"] for r in kept}
+    partial.write_text("".join(json.dumps(row) + "\n" for row in kept))
+    jobs = [
+        SceneJob(scene=bs, methods=list(methods), settings=settings) for bs in scenes if bs.name not in done
+    ]
 
     def save(result) -> None:  # rows as scenes finish: a run cut short keeps what it measured
         if result.ok:
             with open(partial, "a") as f:
                 f.writelines(json.dumps(row) + "\n" for row in result.value)
 
-    results = map_scenes(
-        eval_scene, jobs, devices or [device], ray_address, progress=progress, on_result=save
+    results = (
+        map_scenes(eval_scene, jobs, devices or [device], ray_address, progress=progress, on_result=save)
+        if jobs
+        else []
     )
     failed = [r for r in results if not r.ok]
     if failed:
         lines = [f"{r.item.scene.name} on {r.device}: {r.one_line()}" for r in failed]
         first = f"\nfirst failure:\n{failed[0].traceback}" if failed[0].traceback else ""
         raise RuntimeError(f"{len(failed)} of {len(results)} scene(s) failed:\n" + "\n".join(lines) + first)
-    rows: list[dict] = [row for r in results for row in r.value]
+    rows: list[dict] = kept + [row for r in results for row in r.value]
+    if kept:  # the order of one run: scene order, then method order (objects as they came)
+        scene_at = {bs.name: i for i, bs in enumerate(scenes)}
+        rows.sort(key=lambda r: (scene_at[r["scene"]], methods.index(r["method"])))
     with open(out / "results.jsonl", "w") as f:
         for row in rows:
             f.write(json.dumps(row) + "\n")
     partial.unlink()
     t1, t2 = write_tables(rows, methods, out, dev, sett)
-    return {"table1": t1, "table2": t2, "rows": rows, "excluded": excluded}
+    return {"table1": t1, "table2": t2, "rows": rows, "excluded": excluded, "resumed": len(done)}
+
+
+def _resumable_rows(out: Path, run: dict, scenes: Sequence[BenchScene]) -> list[dict]:
+    """The rows of an earlier run in ``out`` to keep when resuming with ``run`` (see ``run_eval``): those of
+    its complete ``results.jsonl``, else of its ``results.partial.jsonl``, for the scenes of ``scenes``
+    with a row for every method and instance (a scene cut off in the middle of its rows runs again);
+    [] when ``out`` holds no earlier run."""
+    if not (out / RUN_FILE).is_file():
+        return []
+    prev = json.loads((out / RUN_FILE).read_text())
+    same = {k: v for k, v in prev["settings"].items() if k not in MERGE_FREE}
+    want = json.loads(json.dumps({k: v for k, v in run["settings"].items() if k not in MERGE_FREE}))
+    if prev["methods"] != run["methods"] or same != want:
+        diff = sorted(k for k in set(same) | set(want) if same.get(k) != want.get(k))
+        what = (
+            [f"methods: {prev['methods']} vs {run['methods']}"] if prev["methods"] != run["methods"] else []
+        )
+        what += [f"{k}: {same.get(k)!r} vs {want.get(k)!r}" for k in diff]
+        raise ConfigError(f"cannot resume the run in {out}: it was made otherwise ({', '.join(what)})")
+    for name in ("results.jsonl", "results.partial.jsonl"):
+        if not (out / name).is_file():
+            continue
+        rows = []
+        for line in (out / name).read_text().splitlines():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:  # a line cut by the end of the run
+                break
+        counts: dict[tuple[str, str], int] = {}
+        for r in rows:
+            counts[r["scene"], r["method"]] = counts.get((r["scene"], r["method"]), 0) + 1
+        whole = set()
+        for bs in scenes:
+            objects = json.loads((Path(bs.folder) / "objects.json").read_text())
+            n = len([o for o in objects if o["name"] not in bs.excluded])
+            if n and all(counts.get((bs.name, m), 0) == n for m in run["methods"]):
+                whole.add(bs.name)
+        return [r for r in rows if r["scene"] in whole]
+    return []
 
 
 def _image_size(scenes: Sequence[BenchScene]) -> str:
