@@ -65,6 +65,11 @@ def stage_rng(seed: int, stage: int, tid: int) -> wp.uint32:
     return wp.rand_init(seed * 7919 + stage * 104729, tid)
 
 
+_MURMUR_C1 = wp.constant(wp.uint32(0x85EBCA6B))
+_MURMUR_C2 = wp.constant(wp.uint32(0xC2B2AE35))
+# Typed constants: a literal above 2^31 inside a kernel is first emitted as an int32 (a compiler warning).
+
+
 @wp.func
 def hash_u32(x: wp.uint32) -> wp.uint32:
     """Avalanche mix of a 32-bit integer (xor-shift / multiply, the constants of MurmurHash3's finaliser).
@@ -73,9 +78,9 @@ def hash_u32(x: wp.uint32) -> wp.uint32:
     ``benchmarks/bench_iteration.py`` has its NumPy twin (the tests check them equal).
     """
     x = x ^ (x >> wp.uint32(16))
-    x = x * wp.uint32(0x85EBCA6B)
+    x = x * _MURMUR_C1
     x = x ^ (x >> wp.uint32(13))
-    x = x * wp.uint32(0xC2B2AE35)
+    x = x * _MURMUR_C2
     return x ^ (x >> wp.uint32(16))
 
 
