@@ -78,6 +78,10 @@ RUN_FILE = "run.json"
 """What ``run_eval`` writes first under its output folder: {"device", "settings", "methods", "excluded":
 {scene: objects left out}}, so that a run cut short still says how it was made (``merge_runs``)."""
 
+MERGE_FREE = ("scenes", "excluded_instances")
+"""Settings that may differ between merged or resumed runs (they are recounted for the merge)."""
+
+
 UNCLUTTERED_TOOLS = 3
 """Tools per uncluttered scene: 20 x 3 + 17 x 8 = 196 instances, the paper's count."""
 
@@ -740,15 +744,11 @@ def _resumable_rows(out: Path, run: dict, scenes: Sequence[BenchScene]) -> list[
     if not (out / RUN_FILE).is_file():
         return []
     prev = json.loads((out / RUN_FILE).read_text())
-    same = {k: v for k, v in prev["settings"].items() if k not in MERGE_FREE}
-    want = json.loads(json.dumps({k: v for k, v in run["settings"].items() if k not in MERGE_FREE}))
-    if prev["methods"] != run["methods"] or same != want:
-        diff = sorted(k for k in set(same) | set(want) if same.get(k) != want.get(k))
-        what = (
-            [f"methods: {prev['methods']} vs {run['methods']}"] if prev["methods"] != run["methods"] else []
-        )
-        what += [f"{k}: {same.get(k)!r} vs {want.get(k)!r}" for k in diff]
-        raise ConfigError(f"cannot resume the run in {out}: it was made otherwise ({', '.join(what)})")
+    diff = _settings_diff(prev["settings"], run["settings"])
+    if prev["methods"] != run["methods"]:
+        diff.insert(0, f"methods: {prev['methods']} vs {run['methods']}")
+    if diff:
+        raise ConfigError(f"cannot resume the run in {out}: it was made otherwise ({', '.join(diff)})")
     for name in ("results.jsonl", "results.partial.jsonl"):
         if not (out / name).is_file():
             continue
@@ -840,8 +840,10 @@ def _run_of(folder: Path) -> tuple[dict, list[dict], bool]:
     raise ValueError(f"{folder}: no results.jsonl or results.partial.jsonl")
 
 
-MERGE_FREE = ("scenes", "excluded_instances")
-"""Settings that may differ between merged runs (they are recounted for the merge)."""
+def _settings_diff(a: dict, b: dict) -> list[str]:
+    """ "name: a vs b" for every setting but ``MERGE_FREE`` that differs (compared as JSON stores them)."""
+    a, b = (json.loads(json.dumps({k: v for k, v in x.items() if k not in MERGE_FREE})) for x in (a, b))
+    return [f"{k}: {a.get(k)!r} vs {b.get(k)!r}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
 
 
 def merge_runs(folders: Sequence[str | Path], out_dir: str | Path) -> dict:
@@ -865,13 +867,11 @@ def merge_runs(folders: Sequence[str | Path], out_dir: str | Path) -> dict:
     if not folders:
         raise ValueError("nothing to merge")
     runs = [(Path(f), *_run_of(Path(f))) for f in folders]
-    base = {k: v for k, v in runs[0][1]["settings"].items() if k not in MERGE_FREE}
     for folder, run, _, _ in runs[1:]:
-        other = {k: v for k, v in run["settings"].items() if k not in MERGE_FREE}
-        diff = sorted(k for k in set(base) | set(other) if base.get(k) != other.get(k))
+        diff = _settings_diff(runs[0][1]["settings"], run["settings"])
         if diff:
-            what = ", ".join(f"{k}: {base.get(k)!r} vs {other.get(k)!r}" for k in diff)
-            raise ValueError(f"{runs[0][0]} and {folder} were run with other settings ({what})")
+            raise ValueError(f"{runs[0][0]} and {folder} were run with other settings ({', '.join(diff)})")
+    base = {k: v for k, v in runs[0][1]["settings"].items() if k not in MERGE_FREE}
     rows: list[dict] = []
     seen: dict[tuple, Path] = {}
     notes = []
