@@ -271,6 +271,89 @@ def test_device_poses_and_shared_meshes(device, rng):
     np.testing.assert_array_equal(normal.numpy(), expected.normal)
 
 
+def random_spheres(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Camera-frame ball centres and radii of every kind: in view, at and beyond the image edges, around the
+    camera, straddling its plane, beside and behind it."""
+    centres = np.column_stack(
+        [rng.uniform(-0.6, 0.6, n), rng.uniform(-0.45, 0.45, n), rng.uniform(-0.3, 1.0, n)]
+    )
+    radii = rng.uniform(0.005, 0.25, n)
+    centres[:4] = [[0.0, 0.0, 0.05], [0.3, 0.0, -0.05], [0.0, 0.0, -0.5], [0.02, -0.01, 0.0]]
+    radii[:4] = [0.1, 0.1, 0.2, 0.05]
+    small = slice(4, 4 + n // 5)  # and small ones well inside the view
+    z = rng.uniform(0.4, 1.0, n // 5)
+    centres[small] = np.column_stack(
+        [rng.uniform(-0.25, 0.25, n // 5) * z, rng.uniform(-0.2, 0.2, n // 5) * z, z]
+    )
+    radii[small] = rng.uniform(0.005, 0.05, n // 5)
+    return centres, radii
+
+
+def test_sphere_rects_bound_every_ray_that_meets_the_sphere(device, rng):
+    """sphere_rects: every pixel whose ray meets the ball (float64 reference: the ray from the camera
+    through the pixel centre crosses the sphere at some t >= 0) lies in the ball's rectangle; for balls
+    whose image lies inside the frame, the rectangle is at most 3 px wider per side than those pixels (a
+    pixel of sampling, one of rounding, one of margin)."""
+    from wbp.kernels.render import SPHERE_PAD, sphere_rects
+
+    width, height = 96, 72
+    K = np.array([[90.0, 0.0, 47.0], [0.0, 88.0, 37.5], [0.0, 0.0, 1.0]])
+    centres, radii = random_spheres(rng, 300)
+    poses = np.tile(np.eye(4), (len(radii), 1, 1))
+    rects = wp.zeros(len(radii), dtype=wp.vec4i, device=device)
+    wp.launch(
+        sphere_rects,
+        dim=len(radii),
+        inputs=[
+            poses_to_warp(poses, device),
+            wp.array(centres.astype(np.float32), dtype=wp.vec3, device=device),
+            wp.array(radii.astype(np.float32), dtype=float, device=device),
+            K[0, 0],
+            K[1, 1],
+            K[0, 2],
+            K[1, 2],
+            width,
+            height,
+        ],
+        outputs=[rects],
+        device=device,
+    )
+    rects = rects.numpy()
+    d = pixel_rays(K, width, height)[0].reshape(height, width, 3)  # unit rays through the pixel centres
+    rows, cols = np.mgrid[0:height, 0:width]
+    tight = 0
+    for c, r, (c0, r0, c1, r1) in zip(centres, radii + SPHERE_PAD, rects, strict=True):
+        tc = d @ c
+        off = c[None, None, :] - tc[..., None] * d
+        gap = r * r - np.einsum("hwk,hwk->hw", off, off)
+        hit = (gap >= 0.0) & (tc + np.sqrt(np.maximum(gap, 0.0)) >= 0.0)  # the far crossing is ahead
+        inside = (cols >= c0) & (cols <= c1) & (rows >= r0) & (rows <= r1)
+        assert not np.any(hit & ~inside), (c, r, (c0, r0, c1, r1))
+        if c[2] > 1.5 * r and 0 < c0 and c1 < width - 1 and 0 < r0 and r1 < height - 1:
+            hr, hc = np.nonzero(hit)  # the silhouette lies wholly in the image: the rectangle is tight
+            if hit.any():
+                assert hc.min() - 3 <= c0 and c1 <= hc.max() + 3 and hr.min() - 3 <= r0 and r1 <= hr.max() + 3
+            else:  # a ball so small that it falls between pixel centres
+                assert c1 - c0 <= 6 and r1 - r0 <= 6
+            tight += 1
+    assert tight > 50  # the tightness bound was checked on enough balls
+
+
+def test_culling_keeps_edge_and_straddling_meshes(device, rng):
+    """Culled and unculled renders are the same image for meshes across the image edges, around the camera
+    and straddling its plane."""
+    centres, _ = random_spheres(rng, 12)
+    meshes = [trimesh.creation.icosphere(subdivisions=2, radius=0.08) for _ in centres]
+    poses = np.tile(np.eye(4), (len(centres), 1, 1))
+    poses[:, :3, :3] = [random_rotation(rng) for _ in centres]
+    poses[:, :3, 3] = centres
+    culled = Renderer(meshes, device).render(poses, K_SMALL, WIDTH, HEIGHT)
+    unculled = Renderer(meshes, device, cull=False).render(poses, K_SMALL, WIDTH, HEIGHT)
+    assert np.any(culled.label >= 0)
+    np.testing.assert_array_equal(culled.label, unculled.label)
+    np.testing.assert_array_equal(culled.depth, unculled.depth)
+
+
 def test_render_result_is_a_copy(device):
     """A returned image stays as it was when the renderer renders again (no view of a reused buffer)."""
     box = trimesh.creation.box(extents=[1.0, 1.0, 0.1])

@@ -15,7 +15,7 @@ import numpy as np
 import trimesh
 import warp as wp
 
-from wbp.kernels.render import make_render_kernel
+from wbp.kernels.render import make_render_kernel, sphere_rects
 
 from .geometry import bounding_sphere, matrix_to_pq
 from .parallel import cpu_ranges, run_parallel
@@ -118,6 +118,8 @@ class Renderer:
         self.sphere_radii = wp.array(np.asarray(radii, dtype=np.float32), dtype=float, device=self.device)
         """Bounding-sphere radii [m], shape (n_meshes,)."""
         self._kernel = make_render_kernel(bool(cull))
+        self.cull = bool(cull)
+        self._rects = wp.zeros(n, dtype=wp.vec4i, device=self.device)  # sphere_rects' output, per render
         # render()'s device images, kept for the last image size only (callers may render many crop sizes).
         self._buffers: tuple[wp.array, wp.array, wp.array] | None = None
 
@@ -177,8 +179,17 @@ class Renderer:
         K = np.asarray(K, dtype=np.float64)
         if K.shape != (3, 3):
             raise ValueError(f"K must have shape (3, 3), got {K.shape}")
-        inputs = [self.mesh_ids, poses, self.sphere_centres, self.sphere_radii]
-        inputs += [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])]
+        intrinsics = [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])]
+        spheres = [poses, self.sphere_centres, self.sphere_radii]
+        if self.cull and self.n_meshes:
+            wp.launch(
+                sphere_rects,
+                dim=self.n_meshes,
+                inputs=[*spheres, *intrinsics, shape[1], shape[0]],
+                outputs=[self._rects],
+                device=self.device,
+            )
+        inputs = [self.mesh_ids, *spheres, self._rects, *intrinsics]
 
         # On the CPU, thread k of T renders rows k, k + T, ... (interleaved: the objects' rows, which hold the
         # work, are shared alike), T being as many as wbp.parallel would slice the rows into; on CUDA T = 1.
