@@ -149,6 +149,10 @@ class Renderer:
     ) -> None:
         """Render into preallocated device images, with no host copy or allocation (CUDA-graph capturable).
 
+        One render at a time per renderer: the spheres' pixel rectangles live in the renderer (a buffer
+        allocated once), so threads that render at once each want their own ``Renderer`` (they may share the
+        ``wp.Mesh`` objects).
+
         Args:
             poses: Camera-from-mesh poses, ``wp.array`` of ``wp.transform``, shape (n_meshes,), on the device.
             K: Pinhole intrinsics (3, 3) (OpenCV; skew ignored).
