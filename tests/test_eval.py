@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from wbp.apps.cli import main
-from wbp.eval import fill_missing_parts, table1, table2
+from wbp.eval import device_name, fill_missing_parts, table1, table2
 from wbp.model import axis_angle_matrix
 from wbp.synth import tool_model
 
@@ -125,7 +125,8 @@ def test_merge_of_runs_apart_equals_one_run(tmp_path, capsys):
     for f in ("table1.json", "table2.json"):
         a, b = (json.loads((d / f).read_text()) for d in (whole, merged))
         assert a == b, f
-    assert "pf1 (partial, cpu (CPU)): scenes per method: Parts-PF 1" in (merged / "table1.md").read_text()
+    cpu = device_name("cpu")
+    assert f"pf1 (partial, {cpu}): scenes per method: Parts-PF 1" in (merged / "table1.md").read_text()
     assert timeless(read_rows(merged)) == timeless(read_rows(whole))
 
     assert main(["eval", "--merge", str(whole), str(icp), "--out", str(tmp_path / "x")]) == 2

@@ -34,6 +34,7 @@ import numpy as np
 import warp as wp
 from tqdm import tqdm
 
+from . import benchutil
 from .geometry import back_project, quat_to_matrix
 from .icp import icp
 from .io import load_scene_models, read_scene, write_scene
@@ -582,9 +583,9 @@ def _plot(rows: Sequence[dict], methods: Sequence[str], file: Path, device: str)
 
 
 def device_name(device: str) -> str:
-    """The device and its name, e.g. ``cuda:0 (NVIDIA H100)``."""
+    """The device and its name, e.g. ``cuda:0 (NVIDIA H100 80GB HBM3)``, ``cpu (Intel(R) Xeon(R) ...)``."""
     d = wp.get_device(device)
-    return f"{d.alias} ({d.name})"
+    return f"{d.alias} ({benchutil.device_name(d)})"
 
 
 @dataclasses.dataclass
