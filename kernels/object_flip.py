@@ -17,7 +17,9 @@ the "stay" track that the best turn must beat.
 Candidate j of an object with n parts (``n_candidates(n, jitter) = jitter (1 + 3 (2 n + 1))``): turn
 t = j // jitter, copy j % jitter (0 the exact one); j = 0 is the estimate itself, t = 0 the stay track; for
 t >= 1, pivot v = (t - 1) // 3 and axis k = (t - 1) % 3: v < n the centre of local part v, n <= v < 2 n the
-origin of local part v - n, v = 2 n the object centre.
+origin of local part v - n, v = 2 n the object centre. With a roll angle r > 0 (``Config.object_flip_roll``)
+six more turns follow: v = 2 n + 1 turns by +r, v = 2 n + 2 by -r, about axis k of the root part through the
+object centre (a tool lying rolled about its long axis, which turns by pi do not reach).
 
 Refinement (``refine_candidates``, ``refine_choose``, a few rounds) searches both tracks alike: every round
 draws M rigid motions about the moved object's centre around the best turn and M around the best stay
@@ -59,12 +61,20 @@ def candidate_turn(
     start: int,
     count: int,
     j: int,
+    roll: float,
 ) -> wp.transform:
     """The rigid motion of candidate j >= 1 of the object whose parts are start .. start + count - 1."""
     v = (j - 1) // 3
     k = (j - 1) - 3 * v
     e = wp.vec3(0.0)
     e[k] = 1.0
+    if v > 2 * count:  # roll turns: +-roll about the root part's axes through the object centre
+        centre = object_centre(best_pose, part_center, start, count)
+        angle = roll
+        if v == 2 * count + 2:
+            angle = -roll
+        q = wp.quat_from_axis_angle(wp.quat_rotate(wp.transform_get_rotation(best_pose[start]), e), angle)
+        return wp.transform(centre - wp.quat_rotate(q, centre), q)
     if v < 2 * count:
         local = v
         if v >= count:
@@ -100,9 +110,13 @@ def perturbed(t: wp.transform, centre: wp.vec3, state: wp.uint32, sigma_pos: flo
 
 
 @wp.func
-def n_object_candidates(n: int, jitter: int) -> int:
-    """Candidates of an object of n parts: jitter copies of the identity and of the 3 (2 n + 1) turns."""
-    return jitter * (1 + 3 * (2 * n + 1))
+def n_object_candidates(n: int, jitter: int, roll: float) -> int:
+    """Candidates of an object of n parts: jitter copies of the identity, of the 3 (2 n + 1) turns by pi and,
+    with roll > 0, of the 6 roll turns."""
+    n_turns = 3 * (2 * n + 1)
+    if roll > 0.0:
+        n_turns = n_turns + 6
+    return jitter * (1 + n_turns)
 
 
 @wp.func
@@ -113,6 +127,7 @@ def candidate_motion(
     count: int,
     j: int,
     jitter: int,
+    roll: float,
     seed: int,
     o: int,
     sigma_pos: float,
@@ -122,7 +137,7 @@ def candidate_motion(
     random rigid motion about the moved object's centre (seeded by seed, object and j)."""
     t = wp.transform_identity()
     if j >= jitter:
-        t = candidate_turn(best_pose, part_center, start, count, j // jitter)
+        t = candidate_turn(best_pose, part_center, start, count, j // jitter, roll)
     if j % jitter == 0:
         return t
     state = stage_rng(seed, STAGE_OBJECT_FLIP, o * 4096 + j)
@@ -138,6 +153,7 @@ def flip_candidates(
     object_start: wp.array(dtype=int),
     object_count: wp.array(dtype=int),
     jitter: int,
+    roll: float,
     seed: wp.array(dtype=int),
     sigma_pos: float,
     sigma_rot: float,
@@ -150,11 +166,11 @@ def flip_candidates(
     o = part_object[p]
     n = object_count[o]
     x = best_pose[p]
-    if j == 0 or j >= n_object_candidates(n, jitter):
+    if j == 0 or j >= n_object_candidates(n, jitter, roll):
         cand_pose_out[p, j] = x
         return
     t = candidate_motion(
-        best_pose, part_center, object_start[o], n, j, jitter, seed[0], o, sigma_pos, sigma_rot
+        best_pose, part_center, object_start[o], n, j, jitter, roll, seed[0], o, sigma_pos, sigma_rot
     )
     cand_pose_out[p, j] = wp.transform_multiply(t, x)
 
@@ -207,6 +223,7 @@ def flip_choose(
     margin: float,
     settle: int,
     jitter: int,
+    roll: float,
     seed: wp.array(dtype=int),
     sigma_pos: float,
     sigma_rot: float,
@@ -231,7 +248,7 @@ def flip_choose(
     best_turn = float(-wp.inf)
     arg_stay = int(0)
     arg_turn = int(jitter)
-    for j in range(n_object_candidates(n, jitter)):
+    for j in range(n_object_candidates(n, jitter, roll)):
         s = object_log_unary(cand_log_unary, start, n, j)
         if j == 0:
             base_out[o] = s
@@ -244,10 +261,10 @@ def flip_choose(
             arg_turn = j
     seed0 = seed[0]
     turn_out[o] = candidate_motion(
-        best_pose, part_center, start, n, arg_turn, jitter, seed0, o, sigma_pos, sigma_rot
+        best_pose, part_center, start, n, arg_turn, jitter, roll, seed0, o, sigma_pos, sigma_rot
     )
     stay_out[o] = candidate_motion(
-        best_pose, part_center, start, n, arg_stay, jitter, seed0, o, sigma_pos, sigma_rot
+        best_pose, part_center, start, n, arg_stay, jitter, roll, seed0, o, sigma_pos, sigma_rot
     )
     turn_score_out[o] = best_turn
     stay_score_out[o] = best_stay

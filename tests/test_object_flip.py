@@ -29,7 +29,9 @@ def random_pq(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
     )
 
 
-def reference_turns(best: np.ndarray, centers: np.ndarray, start: int, count: int) -> list[np.ndarray]:
+def reference_turns(
+    best: np.ndarray, centers: np.ndarray, start: int, count: int, roll: float = 0.0
+) -> list[np.ndarray]:
     """Float64 reference of the candidate motions 1.. of one object (module docstring's order), as 4x4."""
     X = pq_to_matrix(best.astype(np.float64))
     world_c = [X[start + i, :3, :3] @ centers[start + i] + X[start + i, :3, 3] for i in range(count)]
@@ -44,6 +46,14 @@ def reference_turns(best: np.ndarray, centers: np.ndarray, start: int, count: in
             T = np.eye(4)
             T[:3, :3], T[:3, 3] = R, c - R @ c
             out.append(T)
+    if roll > 0:  # +-roll about the root part's axes through the object centre
+        axes, c = pivots[-1]
+        for angle in (roll, -roll):
+            for k in range(3):
+                R = Rotation.from_rotvec(axes[:, k] * angle).as_matrix()
+                T = np.eye(4)
+                T[:3, :3], T[:3, 3] = R, c - R @ c
+                out.append(T)
     return out
 
 
@@ -56,7 +66,7 @@ def assert_same_pose(a: np.ndarray, b: np.ndarray, atol: float = 1e-4) -> None:
     np.testing.assert_allclose(a, b, atol=atol)
 
 
-def launch_candidates(buf, best, centers, jitter, seed, device, sigma_pos=0.01, sigma_rot=0.15):
+def launch_candidates(buf, best, centers, jitter, seed, device, sigma_pos=0.01, sigma_rot=0.15, roll=0.0):
     """Run flip_candidates; returns the candidate poses as (n_parts, n_cand, 4, 4) float64."""
     wp.launch(
         flip_k.flip_candidates,
@@ -68,6 +78,7 @@ def launch_candidates(buf, best, centers, jitter, seed, device, sigma_pos=0.01, 
             buf.object_start,
             buf.object_count,
             jitter,
+            roll,
             seed,
             sigma_pos,
             sigma_rot,
@@ -78,27 +89,27 @@ def launch_candidates(buf, best, centers, jitter, seed, device, sigma_pos=0.01, 
     return pq_to_matrix(buf.cand_pose.numpy().astype(np.float64))
 
 
-@pytest.mark.parametrize("jitter", [1, 4])
-def test_candidates_match_reference(device, rng, jitter):
+@pytest.mark.parametrize(("jitter", "roll"), [(1, 0.0), (4, 0.0), (4, 0.5)])
+def test_candidates_match_reference(device, rng, jitter, roll):
     """Candidate slots hold, per part, the estimate (slot 0 and past the object's own candidates), each
-    reference turn applied to the estimate (first copy of every turn) and, for the other copies, that turn
-    (or the identity, for the stay track's copies) composed with one small rigid motion shared by all parts
-    of the object (joints stay as they were)."""
+    reference turn (with roll > 0, the roll turns too) applied to the estimate (first copy of every turn)
+    and, for the other copies, that turn (or the identity, for the stay track's copies) composed with one
+    small rigid motion shared by all parts of the object (joints stay as they were)."""
     counts = [2, 4, 1]
     part_object = layout(counts)
     P = part_object.size
     best = random_pq(rng, (P,))
     centers = rng.normal(scale=0.05, size=(P, 3)).astype(np.float32)
-    buf = ObjectFlipBuffers.allocate(part_object, device, jitter)
+    buf = ObjectFlipBuffers.allocate(part_object, device, jitter, roll=roll)
     seed = wp.array([int(rng.integers(1 << 20))], dtype=int, device=device)
-    got = launch_candidates(buf, best, centers, jitter, seed, device)
-    assert got.shape[1] == n_candidates(max(counts), jitter)
+    got = launch_candidates(buf, best, centers, jitter, seed, device, roll=roll)
+    assert got.shape[1] == n_candidates(max(counts), jitter, roll)
     Xb = pq_to_matrix(best.astype(np.float64))
     start = 0
     for count in counts:
-        turns = [np.eye(4)] + reference_turns(best, centers, start, count)
+        turns = [np.eye(4)] + reference_turns(best, centers, start, count, roll)
         n_own = jitter * len(turns)
-        assert n_own == n_candidates(count, jitter)
+        assert n_own == n_candidates(count, jitter, roll)
         for p in range(start, start + count):
             assert_same_pose(got[p, 0], Xb[p])
             for j in range(n_own, got.shape[1]):
@@ -155,6 +166,7 @@ def test_choose_and_apply_match_reference(device, rng, settle):
             margin,
             int(settle),
             jitter,
+            0.0,
             seed,
             0.01,
             0.15,

@@ -23,10 +23,10 @@ from .types import Config
 __all__ = ["ObjectFlipBuffers", "n_candidates", "object_flip"]
 
 
-def n_candidates(n_parts: int, jitter: int = 1) -> int:
+def n_candidates(n_parts: int, jitter: int = 1, roll: float = 0.0) -> int:
     """Candidates of an object of n_parts parts, the estimate and its jittered copies included:
-    jitter (1 + 3 (2 n + 1))."""
-    return jitter * (1 + 3 * (2 * n_parts + 1))
+    jitter (1 + 3 (2 n + 1)), and 6 jitter more with roll turns (roll > 0)."""
+    return jitter * (1 + 3 * (2 * n_parts + 1) + (6 if roll > 0 else 0))
 
 
 @dataclasses.dataclass
@@ -69,10 +69,12 @@ class ObjectFlipBuffers:
     """Unary statistics of the refinement samples, (n_parts, 2 M) vec4 (unused)."""
     jitter: int = 1
     """Copies of each turn (the first exact, the others jittered)."""
+    roll: float = 0.0
+    """Angle [rad] of the roll turns (``Config.object_flip_roll``); 0: none."""
 
     @classmethod
     def allocate(
-        cls, part_object: np.ndarray, device: str, jitter: int = 1, refine_samples: int = 1
+        cls, part_object: np.ndarray, device: str, jitter: int = 1, refine_samples: int = 1, roll: float = 0.0
     ) -> ObjectFlipBuffers:
         """Buffers for the objects of ``part_object`` (object index of each global part, objects contiguous).
 
@@ -86,7 +88,7 @@ class ObjectFlipBuffers:
         if not np.array_equal(part_object, np.repeat(np.arange(n_obj, dtype=np.int32), counts)):
             raise ValueError("the parts of each object must be contiguous and objects in order")
         P = part_object.size
-        n_cand = n_candidates(int(counts.max()), jitter) if n_obj else 1
+        n_cand = n_candidates(int(counts.max()), jitter, roll) if n_obj else 1
         return cls(
             part_object=wp.array(part_object, dtype=int, device=device),
             object_start=wp.array(starts, dtype=int, device=device),
@@ -106,6 +108,7 @@ class ObjectFlipBuffers:
             ref_log_unary=wp.zeros((P, 2 * refine_samples), dtype=float, device=device),
             ref_stats=wp.zeros((P, 2 * refine_samples), dtype=wp.vec4, device=device),
             jitter=int(jitter),
+            roll=float(roll),
         )
 
 
@@ -149,7 +152,7 @@ def object_flip(
             (``Config.object_flip_settle``).
     """
     b = buffers
-    jit = [b.jitter, seed, float(sigma_pos), float(sigma_rot)]
+    jit = [b.jitter, b.roll, seed, float(sigma_pos), float(sigma_rot)]
     tracks = [b.turn, b.turn_score, b.stay, b.stay_score]
     decision = [b.flip, b.flip_on, b.flip_gain]
     wp.launch(

@@ -185,7 +185,11 @@ class Solver:
         """Iterations completed when the object flips last ran (None before the first)."""
         if cfg.use_messages and cfg.object_flip_every > 0:
             self.flip_buffers = ObjectFlipBuffers.allocate(
-                self.part_object, dev, cfg.object_flip_jitter, cfg.object_flip_refine_samples
+                self.part_object,
+                dev,
+                cfg.object_flip_jitter,
+                cfg.object_flip_refine_samples,
+                cfg.object_flip_roll,
             )
 
         # Initialisation (paper): positions from high-heat pixels at their depth, orientations uniform; a part

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import math
 
 import numpy as np
 
@@ -139,6 +140,10 @@ class Config:
     """Position std [m] of the perturbation of the jittered copies."""
     object_flip_jitter_rot: float = 0.15
     """Rotation std [rad] of the perturbation of the jittered copies (about the turned object's centre)."""
+    object_flip_roll: float = 0.0
+    """Angle [rad] of six more whole-object candidate turns, +- this about each axis of the object's root
+    part through the object's centre (a tool lying rolled about its long axis, which turns by pi do not
+    reach); 0 = none. Measured on three failures only (benchmarks/ACCURACY.md): off."""
 
     # Augmentation (paper: alpha = 1.5, 5% unary, pairwise share +10% every 5 iterations up to 90%).
     alpha: float = 1.5
@@ -189,6 +194,8 @@ class Config:
             raise ConfigError("object_flip_every and object_flip_refine must be >= 0")
         if self.object_flip_jitter < 1 or self.object_flip_refine_samples < 1:
             raise ConfigError("object_flip_jitter and object_flip_refine_samples must be >= 1")
+        if not 0.0 <= self.object_flip_roll < math.pi:
+            raise ConfigError(f"object_flip_roll must be in [0, pi), got {self.object_flip_roll}")
         if not (0.0 <= self.init_axis_frac <= 1.0 and 0.0 <= self.aug_axis_frac <= 1.0):
             raise ConfigError(
                 f"init_axis_frac and aug_axis_frac must be in [0, 1], got {self.init_axis_frac} and "
