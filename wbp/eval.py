@@ -753,12 +753,7 @@ def _resumable_rows(out: Path, run: dict, scenes: Sequence[BenchScene]) -> list[
     for name in ("results.jsonl", "results.partial.jsonl"):
         if not (out / name).is_file():
             continue
-        rows = []
-        for line in (out / name).read_text().splitlines():
-            try:
-                rows.append(json.loads(line))
-            except json.JSONDecodeError:  # a line cut by the end of the run
-                break
+        rows, _ = _read_rows(out / name)  # a scene cut off mid-rows fails the count below
         counts: dict[tuple[str, str], int] = {}
         for r in rows:
             counts[r["scene"], r["method"]] = counts.get((r["scene"], r["method"]), 0) + 1
@@ -770,6 +765,20 @@ def _resumable_rows(out: Path, run: dict, scenes: Sequence[BenchScene]) -> list[
                 whole.add(bs.name)
         return [r for r in rows if r["scene"] in whole]
     return []
+
+
+def _read_rows(file: Path) -> tuple[list[dict], bool]:
+    """The rows of a ``results(.partial).jsonl`` up to its first line that does not parse, and whether there
+    was one (a line cut by the end of the run)."""
+    rows = []
+    for line in file.read_text().splitlines():
+        if not line.strip():
+            continue
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            return rows, True
+    return rows, False
 
 
 def _image_size(scenes: Sequence[BenchScene]) -> str:
@@ -836,7 +845,11 @@ def _run_of(folder: Path) -> tuple[dict, list[dict], bool]:
     for name, partial in (("results.jsonl", False), ("results.partial.jsonl", True)):
         file = folder / name
         if file.is_file():
-            rows = [json.loads(line) for line in file.read_text().splitlines() if line.strip()]
+            rows, cut = _read_rows(file)
+            if cut:
+                raise ValueError(
+                    f"{file}: row {len(rows) + 1} does not parse (cut short? --resume the run first)"
+                )
             return run, rows, partial
     raise ValueError(f"{folder}: no results.jsonl or results.partial.jsonl")
 
