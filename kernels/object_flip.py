@@ -48,10 +48,16 @@ STAGE_OBJECT_REFINE = wp.constant(16)
 
 
 @wp.func
-def pi_turn(axis: wp.vec3, pivot: wp.vec3) -> wp.transform:
-    """The turn by pi about the unit ``axis`` through ``pivot``: x -> R x + pivot - R pivot."""
-    q = wp.quat_from_axis_angle(axis, wp.pi)
+def pivot_turn(axis: wp.vec3, angle: float, pivot: wp.vec3) -> wp.transform:
+    """The turn by ``angle`` about the unit ``axis`` through ``pivot``: x -> R x + pivot - R pivot."""
+    q = wp.quat_from_axis_angle(axis, angle)
     return wp.transform(pivot - wp.quat_rotate(q, pivot), q)
+
+
+@wp.func
+def pi_turn(axis: wp.vec3, pivot: wp.vec3) -> wp.transform:
+    """The turn by pi about the unit ``axis`` through ``pivot``."""
+    return pivot_turn(axis, wp.pi, pivot)
 
 
 @wp.func
@@ -73,8 +79,7 @@ def candidate_turn(
         angle = roll
         if v == 2 * count + 2:
             angle = -roll
-        q = wp.quat_from_axis_angle(wp.quat_rotate(wp.transform_get_rotation(best_pose[start]), e), angle)
-        return wp.transform(centre - wp.quat_rotate(q, centre), q)
+        return pivot_turn(wp.quat_rotate(wp.transform_get_rotation(best_pose[start]), e), angle, centre)
     if v < 2 * count:
         local = v
         if v >= count:
