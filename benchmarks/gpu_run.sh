@@ -25,6 +25,14 @@ if [ -z "${DRY:-}" ]; then
   python3 -m pip install -q --no-deps --no-build-isolation --no-index --upgrade --target /tmp/site . || exit 1
 fi
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$res/gpu.txt"
+# The full eval within $1 seconds. Its folder outlives the stage and --resume keeps its finished scenes, so
+# when the time does not suffice the stage "eval" on the same warm machine runs the scenes left.
+full_eval() {
+  mkdir -p /tmp/wbp-eval/full "$res/eval"
+  t "$1" python3 -P -m wbp.apps.cli eval --out /tmp/wbp-eval/full --resume \
+    --devices $DEVS --cache /tmp/wbp-cache 2>&1 | tee -a /tmp/wbp-eval/full/eval.log | tail -30
+  cp -r /tmp/wbp-eval/full/. "$res/eval/"
+}
 pack() { tar czf "$OUT/$stage.tgz" --exclude="*.pt" -C "$res" . && ls -la "$OUT"; }
 trap pack EXIT
 
@@ -50,21 +58,13 @@ eval-seg)
   ( t 560 python3 -P -m wbp.apps.cli train-seg --device $TDEV --synth-device $DEV --workers 8 --scenes 5000 \
       --epochs 30 --width-mult 0.5 --batch 16 --max-minutes "${SEG_MINUTES:-7.5}" --out "$res/seg/seg_weights.pt" \
       >"$res/seg/train.log" 2>&1; cp "$res/seg/seg_weights.pt" "$OUT/" 2>/dev/null ) &
-  # The eval's folder outlives the stage (and --resume keeps its finished scenes): if 520 s do not suffice,
-  # the stage "eval" on the same warm machine runs the scenes left.
-  mkdir -p /tmp/wbp-eval/full
-  t "${EVAL_SECONDS:-520}" python3 -P -m wbp.apps.cli eval --out /tmp/wbp-eval/full --resume \
-    --devices $DEVS --cache /tmp/wbp-cache 2>&1 | tee -a /tmp/wbp-eval/full/eval.log | tail -30
+  full_eval "${EVAL_SECONDS:-520}"
   wait
-  cp -r /tmp/wbp-eval/full/. "$res/eval/"
   tail -5 "$res/seg/train.log"
   ;;
 eval)
   # The full eval alone, resumed from what an earlier eval-seg or eval call on this machine finished.
-  mkdir -p /tmp/wbp-eval/full "$res/eval"
-  t "${EVAL_SECONDS:-560}" python3 -P -m wbp.apps.cli eval --out /tmp/wbp-eval/full --resume \
-    --devices $DEVS --cache /tmp/wbp-cache 2>&1 | tee -a /tmp/wbp-eval/full/eval.log | tail -30
-  cp -r /tmp/wbp-eval/full/. "$res/eval/"
+  full_eval "${EVAL_SECONDS:-560}"
   ;;
 eval-learned)
   # Tables I and II on the network's heatmaps (weights from eval-seg, carried back in as SEG_WEIGHTS).
