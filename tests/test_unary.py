@@ -340,11 +340,13 @@ def test_capped_clamp_bar_iou_close_to_exact(device, rng):
     depth = np.zeros((height, width), np.float32)
     iou_err, area_err = [], []
     for _ in range(4):
+        # A capped case: the bar not seen end-on, and over 300 pixels (edge-on it can cover fewer).
         truth = pose_ahead(rng, K, width, height, (0.4, 0.8))
-        while projected_extent(bar, truth, K) < 3 * max_rays:  # the bar seen end-on is not a capped case
-            truth = pose_ahead(rng, K, width, height, (0.4, 0.8))
-        # A mask-like heatmap (IoU ~ 0.7 at the truth) makes IoU errors follow the |M| error closely.
         _, label = raycast_reference([bar], [truth], K, width, height)
+        while projected_extent(bar, truth, K) < 3 * max_rays or (label == 0).sum() <= 300:
+            truth = pose_ahead(rng, K, width, height, (0.4, 0.8))
+            _, label = raycast_reference([bar], [truth], K, width, height)
+        # A mask-like heatmap (IoU ~ 0.7 at the truth) makes IoU errors follow the |M| error closely.
         gain = box_blur(rng.uniform(0.6, 1.0, label.shape), 6)
         heat = np.clip(box_blur((label == 0) * gain, 1), 0.0, 1.0).astype(np.float32)[None]
         poses = np.stack(
