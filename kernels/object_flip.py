@@ -19,7 +19,10 @@ t = j // jitter, copy j % jitter (0 the exact one); j = 0 is the estimate itself
 t >= 1, pivot v = (t - 1) // 3 and axis k = (t - 1) % 3: v < n the centre of local part v, n <= v < 2 n the
 origin of local part v - n, v = 2 n the object centre. With a roll angle r > 0 (``Config.object_flip_roll``)
 six more turns follow: v = 2 n + 1 turns by +r, v = 2 n + 2 by -r, about axis k of the root part through the
-object centre (a tool lying rolled about its long axis, which turns by pi do not reach).
+object centre (a tool lying rolled about its long axis, which turns by pi do not reach), each only where bit k
+of the object's ``roll_axes`` is set (an axis the object is nearly symmetric about is left out: a roll
+about it cannot be told apart in the image, and taken on noise it moves the ADD); a left-out candidate
+holds the estimate and takes no part in the choice.
 
 Refinement (``refine_candidates``, ``refine_choose``, a few rounds) searches both tracks alike: every round
 draws M rigid motions about the moved object's centre around the best turn and M around the best stay
@@ -125,6 +128,22 @@ def n_object_candidates(n: int, jitter: int, roll: float) -> int:
 
 
 @wp.func
+def candidate_used(j: int, n: int, jitter: int, roll: float, axes: int) -> bool:
+    """Whether candidate j of an object of n parts is one of its own (j below its count) and, for a roll
+    turn, about an axis in its ``roll_axes`` bits."""
+    if j >= n_object_candidates(n, jitter, roll):
+        return False
+    t = j // jitter
+    if t == 0:
+        return True
+    v = (t - 1) // 3
+    if v <= 2 * n:
+        return True
+    k = (t - 1) - 3 * v
+    return ((axes >> k) & 1) != 0
+
+
+@wp.func
 def candidate_motion(
     best_pose: wp.array(dtype=wp.transform),
     part_center: wp.array(dtype=wp.vec3),
@@ -157,6 +176,7 @@ def flip_candidates(
     part_object: wp.array(dtype=int),
     object_start: wp.array(dtype=int),
     object_count: wp.array(dtype=int),
+    roll_axes: wp.array(dtype=int),
     jitter: int,
     roll: float,
     seed: wp.array(dtype=int),
@@ -165,13 +185,13 @@ def flip_candidates(
     # Data out:
     cand_pose_out: wp.array2d(dtype=wp.transform),
 ):
-    """Pose of global part p under candidate j of its object (the estimate where j is 0 or past the object's
-    candidates). Launch (n_parts, n_cand)."""
+    """Pose of global part p under candidate j of its object (the estimate where j is 0, past the object's
+    candidates or a left-out roll turn). Launch (n_parts, n_cand)."""
     p, j = wp.tid()
     o = part_object[p]
     n = object_count[o]
     x = best_pose[p]
-    if j == 0 or j >= n_object_candidates(n, jitter, roll):
+    if j == 0 or not candidate_used(j, n, jitter, roll, roll_axes[o]):
         cand_pose_out[p, j] = x
         return
     t = candidate_motion(
@@ -225,6 +245,7 @@ def flip_choose(
     part_center: wp.array(dtype=wp.vec3),
     object_start: wp.array(dtype=int),
     object_count: wp.array(dtype=int),
+    roll_axes: wp.array(dtype=int),
     margin: float,
     settle: int,
     jitter: int,
@@ -243,9 +264,9 @@ def flip_choose(
     flip_gain_out: wp.array(dtype=float),
 ):
     """Per object, the best candidate (highest summed log unary over its parts, first on ties) of the stay
-    track (j < jitter) and of the turns (j >= jitter), their scores and the estimate's (``base``), then the
-    decision (``decide``). The pairwise terms are the same for every candidate (one rigid motion for all
-    parts), so they need no comparing. Launch (n_objects,)."""
+    track (j < jitter) and of the turns (j >= jitter, left-out roll turns skipped), their scores and the
+    estimate's (``base``), then the decision (``decide``). The pairwise terms are the same for every
+    candidate (one rigid motion for all parts), so they need no comparing. Launch (n_objects,)."""
     o = wp.tid()
     start = object_start[o]
     n = object_count[o]
@@ -253,7 +274,10 @@ def flip_choose(
     best_turn = float(-wp.inf)
     arg_stay = int(0)
     arg_turn = int(jitter)
+    axes = roll_axes[o]
     for j in range(n_object_candidates(n, jitter, roll)):
+        if not candidate_used(j, n, jitter, roll, axes):
+            continue
         s = object_log_unary(cand_log_unary, start, n, j)
         if j == 0:
             base_out[o] = s

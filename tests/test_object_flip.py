@@ -6,6 +6,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+import trimesh
 import warp as wp
 from scipy.spatial.transform import Rotation
 from test_solver import CONFIG, make_frame
@@ -14,8 +15,11 @@ from wbp import metrics
 from wbp.geometry import matrix_to_pq, pq_to_matrix
 from wbp.kernels import object_flip as flip_k
 from wbp.localize import format_profile
-from wbp.object_flip import ObjectFlipBuffers, n_candidates
+from wbp.model import Joint, ObjectModel, Part, axis_angle_matrix
+from wbp.object_flip import ObjectFlipBuffers, n_candidates, roll_axes_of, roll_symmetry
+from wbp.render import build_warp_mesh
 from wbp.solver import STAGES, Solver
+from wbp.types import JointType
 
 
 def random_pq(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
@@ -77,6 +81,7 @@ def launch_candidates(buf, best, centers, jitter, seed, device, sigma_pos=0.01, 
             buf.part_object,
             buf.object_start,
             buf.object_count,
+            buf.roll_axes,
             jitter,
             roll,
             seed,
@@ -89,24 +94,36 @@ def launch_candidates(buf, best, centers, jitter, seed, device, sigma_pos=0.01, 
     return pq_to_matrix(buf.cand_pose.numpy().astype(np.float64))
 
 
-@pytest.mark.parametrize(("jitter", "roll"), [(1, 0.0), (4, 0.0), (4, 0.5)])
-def test_candidates_match_reference(device, rng, jitter, roll):
-    """Candidate slots hold, per part, the estimate (slot 0 and past the object's own candidates), each
-    reference turn (with roll > 0, the roll turns too) applied to the estimate (first copy of every turn)
-    and, for the other copies, that turn (or the identity, for the stay track's copies) composed with one
-    small rigid motion shared by all parts of the object (joints stay as they were)."""
+def is_left_out(t: int, count: int, axes: int) -> bool:
+    """Whether turn t (0 the identity) of an object of count parts is a roll turn about an axis not in the
+    bits ``axes``."""
+    k = (t - 1) % 3
+    return t > 3 * (2 * count + 1) and not (axes >> k) & 1
+
+
+@pytest.mark.parametrize(
+    ("jitter", "roll", "roll_axes"), [(1, 0.0, None), (4, 0.0, None), (4, 0.5, None), (2, 0.5, [5, 2, 6])]
+)
+def test_candidates_match_reference(device, rng, jitter, roll, roll_axes):
+    """Candidate slots hold, per part, the estimate (slot 0, past the object's own candidates and in the
+    copies of a roll turn about an axis left out of its ``roll_axes``), each reference turn (with roll > 0,
+    the roll turns too) applied to the estimate (first copy of every turn) and, for the other copies, that
+    turn (or the identity, for the stay track's copies) composed with one small rigid motion shared by all
+    parts of the object (joints stay as they were)."""
     counts = [2, 4, 1]
     part_object = layout(counts)
     P = part_object.size
     best = random_pq(rng, (P,))
     centers = rng.normal(scale=0.05, size=(P, 3)).astype(np.float32)
-    buf = ObjectFlipBuffers.allocate(part_object, device, jitter, roll=roll)
+    buf = ObjectFlipBuffers.allocate(part_object, device, jitter, roll=roll, roll_axes=roll_axes)
+    axes = [7] * len(counts) if roll_axes is None else roll_axes
     seed = wp.array([int(rng.integers(1 << 20))], dtype=int, device=device)
     got = launch_candidates(buf, best, centers, jitter, seed, device, roll=roll)
     assert got.shape[1] == n_candidates(max(counts), jitter, roll)
     Xb = pq_to_matrix(best.astype(np.float64))
     start = 0
-    for count in counts:
+    n_left_out = 0
+    for o, count in enumerate(counts):
         turns = [np.eye(4)] + reference_turns(best, centers, start, count, roll)
         n_own = jitter * len(turns)
         assert n_own == n_candidates(count, jitter, roll)
@@ -118,6 +135,11 @@ def test_candidates_match_reference(device, rng, jitter, roll):
             for m in range(jitter):
                 j = t * jitter + m
                 motions = [got[p, j] @ np.linalg.inv(Xb[p]) for p in range(start, start + count)]
+                if is_left_out(t, count, axes[o]):
+                    n_left_out += 1
+                    for M in motions:
+                        assert_same_pose(M, np.eye(4))
+                    continue
                 for M in motions[1:]:
                     assert_same_pose(M, motions[0])
                 D = motions[0] @ np.linalg.inv(T)  # the jitter, in the camera frame
@@ -127,6 +149,8 @@ def test_candidates_match_reference(device, rng, jitter, roll):
                 else:
                     assert 1e-4 < angle < 1.0
         start += count
+    # each left-out axis takes its +roll and -roll turn, every copy
+    assert n_left_out == 2 * jitter * sum(3 - bin(a).count("1") for a in axes) * (roll > 0)
 
 
 @pytest.mark.parametrize("settle", [False, True])
@@ -163,6 +187,7 @@ def test_choose_and_apply_match_reference(device, rng, settle):
             wp.array(centers, dtype=wp.vec3, device=device),
             buf.object_start,
             buf.object_count,
+            buf.roll_axes,
             margin,
             int(settle),
             jitter,
@@ -221,6 +246,105 @@ def test_choose_and_apply_match_reference(device, rng, settle):
             assert_same_pose(got_best[p], T @ Xb[p])  # the estimate moves with its particles
         start += count
     assert on.tolist() == [1, 0, 0, 2 if settle else 0]
+
+
+def test_choose_skips_left_out_roll_turns(device, rng):
+    """A roll turn about an axis left out of an object's ``roll_axes`` is never chosen, however well it
+    scores: the chosen turn is the best of the turns used (float64 sums); the same turn about an axis kept
+    is chosen."""
+    counts = [2, 2]
+    jitter, roll = 2, 0.5
+    part_object = layout(counts)
+    P = part_object.size
+    best = random_pq(rng, (P,))
+    centers = rng.normal(scale=0.05, size=(P, 3)).astype(np.float32)
+    axes = [6, 7]  # object 0 leaves out axis 0
+    buf = ObjectFlipBuffers.allocate(part_object, device, jitter, roll=roll, roll_axes=axes)
+    seed = wp.array([int(rng.integers(1 << 20))], dtype=int, device=device)
+    cand = launch_candidates(buf, best, centers, jitter, seed, device, roll=roll)
+    C = cand.shape[1]
+    lu = rng.normal(scale=0.1, size=(P, C)).astype(np.float32)
+    t_roll = 1 + 3 * (2 * 2 + 1)  # the +roll turn about axis 0
+    lu[:, t_roll * jitter + 1] += 10.0  # a jittered copy of it, in both objects
+    wp.launch(
+        flip_k.flip_choose,
+        dim=len(counts),
+        inputs=[
+            wp.array(lu, dtype=float, device=device),
+            wp.array(best, dtype=wp.transform, device=device),
+            wp.array(centers, dtype=wp.vec3, device=device),
+            buf.object_start,
+            buf.object_count,
+            buf.roll_axes,
+            0.0,
+            0,
+            jitter,
+            roll,
+            seed,
+            0.01,
+            0.15,
+        ],
+        outputs=[
+            buf.turn,
+            buf.turn_score,
+            buf.stay,
+            buf.stay_score,
+            buf.flip_base,
+            buf.flip,
+            buf.flip_on,
+            buf.flip_gain,
+        ],
+        device=device,
+    )
+    Xb = pq_to_matrix(best.astype(np.float64))
+    got_turn = pq_to_matrix(buf.turn.numpy().astype(np.float64))
+    start = 0
+    for o, count in enumerate(counts):
+        rows = lu[start : start + count].astype(np.float64).sum(axis=0)
+        used = [j for j in range(jitter, C) if not is_left_out(j // jitter, count, axes[o])]
+        j_best = used[int(np.argmax(rows[used]))]
+        assert (j_best == t_roll * jitter + 1) == (o == 1)
+        np.testing.assert_allclose(buf.turn_score.numpy()[o], rows[j_best], atol=1e-4)
+        assert_same_pose(got_turn[o], cand[start, j_best] @ np.linalg.inv(Xb[start]))
+        start += count
+
+
+def cylinder_part(name: str, length: float, radius: float, rng: np.random.Generator) -> Part:
+    """A part of a cylinder along its frame's x axis, centred on the origin (64 sides)."""
+    mesh = trimesh.creation.cylinder(radius=radius, height=length, sections=64)
+    mesh.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [0, 1, 0]))
+    points, _ = trimesh.sample.sample_surface(mesh, 600, seed=int(rng.integers(1 << 30)))
+    return Part(name, mesh, points, np.zeros(3), float(np.linalg.norm(mesh.extents) / 2), mesh.bounds.copy())
+
+
+def test_roll_symmetry_of_known_shapes(device, rng):
+    """A two-part cylinder along x (a fixed joint between its halves, turned about x) maps onto itself when
+    rolled about x (ratio ~0) and not about y or z; a flat box with three different sides is symmetric about
+    no axis by a roll of 0.5 rad; ``roll_axes_of`` keeps exactly the axes at or above the threshold."""
+    joint = np.eye(4)
+    joint[:3, :3] = axis_angle_matrix(np.array([1.0, 0.0, 0.0]), 0.7)
+    joint[:3, 3] = (0.06, 0.0, 0.0)
+    rod = ObjectModel(
+        name="rod",
+        parts=[cylinder_part("a", 0.06, 0.012, rng), cylinder_part("b", 0.06, 0.012, rng)],
+        joints=[Joint("weld", JointType.FIXED, 0, 1, joint, np.array([1.0, 0.0, 0.0]), 0.0, 0.0)],
+    )
+    box_mesh = trimesh.creation.box(extents=(0.08, 0.03, 0.012))
+    box_points, _ = trimesh.sample.sample_surface(box_mesh, 600, seed=int(rng.integers(1 << 30)))
+    box = ObjectModel(
+        name="box",
+        parts=[Part("box", box_mesh, box_points, np.zeros(3), 0.045, box_mesh.bounds.copy())],
+        joints=[],
+    )
+    meshes = [build_warp_mesh(p.mesh, device) for m in (rod, box) for p in m.parts]
+    rod_ratio = roll_symmetry(rod, meshes[:2], 0.5, device)
+    box_ratio = roll_symmetry(box, meshes[2:], 0.5, device)
+    assert rod_ratio[0] < 0.05
+    assert rod_ratio[1] > 0.6 and rod_ratio[2] > 0.6
+    assert box_ratio.min() > 0.6  # the turn in its plane too: the faces keep most points, not the outline
+    assert roll_axes_of([rod, box], meshes, 0.5, 0.5, device).tolist() == [6, 7]
+    assert roll_axes_of([rod, box], meshes, 0.0, 0.5, device).tolist() == [0, 0]
+    assert roll_axes_of([rod, box], meshes, 0.5, 0.0, device).tolist() == [7, 7]
 
 
 def turned_over(model, gt: dict[str, np.ndarray]) -> dict[str, np.ndarray]:

@@ -17,16 +17,78 @@ from collections.abc import Callable
 import numpy as np
 import warp as wp
 
+from .icp import closest_points
 from .kernels import object_flip as flip_k
+from .model import ObjectModel, axis_angle_matrix
 from .types import Config
 
-__all__ = ["ObjectFlipBuffers", "n_candidates", "object_flip"]
+__all__ = ["ObjectFlipBuffers", "n_candidates", "object_flip", "roll_axes_of", "roll_symmetry"]
 
 
 def n_candidates(n_parts: int, jitter: int = 1, roll: float = 0.0) -> int:
     """Candidates of an object of n_parts parts, the estimate and its jittered copies included:
     jitter (1 + 3 (2 n + 1)), and 6 jitter more with roll turns (roll > 0)."""
     return jitter * (1 + 3 * (2 * n_parts + 1) + (6 if roll > 0 else 0))
+
+
+def roll_symmetry(model: ObjectModel, meshes: list[wp.Mesh], roll: float, device: str) -> np.ndarray:
+    """How nearly ``model`` is symmetric under its roll turns: for each axis k of its root part (part 0), the
+    90th percentile of the distances of its surface points, turned by ``roll`` about that axis through the
+    object's centre (the mean of its parts' bounding-sphere centres), from its surface, over the mean
+    distance they moved. 0: the turn maps the surface onto itself; about 1 for a generic turn (a high
+    percentile, not the mean, since a flat part turned in its plane keeps most of its points on its faces
+    while its outline moves). Joints at 0 (within limits).
+
+    Args:
+        model: The object.
+        meshes: Warp mesh of each of its parts, in part order (``wbp.render.build_warp_mesh``).
+        roll: Turn angle [rad], > 0.
+        device: Warp device of the meshes.
+
+    Returns:
+        The ratio for each axis, shape (3,) float64.
+    """
+    poses = model.part_poses(np.eye(4))
+    root_inv = np.linalg.inv(poses[model.parts[0].name])
+    local = [root_inv @ poses[p.name] for p in model.parts]  # part-0-from-part
+    pts = np.concatenate([p.points @ T[:3, :3].T + T[:3, 3] for p, T in zip(model.parts, local, strict=True)])
+    centre = np.mean(
+        [T[:3, :3] @ p.center + T[:3, 3] for p, T in zip(model.parts, local, strict=True)], axis=0
+    )
+    out = np.zeros(3)
+    for k in range(3):
+        R = axis_angle_matrix(np.eye(3)[k], roll)[:3, :3]
+        turned = (pts - centre) @ R.T + centre
+        dist = np.min(
+            [closest_points(m, T[None], turned, device)[2][0] for m, T in zip(meshes, local, strict=True)],
+            axis=0,
+        )
+        out[k] = float(np.percentile(dist, 90)) / float(np.mean(np.linalg.norm(turned - pts, axis=1)))
+    return out
+
+
+def roll_axes_of(
+    models: list[ObjectModel], meshes: list[wp.Mesh], roll: float, symmetry: float, device: str
+) -> np.ndarray:
+    """``ObjectFlipBuffers.roll_axes`` of ``models``: bit k set where ``roll_symmetry`` about axis k is at
+    least ``symmetry`` (an axis the object is nearly symmetric about is left out).
+
+    Args:
+        models: The objects, in order.
+        meshes: Warp mesh of every part of every object, in the same (global part) order.
+        roll: ``Config.object_flip_roll``; 0 gives no bits.
+        symmetry: ``Config.object_flip_roll_symmetry``.
+        device: Warp device of the meshes.
+    """
+    axes = np.zeros(len(models), np.int32)
+    if roll <= 0.0:
+        return axes
+    start = 0
+    for o, m in enumerate(models):
+        ratio = roll_symmetry(m, meshes[start : start + len(m.parts)], roll, device)
+        axes[o] = sum(1 << k for k in range(3) if ratio[k] >= symmetry)
+        start += len(m.parts)
+    return axes
 
 
 @dataclasses.dataclass
@@ -39,6 +101,8 @@ class ObjectFlipBuffers:
     """Global index of each object's first part, (n_objects,) int32."""
     object_count: wp.array
     """Parts of each object, (n_objects,) int32."""
+    roll_axes: wp.array
+    """Root-part axes each object's roll turns are tried about, bit k for axis k, (n_objects,) int32."""
     cand_pose: wp.array2d
     """Part poses under every candidate of their object, (n_parts, n_cand) transform."""
     cand_log_unary: wp.array2d
@@ -74,12 +138,21 @@ class ObjectFlipBuffers:
 
     @classmethod
     def allocate(
-        cls, part_object: np.ndarray, device: str, jitter: int = 1, refine_samples: int = 1, roll: float = 0.0
+        cls,
+        part_object: np.ndarray,
+        device: str,
+        jitter: int = 1,
+        refine_samples: int = 1,
+        roll: float = 0.0,
+        roll_axes: np.ndarray | None = None,
     ) -> ObjectFlipBuffers:
-        """Buffers for the objects of ``part_object`` (object index of each global part, objects contiguous).
+        """Buffers for the objects of ``part_object`` (object index of each global part, objects contiguous);
+        ``roll_axes`` (n_objects,) are the bits of ``ObjectFlipBuffers.roll_axes`` (default: all three axes
+        of every object; ``roll_axes_of`` leaves out near-symmetries).
 
         Raises:
-            ValueError: The parts of an object are not contiguous in ``part_object``.
+            ValueError: The parts of an object are not contiguous in ``part_object``, or ``roll_axes`` is not
+                one value in 0..7 per object.
         """
         part_object = np.asarray(part_object, dtype=np.int32)
         n_obj = int(part_object.max()) + 1 if part_object.size else 0
@@ -87,12 +160,16 @@ class ObjectFlipBuffers:
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int32)
         if not np.array_equal(part_object, np.repeat(np.arange(n_obj, dtype=np.int32), counts)):
             raise ValueError("the parts of each object must be contiguous and objects in order")
+        axes = np.full(n_obj, 7, np.int32) if roll_axes is None else np.asarray(roll_axes, dtype=np.int32)
+        if axes.shape != (n_obj,) or axes.min(initial=0) < 0 or axes.max(initial=0) > 7:
+            raise ValueError(f"roll_axes must be one value in 0..7 per object ({n_obj}), got {axes.tolist()}")
         P = part_object.size
         n_cand = n_candidates(int(counts.max()), jitter, roll) if n_obj else 1
         return cls(
             part_object=wp.array(part_object, dtype=int, device=device),
             object_start=wp.array(starts, dtype=int, device=device),
             object_count=wp.array(counts, dtype=int, device=device),
+            roll_axes=wp.array(axes, dtype=int, device=device),
             cand_pose=wp.zeros((P, n_cand), dtype=wp.transform, device=device),
             cand_log_unary=wp.zeros((P, n_cand), dtype=float, device=device),
             cand_stats=wp.zeros((P, n_cand), dtype=wp.vec4, device=device),
@@ -158,7 +235,7 @@ def object_flip(
     wp.launch(
         flip_k.flip_candidates,
         dim=b.cand_pose.shape,
-        inputs=[best_pose, part_center, b.part_object, b.object_start, b.object_count, *jit],
+        inputs=[best_pose, part_center, b.part_object, b.object_start, b.object_count, b.roll_axes, *jit],
         outputs=[b.cand_pose],
         device=device,
     )
@@ -172,6 +249,7 @@ def object_flip(
             part_center,
             b.object_start,
             b.object_count,
+            b.roll_axes,
             float(margin),
             int(settle),
             *jit,

@@ -26,7 +26,7 @@ from .geometry import matrix_to_pq, pq_to_matrix
 from .kernels.common import advance_seed
 from .messages import JointArrays, launch_joint_state, launch_messages, launch_reweight
 from .model import ObjectModel
-from .object_flip import ObjectFlipBuffers, object_flip
+from .object_flip import ObjectFlipBuffers, object_flip, roll_axes_of
 from .render import build_warp_mesh
 from .resample import (
     AugmentBuffers,
@@ -190,6 +190,9 @@ class Solver:
                 cfg.object_flip_jitter,
                 cfg.object_flip_refine_samples,
                 cfg.object_flip_roll,
+                roll_axes_of(
+                    self.models, self.warp_meshes, cfg.object_flip_roll, cfg.object_flip_roll_symmetry, dev
+                ),
             )
 
         # Initialisation (paper): positions from high-heat pixels at their depth, orientations uniform; a part

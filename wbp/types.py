@@ -144,6 +144,12 @@ class Config:
     """Angle [rad] of six more whole-object candidate turns, +- this about each axis of the object's root
     part through the object's centre (a tool lying rolled about its long axis, which turns by pi do not
     reach); 0 = none. Measured on three failures only (benchmarks/ACCURACY.md): off."""
+    object_flip_roll_symmetry: float = 0.5
+    """Roll turns about an axis are left out for an object that nearly maps onto itself under them (a
+    flashlight or a screwdriver about its long axis: the image cannot tell them apart): where 90 % of its
+    surface points, turned, lie within this fraction of the mean distance they moved from its surface
+    (``wbp.object_flip.roll_symmetry``: the eight tools give 0.01 and 0.30 about those axes, 0.83 or more
+    about every other; 0 keeps every axis)."""
 
     # Augmentation (paper: alpha = 1.5, 5% unary, pairwise share +10% every 5 iterations up to 90%).
     alpha: float = 1.5
@@ -196,6 +202,10 @@ class Config:
             raise ConfigError("object_flip_jitter and object_flip_refine_samples must be >= 1")
         if not 0.0 <= self.object_flip_roll < math.pi:
             raise ConfigError(f"object_flip_roll must be in [0, pi), got {self.object_flip_roll}")
+        if not 0.0 <= self.object_flip_roll_symmetry <= 1.0:
+            raise ConfigError(
+                f"object_flip_roll_symmetry must be in [0, 1], got {self.object_flip_roll_symmetry}"
+            )
         if not (0.0 <= self.init_axis_frac <= 1.0 and 0.0 <= self.aug_axis_frac <= 1.0):
             raise ConfigError(
                 f"init_axis_frac and aug_axis_frac must be in [0, 1], got {self.init_axis_frac} and "
