@@ -19,7 +19,8 @@ from wbp.model import Joint, ObjectModel, Part, axis_angle_matrix
 from wbp.object_flip import ObjectFlipBuffers, n_candidates, roll_axes_of, roll_symmetry
 from wbp.render import build_warp_mesh
 from wbp.solver import STAGES, Solver
-from wbp.types import JointType
+from wbp.synth import tool_model
+from wbp.types import Config, JointType
 
 
 def random_pq(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
@@ -534,3 +535,17 @@ def test_profile_text_amortises_the_flips():
     assert "object flips" not in format_profile(
         {k: v for k, v in prof.items() if k != "object_flip"}, 4, 300, 3
     )
+
+
+def test_bundled_tools_leave_out_their_long_axis_where_round(device):
+    """Of the bundled tools, the flashlight and the screwdriver (round about their root part's x) roll about
+    y and z only; the lineman pliers and the hammer, about all three axes."""
+    names = ["flashlight", "screwdriver", "lineman_pliers_a", "hammer"]
+    models = [tool_model(n) for n in names]
+    meshes = [build_warp_mesh(p.mesh, device) for m in models for p in m.parts]
+    assert roll_axes_of(models, meshes, 0.5, Config.object_flip_roll_symmetry, device).tolist() == [
+        6,
+        6,
+        7,
+        7,
+    ]
