@@ -1,5 +1,6 @@
 """The evaluation (wbp.eval): the no-heat joint rule, table aggregation, and a CPU smoke run of `wbp eval`."""
 
+import dataclasses
 import json
 import shutil
 from pathlib import Path
@@ -10,6 +11,7 @@ from wbp.apps.cli import main
 from wbp.eval import device_name, fill_missing_parts, table1, table2
 from wbp.model import axis_angle_matrix
 from wbp.synth import tool_model
+from wbp.types import Config
 
 
 def _angle_about(R, axis):
@@ -139,6 +141,18 @@ def test_merge_of_runs_apart_equals_one_run(tmp_path, capsys):
     )
     assert main(["eval", "--merge", str(first), str(other), "--out", str(tmp_path / "y")]) == 2
     assert "other settings (seed: 0 vs 1)" in capsys.readouterr().err
+    # the same settings under other solver defaults (other code), or with no defaults on record: refused
+    run_file = first / "run.json"
+    made = json.loads(run_file.read_text())
+    assert made["solver_defaults"] == json.loads(json.dumps(dataclasses.asdict(Config())))
+    made["solver_defaults"]["object_flip_roll"] = 0.25
+    run_file.write_text(json.dumps(made))
+    assert main(["eval", "--merge", str(first), str(cut), "--out", str(tmp_path / "z")]) == 2
+    assert "solver default object_flip_roll: 0.25 vs 0.0" in capsys.readouterr().err
+    del made["solver_defaults"]
+    run_file.write_text(json.dumps(made))
+    assert main(["eval", "--merge", str(cut), str(first), "--out", str(tmp_path / "z")]) == 2
+    assert "solver defaults: on record for one run only" in capsys.readouterr().err
 
 
 def test_resume_runs_only_the_scenes_left(tmp_path, capsys):
@@ -186,6 +200,11 @@ def test_resume_runs_only_the_scenes_left(tmp_path, capsys):
     assert main(["eval", "--out", str(cut), "--resume", "--seed", "1", *common]) == 2
     err = capsys.readouterr().err.strip()
     assert "cannot resume" in err and "seed: 0 vs 1" in err and len(err.splitlines()) == 1
+    made = json.loads((cut / "run.json").read_text())
+    made["solver_defaults"]["n_particles"] = 7  # a run of the same settings under other defaults
+    (cut / "run.json").write_text(json.dumps(made))
+    assert main(["eval", "--out", str(cut), "--resume", *common]) == 2
+    assert "solver default n_particles: 7 vs 300" in capsys.readouterr().err
 
 
 def read_rows(folder: Path) -> list[dict]:

@@ -77,7 +77,8 @@ BENCH_SEED = 2019
 
 RUN_FILE = "run.json"
 """What ``run_eval`` writes first under its output folder: {"device", "settings", "methods", "excluded":
-{scene: objects left out}}, so that a run cut short still says how it was made (``merge_runs``)."""
+{scene: objects left out}, "solver_defaults": the ``Config`` defaults of the code that ran}, so that a run
+cut short still says how it was made (``merge_runs``)."""
 
 MERGE_FREE = ("scenes", "excluded_instances")
 """Settings that may differ between merged or resumed runs (they are recounted for the merge)."""
@@ -700,6 +701,7 @@ def run_eval(
         "settings": sett,
         "methods": list(methods),
         "excluded": {bs.name: len(bs.excluded) for bs in scenes},
+        "solver_defaults": solver_defaults(),
     }
     partial = out / "results.partial.jsonl"
     kept = _resumable_rows(out, run, scenes) if resume else []
@@ -745,7 +747,7 @@ def _resumable_rows(out: Path, run: dict, scenes: Sequence[BenchScene]) -> list[
     if not (out / RUN_FILE).is_file():
         return []
     prev = json.loads((out / RUN_FILE).read_text())
-    diff = _settings_diff(prev["settings"], run["settings"])
+    diff = _settings_diff(prev["settings"], run["settings"]) + _defaults_diff(prev, run)
     if prev["methods"] != run["methods"]:
         diff.insert(0, f"methods: {prev['methods']} vs {run['methods']}")
     if diff:
@@ -854,6 +856,27 @@ def _run_of(folder: Path) -> tuple[dict, list[dict], bool]:
     raise ValueError(f"{folder}: no results.jsonl or results.partial.jsonl")
 
 
+def solver_defaults() -> dict:
+    """The ``Config`` defaults of this code, as JSON stores them: settings and ``--config`` overrides are
+    applied on top of them, so runs of the same settings under other defaults are other runs."""
+    return json.loads(json.dumps(dataclasses.asdict(Config())))
+
+
+def _defaults_diff(a: dict, b: dict) -> list[str]:
+    """ "solver default name: a vs b" for every ``Config`` default that differs between two runs (their
+    ``RUN_FILE`` contents), or one line saying which run has none on record (made before they were)."""
+    da, db = a.get("solver_defaults"), b.get("solver_defaults")
+    if da is None and db is None:
+        return []
+    if da is None or db is None:
+        return ["solver defaults: on record for one run only (the other was made before they were recorded)"]
+    return [
+        f"solver default {k}: {da.get(k)!r} vs {db.get(k)!r}"
+        for k in sorted(set(da) | set(db))
+        if da.get(k) != db.get(k)
+    ]
+
+
 def _settings_diff(a: dict, b: dict) -> list[str]:
     """ "name: a vs b" for every setting but ``MERGE_FREE`` that differs (compared as JSON stores them)."""
     a, b = (json.loads(json.dumps({k: v for k, v in x.items() if k not in MERGE_FREE})) for x in (a, b))
@@ -882,7 +905,7 @@ def merge_runs(folders: Sequence[str | Path], out_dir: str | Path) -> dict:
         raise ValueError("nothing to merge")
     runs = [(Path(f), *_run_of(Path(f))) for f in folders]
     for folder, run, _, _ in runs[1:]:
-        diff = _settings_diff(runs[0][1]["settings"], run["settings"])
+        diff = _settings_diff(runs[0][1]["settings"], run["settings"]) + _defaults_diff(runs[0][1], run)
         if diff:
             raise ValueError(f"{runs[0][0]} and {folder} were run with other settings ({', '.join(diff)})")
     base = {k: v for k, v in runs[0][1]["settings"].items() if k not in MERGE_FREE}
@@ -922,8 +945,9 @@ def merge_runs(folders: Sequence[str | Path], out_dir: str | Path) -> dict:
     with open(out / "results.jsonl", "w") as f:
         f.writelines(json.dumps(r) + "\n" for r in rows)
     dev = " + ".join(devices)
-    (out / RUN_FILE).write_text(
-        json.dumps({"device": dev, "settings": sett, "methods": methods, "excluded": excluded}, indent=1)
-    )
+    merged = {"device": dev, "settings": sett, "methods": methods, "excluded": excluded}
+    if "solver_defaults" in runs[0][1]:
+        merged["solver_defaults"] = runs[0][1]["solver_defaults"]
+    (out / RUN_FILE).write_text(json.dumps(merged, indent=1))
     t1, t2 = write_tables(rows, methods, out, dev, sett, ["Merged from:", *notes])
     return {"table1": t1, "table2": t2, "rows": rows, "excluded": n_excluded}
