@@ -141,7 +141,7 @@ def test_merge_of_runs_apart_equals_one_run(tmp_path, capsys):
     )
     assert main(["eval", "--merge", str(first), str(other), "--out", str(tmp_path / "y")]) == 2
     assert "other settings (seed: 0 vs 1)" in capsys.readouterr().err
-    # the same settings under other solver defaults (other code), or with no defaults on record: refused
+    # the same settings under other solver defaults (other code): refused
     run_file = first / "run.json"
     made = json.loads(run_file.read_text())
     assert made["solver_defaults"] == json.loads(json.dumps(dataclasses.asdict(Config())))
@@ -149,10 +149,12 @@ def test_merge_of_runs_apart_equals_one_run(tmp_path, capsys):
     run_file.write_text(json.dumps(made))
     assert main(["eval", "--merge", str(first), str(cut), "--out", str(tmp_path / "z")]) == 2
     assert "solver default object_flip_roll: 0.25 vs 0.0" in capsys.readouterr().err
-    del made["solver_defaults"]
+    del made["solver_defaults"]  # as a run made before they were recorded: merged, and the tables say so
     run_file.write_text(json.dumps(made))
-    assert main(["eval", "--merge", str(cut), str(first), "--out", str(tmp_path / "z")]) == 2
-    assert "solver defaults: on record for one run only" in capsys.readouterr().err
+    assert main(["eval", "--merge", str(cut), str(first), "--out", str(tmp_path / "z")]) == 0
+    assert "pf0 (complete, " in (tmp_path / "z" / "table1.md").read_text()
+    assert "Parts-PF 1; solver defaults not on record" in (tmp_path / "z" / "table1.md").read_text()
+    assert "solver_defaults" not in json.loads((tmp_path / "z" / "run.json").read_text())
 
 
 def test_resume_runs_only_the_scenes_left(tmp_path, capsys):

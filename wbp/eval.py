@@ -864,12 +864,11 @@ def solver_defaults() -> dict:
 
 def _defaults_diff(a: dict, b: dict) -> list[str]:
     """ "solver default name: a vs b" for every ``Config`` default that differs between two runs (their
-    ``RUN_FILE`` contents), or one line saying which run has none on record (made before they were)."""
+    ``RUN_FILE`` contents); nothing where a run has none on record (made before they were recorded: the
+    merged tables say so)."""
     da, db = a.get("solver_defaults"), b.get("solver_defaults")
-    if da is None and db is None:
-        return []
     if da is None or db is None:
-        return ["solver defaults: on record for one run only (the other was made before they were recorded)"]
+        return []
     return [
         f"solver default {k}: {da.get(k)!r} vs {db.get(k)!r}"
         for k in sorted(set(da) | set(db))
@@ -927,7 +926,10 @@ def merge_runs(folders: Sequence[str | Path], out_dir: str | Path) -> dict:
             if any(r["method"] == m for r in run_rows)
         )
         state = "partial" if partial else "complete"
-        notes.append(f"- {folder} ({state}, {run['device']}): scenes per method: {counts or 'none'}")
+        unknown = (
+            "" if "solver_defaults" in run else "; solver defaults not on record (made before they were)"
+        )
+        notes.append(f"- {folder} ({state}, {run['device']}): scenes per method: {counts or 'none'}{unknown}")
     methods = [m for m in EVAL_METHODS if any(r["method"] == m for r in rows)]
     devices = list(dict.fromkeys(run["device"] for _, run, _, _ in runs))
     scenes = sorted({r["scene"] for r in rows})
@@ -946,8 +948,9 @@ def merge_runs(folders: Sequence[str | Path], out_dir: str | Path) -> dict:
         f.writelines(json.dumps(r) + "\n" for r in rows)
     dev = " + ".join(devices)
     merged = {"device": dev, "settings": sett, "methods": methods, "excluded": excluded}
-    if "solver_defaults" in runs[0][1]:
-        merged["solver_defaults"] = runs[0][1]["solver_defaults"]
+    recorded = [run["solver_defaults"] for _, run, _, _ in runs if "solver_defaults" in run]
+    if len(recorded) == len(runs):
+        merged["solver_defaults"] = recorded[0]
     (out / RUN_FILE).write_text(json.dumps(merged, indent=1))
     t1, t2 = write_tables(rows, methods, out, dev, sett, ["Merged from:", *notes])
     return {"table1": t1, "table2": t2, "rows": rows, "excluded": n_excluded}
