@@ -148,7 +148,7 @@ def test_merge_of_runs_apart_equals_one_run(tmp_path, capsys):
     made["solver_defaults"]["object_flip_roll"] = 0.25
     run_file.write_text(json.dumps(made))
     assert main(["eval", "--merge", str(first), str(cut), "--out", str(tmp_path / "z")]) == 2
-    assert "solver default object_flip_roll: 0.25 vs 0.0" in capsys.readouterr().err
+    assert f"solver default object_flip_roll: 0.25 vs {Config.object_flip_roll!r}" in capsys.readouterr().err
     del made["solver_defaults"]  # as a run made before they were recorded: merged, and the tables say so
     run_file.write_text(json.dumps(made))
     assert main(["eval", "--merge", str(cut), str(first), "--out", str(tmp_path / "z")]) == 0
