@@ -95,6 +95,40 @@ def launch_candidates(buf, best, centers, jitter, seed, device, sigma_pos=0.01, 
     return pq_to_matrix(buf.cand_pose.numpy().astype(np.float64))
 
 
+def launch_choose(buf, lu, best, centers, margin, settle, jitter, roll, seed, device):
+    """Run flip_choose on the candidate log unaries ``lu`` (n_parts, n_cand); results land in ``buf``."""
+    wp.launch(
+        flip_k.flip_choose,
+        dim=buf.flip.shape[0],
+        inputs=[
+            wp.array(lu, dtype=float, device=device),
+            wp.array(best, dtype=wp.transform, device=device),
+            wp.array(centers, dtype=wp.vec3, device=device),
+            buf.object_start,
+            buf.object_count,
+            buf.roll_axes,
+            float(margin),
+            int(settle),
+            jitter,
+            float(roll),
+            seed,
+            0.01,
+            0.15,
+        ],
+        outputs=[
+            buf.turn,
+            buf.turn_score,
+            buf.stay,
+            buf.stay_score,
+            buf.flip_base,
+            buf.flip,
+            buf.flip_on,
+            buf.flip_gain,
+        ],
+        device=device,
+    )
+
+
 def is_left_out(t: int, count: int, axes: int) -> bool:
     """Whether turn t (0 the identity) of an object of count parts is a roll turn about an axis not in the
     bits ``axes``."""
@@ -179,36 +213,7 @@ def test_choose_and_apply_match_reference(device, rng, settle):
     lu[5:7, jitter + 1] = 0.1
     lu[7, 2] += 10.0
     margin = 0.5
-    wp.launch(
-        flip_k.flip_choose,
-        dim=len(counts),
-        inputs=[
-            wp.array(lu, dtype=float, device=device),
-            wp.array(best, dtype=wp.transform, device=device),
-            wp.array(centers, dtype=wp.vec3, device=device),
-            buf.object_start,
-            buf.object_count,
-            buf.roll_axes,
-            margin,
-            int(settle),
-            jitter,
-            0.0,
-            seed,
-            0.01,
-            0.15,
-        ],
-        outputs=[
-            buf.turn,
-            buf.turn_score,
-            buf.stay,
-            buf.stay_score,
-            buf.flip_base,
-            buf.flip,
-            buf.flip_on,
-            buf.flip_gain,
-        ],
-        device=device,
-    )
+    launch_choose(buf, lu, best, centers, margin, settle, jitter, 0.0, seed, device)
     particles = random_pq(rng, (P, n_cap))
     poses = wp.array(particles, dtype=wp.transform, device=device)
     best_dev = wp.array(best, dtype=wp.transform, device=device)
@@ -267,36 +272,7 @@ def test_choose_skips_left_out_roll_turns(device, rng):
     lu = rng.normal(scale=0.1, size=(P, C)).astype(np.float32)
     t_roll = 1 + 3 * (2 * 2 + 1)  # the +roll turn about axis 0
     lu[:, t_roll * jitter + 1] += 10.0  # a jittered copy of it, in both objects
-    wp.launch(
-        flip_k.flip_choose,
-        dim=len(counts),
-        inputs=[
-            wp.array(lu, dtype=float, device=device),
-            wp.array(best, dtype=wp.transform, device=device),
-            wp.array(centers, dtype=wp.vec3, device=device),
-            buf.object_start,
-            buf.object_count,
-            buf.roll_axes,
-            0.0,
-            0,
-            jitter,
-            roll,
-            seed,
-            0.01,
-            0.15,
-        ],
-        outputs=[
-            buf.turn,
-            buf.turn_score,
-            buf.stay,
-            buf.stay_score,
-            buf.flip_base,
-            buf.flip,
-            buf.flip_on,
-            buf.flip_gain,
-        ],
-        device=device,
-    )
+    launch_choose(buf, lu, best, centers, 0.0, False, jitter, roll, seed, device)
     Xb = pq_to_matrix(best.astype(np.float64))
     got_turn = pq_to_matrix(buf.turn.numpy().astype(np.float64))
     start = 0
