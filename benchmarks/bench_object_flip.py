@@ -6,11 +6,11 @@ them. For each object ("clamp", "scene8", 640x480, as in bench_iteration) and ji
 synchronised perf_counter on the CPU) and reports the amortised share: flip_ms / (every * step_ms).
 
 Rows go to benchmarks/results/object_flip.json (other devices' rows kept): {"device", "object",
-"n_particles", "jitter", "refine_rounds", "refine_samples", "candidates", "flip_ms", "step_ms", "every",
-"amortised_pct"}.
+"n_particles", "jitter", "refine_rounds", "refine_samples", "roll", "candidates", "flip_ms", "step_ms",
+"every", "amortised_pct"} (roll: ``Config.object_flip_roll``, 0 without roll turns).
 
 Usage: python benchmarks/bench_object_flip.py [--device cpu|cuda:0] [--particles 300] [--jitter 1,8]
-       [--refine 0,3]
+       [--refine 0,3] [--roll 0,0.5]
 """
 
 from __future__ import annotations
@@ -62,6 +62,11 @@ def main() -> None:
     ap.add_argument("--particles", type=int, default=300)
     ap.add_argument("--jitter", default="1,8")
     ap.add_argument("--refine", default="0,3", help="refinement rounds to time (Config.object_flip_refine)")
+    ap.add_argument(
+        "--roll",
+        default=f"0,{Config.object_flip_roll}",
+        help="roll-turn angles to time (Config.object_flip_roll)",
+    )
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--height", type=int, default=480)
@@ -72,9 +77,19 @@ def main() -> None:
     rows = []
     for obj in args.objects.split(","):
         models, frame, names = build_scene(obj, args.width, args.height, seed=0, device=dev)
-        variants = [(int(j), int(r)) for j in args.jitter.split(",") for r in args.refine.split(",")]
-        for jitter, refine in variants:
-            cfg = Config(n_particles=args.particles, object_flip_jitter=jitter, object_flip_refine=refine)
+        variants = [
+            (int(j), int(r), float(a))
+            for j in args.jitter.split(",")
+            for r in args.refine.split(",")
+            for a in args.roll.split(",")
+        ]
+        for jitter, refine, roll in variants:
+            cfg = Config(
+                n_particles=args.particles,
+                object_flip_jitter=jitter,
+                object_flip_refine=refine,
+                object_flip_roll=roll,
+            )
             solver = Solver(models, frame, cfg, dev, object_names=names)
             for _ in range(3):
                 solver.step()
@@ -88,6 +103,7 @@ def main() -> None:
                 "jitter": jitter,
                 "refine_rounds": cfg.object_flip_refine,
                 "refine_samples": cfg.object_flip_refine_samples,
+                "roll": cfg.object_flip_roll,
                 "candidates": int(solver.flip_buffers.cand_pose.shape[1]),
                 "flip_ms": round(flip_ms, 3),
                 "step_ms": round(step_ms, 3),
