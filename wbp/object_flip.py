@@ -1,5 +1,6 @@
-"""Object flips: whole-object turns by pi that let a tool's belief leave a turned-over mode (kernels in
-``wbp.kernels.object_flip``, which explains the candidates).
+"""Object flips: whole-object turns by pi, and rolls, that let a tool's belief leave a turned-over or rolled
+mode (kernels in ``wbp.kernels.object_flip``, which explains the candidates; ``roll_axes_of`` leaves out the
+rolls about an axis a tool is round about).
 
 Every ``Config.object_flip_every`` iterations the solver scores, for every object, the candidate turns of its
 estimate and jittered copies of the estimate itself with the unary, refines the best of each by

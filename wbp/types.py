@@ -116,12 +116,12 @@ class Config:
     (0 = the paper's diffusion only)."""
 
     object_flip_every: int = 3
-    """Every this many iterations, turn each object as a whole by pi where that explains the image better: the
-    candidate turns of its estimate and jittered copies of the estimate itself (wbp.kernels.object_flip) are
-    scored by the summed unary of its parts, the best of each is refined by object_flip_refine rounds of local
-    search and, if the turn then beats the estimate's best by more than object_flip_margin, it is applied to
-    all of the object's particles (else, with object_flip_settle, the estimate's best is) (0 = off, the
-    paper's; off without messages, i.e. for Parts-PF)."""
+    """Every this many iterations, turn each object as a whole (by pi, or by object_flip_roll) where that
+    explains the image better: the candidate turns of its estimate and jittered copies of the estimate itself
+    (wbp.kernels.object_flip) are scored by the summed unary of its parts, the best of each is refined by
+    object_flip_refine rounds of local search and, if the turn then beats the estimate's best by more than
+    object_flip_margin, it is applied to all of the object's particles (else, with object_flip_settle, the
+    estimate's best is) (0 = off, the paper's; off without messages, i.e. for Parts-PF)."""
     object_flip_margin: float = 0.0
     """Summed log phi by which the best turn must beat the best stay (the estimate, searched alike) to be
     taken (negative: turns that score up to that much worse are taken too)."""
