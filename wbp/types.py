@@ -143,9 +143,9 @@ class Config:
     object_flip_roll: float = 0.5
     """Angle [rad] of six more whole-object candidate turns, +- this about each axis of the object's root
     part through the object's centre (a tool lying rolled about its long axis, which turns by pi do not
-    reach; axes it is nearly symmetric about are left out, object_flip_roll_symmetry); 0 = none. On the
-    full benchmark at the paper's settings: pass rate 0.949 -> 0.969, every tool class at 0.90 or more
-    (benchmarks/ACCURACY.md)."""
+    reach; axes it is nearly symmetric about are left out, object_flip_roll_symmetry); 0 = none. MP+RGB-D on
+    the full benchmark at the paper's settings (CPU): pass rate 0.949 -> 0.969, every tool class at 0.90 or
+    more (benchmarks/ACCURACY.md)."""
     object_flip_roll_symmetry: float = 0.5
     """Roll turns about an axis are left out for an object that nearly maps onto itself under them (a
     flashlight or a screwdriver about its long axis: the image cannot tell them apart): where 90 % of its
