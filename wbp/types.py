@@ -150,7 +150,7 @@ class Config:
     """Roll turns about an axis are left out for an object that nearly maps onto itself under them (a
     flashlight or a screwdriver about its long axis: the image cannot tell them apart): where 90 % of its
     surface points, turned, lie within this fraction of the mean distance they moved from its surface
-    (``wbp.object_flip.roll_symmetry``: the eight tools give 0.01 and 0.30 about those axes, 0.83 or more
+    (``wbp.object_flip.roll_symmetry``: the eight tools give 0.01 and 0.30 about those axes, 0.94 or more
     about every other; 0 keeps every axis)."""
 
     # Augmentation (paper: alpha = 1.5, 5% unary, pairwise share +10% every 5 iterations up to 90%).
