@@ -370,6 +370,40 @@ def test_flip_brings_turned_over_hammer_back(device):
         assert err["object"]["add"] < (0.003 if settle else 1e-5), err
 
 
+def rolled(model, gt: dict[str, np.ndarray], angle: float) -> dict[str, np.ndarray]:
+    """The tool turned by ``angle`` about part 0's x axis through the mean of its parts' sphere centres."""
+    X = gt[model.parts[0].name]
+    c = np.mean([gt[p.name][:3, :3] @ p.center + gt[p.name][:3, 3] for p in model.parts], axis=0)
+    T = np.eye(4)
+    T[:3, :3] = axis_angle_matrix(X[:3, 0], angle)[:3, :3]
+    T[:3, 3] = c - T[:3, :3] @ c
+    return {k: T @ v for k, v in gt.items()}
+
+
+def test_roll_turn_brings_rolled_pliers_back(device):
+    """A lineman pliers whose every particle sits rolled by 0.8 rad about its long axis (ADD ~1.9 cm) is
+    rolled back onto the ground truth by one object flip with roll turns of 0.8 (ADD < 1 mm); without roll
+    turns the flip cannot reach it (ADD stays over 1.5 cm)."""
+    model, frame, gt, _ = make_frame("lineman_pliers_a", seed=3, device=device)
+    names = [p.name for p in model.parts]
+    twin = rolled(model, gt, 0.8)
+    assert metrics.object_errors(model, gt, twin)["object"]["add"] > 0.015
+    for roll in (0.8, 0.0):
+        cfg = dataclasses.replace(
+            CONFIG, object_flip_jitter=1, object_flip_settle=False, object_flip_roll=roll
+        )
+        solver = Solver([model], frame, cfg, device)
+        set_particles(solver, twin, names)
+        solver._object_flip()
+        after = pq_to_matrix(solver.poses.numpy()[:, 0].astype(np.float64))
+        err = metrics.object_errors(model, gt, dict(zip(names, after, strict=True)))["object"]["add"]
+        if roll > 0:
+            assert solver.flip_buffers.flip_on.numpy().tolist() == [1]
+            assert err < 0.001, err
+        else:
+            assert err > 0.015, err
+
+
 def test_flips_run_on_schedule_and_off_for_parts_pf(device):
     """Flips follow every object_flip_every-th iteration; with 0, or without messages, none are allocated."""
     model, frame, _, _ = make_frame("hammer", seed=3, device=device)
