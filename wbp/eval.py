@@ -862,6 +862,13 @@ def solver_defaults() -> dict:
     return json.loads(json.dumps(dataclasses.asdict(Config())))
 
 
+def _dict_diff(a: dict, b: dict, label: str = "") -> list[str]:
+    """ "{label}name: a vs b" for every key whose value differs between two dicts (a key missing is None)."""
+    return [
+        f"{label}{k}: {a.get(k)!r} vs {b.get(k)!r}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)
+    ]
+
+
 def _defaults_diff(a: dict, b: dict) -> list[str]:
     """ "solver default name: a vs b" for every ``Config`` default that differs between two runs (their
     ``RUN_FILE`` contents); nothing where a run has none on record (made before they were recorded: the
@@ -869,17 +876,13 @@ def _defaults_diff(a: dict, b: dict) -> list[str]:
     da, db = a.get("solver_defaults"), b.get("solver_defaults")
     if da is None or db is None:
         return []
-    return [
-        f"solver default {k}: {da.get(k)!r} vs {db.get(k)!r}"
-        for k in sorted(set(da) | set(db))
-        if da.get(k) != db.get(k)
-    ]
+    return _dict_diff(da, db, "solver default ")
 
 
 def _settings_diff(a: dict, b: dict) -> list[str]:
     """ "name: a vs b" for every setting but ``MERGE_FREE`` that differs (compared as JSON stores them)."""
     a, b = (json.loads(json.dumps({k: v for k, v in x.items() if k not in MERGE_FREE})) for x in (a, b))
-    return [f"{k}: {a.get(k)!r} vs {b.get(k)!r}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+    return _dict_diff(a, b)
 
 
 def merge_runs(folders: Sequence[str | Path], out_dir: str | Path) -> dict:
