@@ -6,11 +6,13 @@ them. For each object ("clamp", "scene8", 640x480, as in bench_iteration) and ji
 synchronised perf_counter on the CPU) and reports the amortised share: flip_ms / (every * step_ms).
 
 Rows go to benchmarks/results/object_flip.json (other devices' rows kept): {"device", "object",
-"n_particles", "jitter", "refine_rounds", "refine_samples", "roll", "candidates", "flip_ms", "step_ms",
-"every", "amortised_pct"} (roll: ``Config.object_flip_roll``, 0 without roll turns).
+"n_particles", "jitter", "top", "refine_rounds", "refine_samples", "roll", "candidates", "flip_ms",
+"step_ms", "every", "amortised_pct"} (roll: ``Config.object_flip_roll``, 0 without roll turns; top:
+``Config.object_flip_top``, the best exact turns that get jittered copies, timed for jitter > 1 only;
+candidates: columns scored per call, refinement not counted).
 
 Usage: python benchmarks/bench_object_flip.py [--device cpu|cuda:0] [--particles 300] [--jitter 1,8]
-       [--refine 0,3] [--roll 0,0.5]
+       [--refine 0,3] [--roll 0,0.5] [--top 4,40]
 """
 
 from __future__ import annotations
@@ -67,6 +69,11 @@ def main() -> None:
         default=f"0,{Config.object_flip_roll}",
         help="roll-turn angles to time (Config.object_flip_roll)",
     )
+    ap.add_argument(
+        "--top",
+        default=f"{Config.object_flip_top},40",
+        help="best exact turns jittered (Config.object_flip_top; 40: all of them, the one-stage search)",
+    )
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--height", type=int, default=480)
@@ -77,18 +84,21 @@ def main() -> None:
     rows = []
     for obj in args.objects.split(","):
         models, frame, names = build_scene(obj, args.width, args.height, seed=0, device=dev)
+        tops = [int(k) for k in args.top.split(",")]
         variants = [
-            (int(j), int(r), float(a))
+            (int(j), int(r), float(a), k)
             for j in args.jitter.split(",")
             for r in args.refine.split(",")
             for a in args.roll.split(",")
+            for k in (tops if int(j) > 1 else tops[:1])  # without copies the top turns change nothing
         ]
-        for jitter, refine, roll in variants:
+        for jitter, refine, roll, top in variants:
             cfg = Config(
                 n_particles=args.particles,
                 object_flip_jitter=jitter,
                 object_flip_refine=refine,
                 object_flip_roll=roll,
+                object_flip_top=top,
             )
             solver = Solver(models, frame, cfg, dev, object_names=names)
             for _ in range(3):
@@ -101,10 +111,11 @@ def main() -> None:
                 "object": obj,
                 "n_particles": args.particles,
                 "jitter": jitter,
+                "top": top,
                 "refine_rounds": cfg.object_flip_refine,
                 "refine_samples": cfg.object_flip_refine_samples,
                 "roll": cfg.object_flip_roll,
-                "candidates": int(solver.flip_buffers.cand_pose.shape[1]),
+                "candidates": solver.flip_buffers.n_candidates,
                 "flip_ms": round(flip_ms, 3),
                 "step_ms": round(step_ms, 3),
                 "every": cfg.object_flip_every,

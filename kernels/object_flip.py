@@ -1,4 +1,4 @@
-"""Object flip kernels: whole-object turns by pi, tested on the estimate, applied to every particle.
+"""Object flip kernels: whole-object turns (by pi, and rolls) tested on the estimate, applied to particles.
 
 A tool that lies turned over about one of its axes often explains the image almost as well as the right
 pose, and per-part moves cannot reach it: a part turned alone no longer fits its neighbours, so the messages
@@ -8,21 +8,25 @@ decides. Turns per object: pi about each of the three axes of part q's frame, wi
 bounding-sphere centre, at part q's frame origin (where its joint sits for a pliers half) or at the
 object's centre (the mean of its parts' centres, about the root part's axes), for every part q.
 
-Each motion comes in ``jitter`` copies: the exact one, then it followed by a random small rigid motion about
-the moved object's centre (std sigma_pos, sigma_rot; drawn from the device seed, the object and the
-candidate index, so the choosing kernel rebuilds the same motion), since a wrong mode is rarely an exact
-turn of the right pose. The identity is a motion too (turn 0): the estimate and its jittered copies are
-the "stay" track that the best turn must beat.
+Turn t of an object with n parts (``n_turns(n, roll)`` of them, t = 0 the identity): for t >= 1, pivot
+v = (t - 1) // 3 and axis k = (t - 1) % 3: v < n the centre of local part v, n <= v < 2 n the origin of
+local part v - n, v = 2 n the object centre. With a roll angle r > 0 (``Config.object_flip_roll``) six more
+turns follow: v = 2 n + 1 turns by +r, v = 2 n + 2 by -r, about axis k of the root part through the object
+centre (a tool lying rolled about its long axis, which turns by pi do not reach), each only where bit k of
+the object's ``roll_axes`` is set (an axis the object is nearly symmetric about is left out: a roll about
+it cannot be told apart in the image, and taken on noise it moves the ADD); a left-out turn holds the
+estimate and takes no part in the choice.
 
-Candidate j of an object with n parts (``n_candidates(n, jitter) = jitter (1 + 3 (2 n + 1))``): turn
-t = j // jitter, copy j % jitter (0 the exact one); j = 0 is the estimate itself, t = 0 the stay track; for
-t >= 1, pivot v = (t - 1) // 3 and axis k = (t - 1) % 3: v < n the centre of local part v, n <= v < 2 n the
-origin of local part v - n, v = 2 n the object centre. With a roll angle r > 0 (``Config.object_flip_roll``)
-six more turns follow: v = 2 n + 1 turns by +r, v = 2 n + 2 by -r, about axis k of the root part through the
-object centre (a tool lying rolled about its long axis, which turns by pi do not reach), each only where bit k
-of the object's ``roll_axes`` is set (an axis the object is nearly symmetric about is left out: a roll
-about it cannot be told apart in the image, and taken on noise it moves the ADD); a left-out candidate
-holds the estimate and takes no part in the choice.
+The search has two stages. First every exact turn is scored (``flip_exact``, one column per turn, column
+0 the estimate) and ``flip_top`` keeps each object's K best (``Config.object_flip_top``). Then the
+estimate and each of those K turns come in ``jitter - 1`` more copies, each followed by a random small
+rigid motion about the moved object's centre (std sigma_pos, sigma_rot; ``flip_jitter``), since a wrong
+mode is rarely an exact turn of the right pose; the estimate and its copies are the "stay" track that the
+best turn must beat. A copy is candidate j = t jitter + m (copy m = 1 .. jitter - 1 of turn t; j = t
+jitter is the exact turn) and its jitter is drawn from the device seed, the object and j, so the choosing
+kernel rebuilds the same motion from j alone. With K at least the number of turns this scores every copy
+of every turn; the exact turns' ranking leaves out the copies of turns that score poorly unjittered,
+which are rarely the ones taken (benchmarks/NOTES.md).
 
 Refinement (``refine_candidates``, ``refine_choose``, a few rounds) searches both tracks alike: every round
 draws M rigid motions about the moved object's centre around the best turn and M around the best stay
@@ -35,9 +39,10 @@ hammer flipped back and forth between its two modes at every call). Where no tur
 
 Layout: ``best_pose`` (n_parts,) is the estimate (maximum-weight particle) of every global part,
 ``part_object`` (n_parts,) its object, ``object_start`` / ``object_count`` (n_objects,) the global index of
-each object's first part and its part count; candidate poses are (n_parts, n_cand) with n_cand the largest
-object's candidate count (columns past an object's own count repeat the estimate); refinement poses are
-(n_parts, 2 M), the turn track's M samples first.
+each object's first part and its part count; exact-turn poses are (n_parts, 1 + T) with T the most turns of
+an object (columns past an object's own turns repeat the estimate), jittered poses (n_parts, (K + 1)
+(jitter - 1)), the stay track's copies first; refinement poses are (n_parts, 2 M), the turn track's M
+samples first.
 """
 
 import warp as wp
@@ -118,22 +123,21 @@ def perturbed(t: wp.transform, centre: wp.vec3, state: wp.uint32, sigma_pos: flo
 
 
 @wp.func
-def n_object_candidates(n: int, jitter: int, roll: float) -> int:
-    """Candidates of an object of n parts: jitter copies of the identity, of the 3 (2 n + 1) turns by pi and,
-    with roll > 0, of the 6 roll turns."""
+def n_object_turns(n: int, roll: float) -> int:
+    """Turns of an object of n parts, the identity not counted: the 3 (2 n + 1) turns by pi and, with
+    roll > 0, the 6 roll turns."""
     n_turns = 3 * (2 * n + 1)
     if roll > 0.0:
         n_turns = n_turns + 6
-    return jitter * (1 + n_turns)
+    return n_turns
 
 
 @wp.func
-def candidate_used(j: int, n: int, jitter: int, roll: float, axes: int) -> bool:
-    """Whether candidate j of an object of n parts is one of its own (j below its count) and, for a roll
+def turn_used(t: int, n: int, roll: float, axes: int) -> bool:
+    """Whether turn t (0 the identity) is one of an object of n parts (t up to its count) and, for a roll
     turn, about an axis in its ``roll_axes`` bits."""
-    if j >= n_object_candidates(n, jitter, roll):
+    if t > n_object_turns(n, roll):
         return False
-    t = j // jitter
     if t == 0:
         return True
     v = (t - 1) // 3
@@ -169,7 +173,7 @@ def candidate_motion(
 
 
 @wp.kernel
-def flip_candidates(
+def flip_exact(
     # Data in:
     best_pose: wp.array(dtype=wp.transform),
     part_center: wp.array(dtype=wp.vec3),
@@ -177,27 +181,21 @@ def flip_candidates(
     object_start: wp.array(dtype=int),
     object_count: wp.array(dtype=int),
     roll_axes: wp.array(dtype=int),
-    jitter: int,
     roll: float,
-    seed: wp.array(dtype=int),
-    sigma_pos: float,
-    sigma_rot: float,
     # Data out:
-    cand_pose_out: wp.array2d(dtype=wp.transform),
+    exact_pose_out: wp.array2d(dtype=wp.transform),
 ):
-    """Pose of global part p under candidate j of its object (the estimate where j is 0, past the object's
-    candidates or a left-out roll turn). Launch (n_parts, n_cand)."""
-    p, j = wp.tid()
+    """Pose of global part p under exact turn t of its object (column t; the estimate at t = 0, past the
+    object's turns and for a left-out roll turn). Launch (n_parts, 1 + most turns of an object)."""
+    p, t = wp.tid()
     o = part_object[p]
     n = object_count[o]
     x = best_pose[p]
-    if j == 0 or not candidate_used(j, n, jitter, roll, roll_axes[o]):
-        cand_pose_out[p, j] = x
+    if t == 0 or not turn_used(t, n, roll, roll_axes[o]):
+        exact_pose_out[p, t] = x
         return
-    t = candidate_motion(
-        best_pose, part_center, object_start[o], n, j, jitter, roll, seed[0], o, sigma_pos, sigma_rot
-    )
-    cand_pose_out[p, j] = wp.transform_multiply(t, x)
+    turn = candidate_turn(best_pose, part_center, object_start[o], n, t, roll)
+    exact_pose_out[p, t] = wp.transform_multiply(turn, x)
 
 
 @wp.func
@@ -207,6 +205,88 @@ def object_log_unary(log_unary: wp.array2d(dtype=float), start: int, count: int,
     for i in range(count):
         s = s + log_unary[start + i, j]
     return s
+
+
+@wp.kernel
+def flip_top(
+    # Data in:
+    exact_log_unary: wp.array2d(dtype=float),
+    object_start: wp.array(dtype=int),
+    object_count: wp.array(dtype=int),
+    roll_axes: wp.array(dtype=int),
+    roll: float,
+    # Data out:
+    top_turn_out: wp.array2d(dtype=int),
+):
+    """Per object, its K = top_turn_out.shape[1] used turns (t >= 1) of highest summed exact log unary,
+    best first (the lower t on ties); -1 in the slots past its used turns. Launch (n_objects,)."""
+    o = wp.tid()
+    start = object_start[o]
+    n = object_count[o]
+    axes = roll_axes[o]
+    for s in range(top_turn_out.shape[1]):
+        best = float(-wp.inf)
+        arg = int(-1)
+        for t in range(1, n_object_turns(n, roll) + 1):
+            if not turn_used(t, n, roll, axes):
+                continue
+            taken = bool(False)
+            for r in range(s):
+                if top_turn_out[o, r] == t:
+                    taken = True
+            if taken:
+                continue
+            v = object_log_unary(exact_log_unary, start, n, t)
+            if arg < 0 or v > best:
+                best = v
+                arg = t
+        top_turn_out[o, s] = arg
+
+
+@wp.func
+def jitter_candidate(top_turn: wp.array2d(dtype=int), o: int, c: int, jitter: int) -> int:
+    """Candidate index j (``candidate_motion``) of jittered column c: slot c // (jitter - 1) (0 the stay
+    track, s >= 1 the object's s-th best exact turn), copy c % (jitter - 1) + 1; -1 for an empty slot."""
+    s = c // (jitter - 1)
+    t = int(0)
+    if s > 0:
+        t = top_turn[o, s - 1]
+    if t < 0:
+        return -1
+    return t * jitter + c % (jitter - 1) + 1
+
+
+@wp.kernel
+def flip_jitter(
+    # Data in:
+    best_pose: wp.array(dtype=wp.transform),
+    part_center: wp.array(dtype=wp.vec3),
+    part_object: wp.array(dtype=int),
+    object_start: wp.array(dtype=int),
+    object_count: wp.array(dtype=int),
+    top_turn: wp.array2d(dtype=int),
+    jitter: int,
+    roll: float,
+    seed: wp.array(dtype=int),
+    sigma_pos: float,
+    sigma_rot: float,
+    # Data out:
+    jit_pose_out: wp.array2d(dtype=wp.transform),
+):
+    """Pose of global part p under jittered column c of its object (``jitter_candidate``; the estimate for
+    an empty slot). Launch (n_parts, (K + 1) (jitter - 1)), jitter >= 2."""
+    p, c = wp.tid()
+    o = part_object[p]
+    j = jitter_candidate(top_turn, o, c, jitter)
+    x = best_pose[p]
+    if j < 0:
+        jit_pose_out[p, c] = x
+        return
+    n = object_count[o]
+    t = candidate_motion(
+        best_pose, part_center, object_start[o], n, j, jitter, roll, seed[0], o, sigma_pos, sigma_rot
+    )
+    jit_pose_out[p, c] = wp.transform_multiply(t, x)
 
 
 @wp.func
@@ -240,7 +320,9 @@ def decide(
 @wp.kernel
 def flip_choose(
     # Data in:
-    cand_log_unary: wp.array2d(dtype=float),
+    exact_log_unary: wp.array2d(dtype=float),
+    jit_log_unary: wp.array2d(dtype=float),
+    top_turn: wp.array2d(dtype=int),
     best_pose: wp.array(dtype=wp.transform),
     part_center: wp.array(dtype=wp.vec3),
     object_start: wp.array(dtype=int),
@@ -263,30 +345,39 @@ def flip_choose(
     flip_on_out: wp.array(dtype=int),
     flip_gain_out: wp.array(dtype=float),
 ):
-    """Per object, the best candidate (highest summed log unary over its parts, first on ties) of the stay
-    track (j < jitter) and of the turns (j >= jitter, left-out roll turns skipped), their scores and the
-    estimate's (``base``), then the decision (``decide``). The pairwise terms are the same for every
-    candidate (one rigid motion for all parts), so they need no comparing. Launch (n_objects,)."""
+    """Per object, the best candidate (highest summed log unary over its parts; exact columns first, then
+    jittered, the first on ties) of the stay track (the estimate and its copies) and of the turns (the
+    exact turns used and the copies of the best K), their scores and the estimate's (``base``), then the
+    decision (``decide``). The pairwise terms are the same for every candidate (one rigid motion for all
+    parts), so they need no comparing. ``jit_log_unary`` has (K + 1) (jitter - 1) columns (none for
+    jitter 1). Launch (n_objects,)."""
     o = wp.tid()
     start = object_start[o]
     n = object_count[o]
-    best_stay = float(-wp.inf)
+    axes = roll_axes[o]
+    base = object_log_unary(exact_log_unary, start, n, 0)
+    base_out[o] = base
+    best_stay = base
     best_turn = float(-wp.inf)
     arg_stay = int(0)
     arg_turn = int(jitter)
-    axes = roll_axes[o]
-    for j in range(n_object_candidates(n, jitter, roll)):
-        if not candidate_used(j, n, jitter, roll, axes):
+    for t in range(1, n_object_turns(n, roll) + 1):
+        if turn_used(t, n, roll, axes):
+            v = object_log_unary(exact_log_unary, start, n, t)
+            if v > best_turn:
+                best_turn = v
+                arg_turn = t * jitter
+    for c in range(jit_log_unary.shape[1]):
+        j = jitter_candidate(top_turn, o, c, jitter)
+        if j < 0:
             continue
-        s = object_log_unary(cand_log_unary, start, n, j)
-        if j == 0:
-            base_out[o] = s
+        v = object_log_unary(jit_log_unary, start, n, c)
         if j < jitter:
-            if s > best_stay:
-                best_stay = s
+            if v > best_stay:
+                best_stay = v
                 arg_stay = j
-        elif s > best_turn:
-            best_turn = s
+        elif v > best_turn:
+            best_turn = v
             arg_turn = j
     seed0 = seed[0]
     turn_out[o] = candidate_motion(

@@ -138,7 +138,8 @@ def test_config_overrides_parse_and_refuse():
         ("use_depth=maybe", "bool value expected"),
         ("max_rays=1.5", "int value expected"),
         ("n_particles=0", "n_particles must be >= 1"),
-        ("object_flip_jitter=0", "object_flip_jitter and object_flip_refine_samples must be >= 1"),
+        ("object_flip_jitter=0", "object_flip_jitter must be >= 1, got 0"),
+        ("object_flip_top=-2", "object_flip_top must be >= 1, got -2"),
         ("object_flip_refine=-1", "object_flip_every and object_flip_refine must be >= 0"),
     ]:
         with pytest.raises(WbpError, match=message):

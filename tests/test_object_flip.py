@@ -16,7 +16,7 @@ from wbp.geometry import matrix_to_pq, pq_to_matrix
 from wbp.kernels import object_flip as flip_k
 from wbp.localize import format_profile
 from wbp.model import Joint, ObjectModel, Part, axis_angle_matrix
-from wbp.object_flip import ObjectFlipBuffers, n_candidates, roll_axes_of, roll_symmetry
+from wbp.object_flip import ObjectFlipBuffers, n_candidates, n_turns, roll_axes_of, roll_symmetry
 from wbp.render import build_warp_mesh
 from wbp.solver import STAGES, Solver
 from wbp.synth import tool_model
@@ -71,11 +71,11 @@ def assert_same_pose(a: np.ndarray, b: np.ndarray, atol: float = 1e-4) -> None:
     np.testing.assert_allclose(a, b, atol=atol)
 
 
-def launch_candidates(buf, best, centers, jitter, seed, device, sigma_pos=0.01, sigma_rot=0.15, roll=0.0):
-    """Run flip_candidates; returns the candidate poses as (n_parts, n_cand, 4, 4) float64."""
+def launch_exact(buf, best, centers, device, roll=0.0):
+    """Run flip_exact; returns the exact-turn poses as (n_parts, 1 + T, 4, 4) float64."""
     wp.launch(
-        flip_k.flip_candidates,
-        dim=buf.cand_pose.shape,
+        flip_k.flip_exact,
+        dim=buf.exact_pose.shape,
         inputs=[
             wp.array(best, dtype=wp.transform, device=device),
             wp.array(centers, dtype=wp.vec3, device=device),
@@ -83,25 +83,66 @@ def launch_candidates(buf, best, centers, jitter, seed, device, sigma_pos=0.01, 
             buf.object_start,
             buf.object_count,
             buf.roll_axes,
+            roll,
+        ],
+        outputs=[buf.exact_pose],
+        device=device,
+    )
+    return pq_to_matrix(buf.exact_pose.numpy().astype(np.float64))
+
+
+def launch_top(buf, lu_exact, device, roll=0.0):
+    """Run flip_top on the exact turns' log unaries; returns the top turns (n_objects, K)."""
+    wp.launch(
+        flip_k.flip_top,
+        dim=buf.top_turn.shape[0],
+        inputs=[
+            wp.array(lu_exact, dtype=float, device=device),
+            buf.object_start,
+            buf.object_count,
+            buf.roll_axes,
+            roll,
+        ],
+        outputs=[buf.top_turn],
+        device=device,
+    )
+    return buf.top_turn.numpy()
+
+
+def launch_jitter(buf, best, centers, jitter, seed, device, roll=0.0, sigma_pos=0.01, sigma_rot=0.15):
+    """Run flip_jitter on ``buf.top_turn``; the jittered poses: (n_parts, (K + 1) (jitter - 1), 4, 4)."""
+    wp.launch(
+        flip_k.flip_jitter,
+        dim=buf.jit_pose.shape,
+        inputs=[
+            wp.array(best, dtype=wp.transform, device=device),
+            wp.array(centers, dtype=wp.vec3, device=device),
+            buf.part_object,
+            buf.object_start,
+            buf.object_count,
+            buf.top_turn,
             jitter,
             roll,
             seed,
             sigma_pos,
             sigma_rot,
         ],
-        outputs=[buf.cand_pose],
+        outputs=[buf.jit_pose],
         device=device,
     )
-    return pq_to_matrix(buf.cand_pose.numpy().astype(np.float64))
+    return pq_to_matrix(buf.jit_pose.numpy().astype(np.float64))
 
 
-def launch_choose(buf, lu, best, centers, margin, settle, jitter, roll, seed, device):
-    """Run flip_choose on the candidate log unaries ``lu`` (n_parts, n_cand); results land in ``buf``."""
+def launch_choose(buf, lu_exact, lu_jit, best, centers, margin, settle, jitter, roll, seed, device):
+    """Run flip_choose on the log unaries of the exact turns and of the jittered copies (``buf.top_turn``'s);
+    results land in ``buf``."""
     wp.launch(
         flip_k.flip_choose,
         dim=buf.flip.shape[0],
         inputs=[
-            wp.array(lu, dtype=float, device=device),
+            wp.array(lu_exact, dtype=float, device=device),
+            wp.array(lu_jit, dtype=float, device=device),
+            buf.top_turn,
             wp.array(best, dtype=wp.transform, device=device),
             wp.array(centers, dtype=wp.vec3, device=device),
             buf.object_start,
@@ -136,84 +177,155 @@ def is_left_out(t: int, count: int, axes: int) -> bool:
     return t > 3 * (2 * count + 1) and not (axes >> k) & 1
 
 
-@pytest.mark.parametrize(
-    ("jitter", "roll", "roll_axes"), [(1, 0.0, None), (4, 0.0, None), (4, 0.5, None), (2, 0.5, [5, 2, 6])]
-)
-def test_candidates_match_reference(device, rng, jitter, roll, roll_axes):
-    """Candidate slots hold, per part, the estimate (slot 0, past the object's own candidates and in the
-    copies of a roll turn about an axis left out of its ``roll_axes``), each reference turn (with roll > 0,
-    the roll turns too) applied to the estimate (first copy of every turn) and, for the other copies, that
-    turn (or the identity, for the stay track's copies) composed with one small rigid motion shared by all
-    parts of the object (joints stay as they were)."""
+def object_motions(poses: np.ndarray, Xb: np.ndarray, start: int, count: int, column: int) -> np.ndarray:
+    """The rigid motion of column ``column`` of one object's candidate poses (n_parts, C, 4, 4), checked to
+    be one motion for all of its parts."""
+    motions = [poses[p, column] @ np.linalg.inv(Xb[p]) for p in range(start, start + count)]
+    for M in motions[1:]:
+        assert_same_pose(M, motions[0])
+    return motions[0]
+
+
+def rotation_angle(M: np.ndarray) -> float:
+    return float(np.linalg.norm(Rotation.from_matrix(M[:3, :3]).as_rotvec()))
+
+
+@pytest.mark.parametrize(("roll", "roll_axes"), [(0.0, None), (0.5, None), (0.5, [5, 2, 6])])
+def test_exact_turns_match_reference(device, rng, roll, roll_axes):
+    """Exact-turn column t holds, per part, reference turn t (with roll > 0 the roll turns too) applied to
+    the estimate, one rigid motion for all parts of an object (joints stay as they were); column 0, the
+    columns past an object's own turns and a roll turn about an axis left out of its ``roll_axes`` hold the
+    estimate."""
     counts = [2, 4, 1]
     part_object = layout(counts)
     P = part_object.size
     best = random_pq(rng, (P,))
     centers = rng.normal(scale=0.05, size=(P, 3)).astype(np.float32)
-    buf = ObjectFlipBuffers.allocate(part_object, device, jitter, roll=roll, roll_axes=roll_axes)
+    buf = ObjectFlipBuffers.allocate(part_object, device, 4, roll=roll, roll_axes=roll_axes)
     axes = [7] * len(counts) if roll_axes is None else roll_axes
-    seed = wp.array([int(rng.integers(1 << 20))], dtype=int, device=device)
-    got = launch_candidates(buf, best, centers, jitter, seed, device, roll=roll)
-    assert got.shape[1] == n_candidates(max(counts), jitter, roll)
+    got = launch_exact(buf, best, centers, device, roll)
+    assert got.shape[1] == 1 + n_turns(max(counts), roll)
     Xb = pq_to_matrix(best.astype(np.float64))
-    start = 0
-    n_left_out = 0
+    start, n_left_out = 0, 0
     for o, count in enumerate(counts):
         turns = [np.eye(4)] + reference_turns(best, centers, start, count, roll)
-        n_own = jitter * len(turns)
-        assert n_own == n_candidates(count, jitter, roll)
-        for p in range(start, start + count):
-            assert_same_pose(got[p, 0], Xb[p])
-            for j in range(n_own, got.shape[1]):
-                assert_same_pose(got[p, j], Xb[p])
-        for t, T in enumerate(turns):
-            for m in range(jitter):
-                j = t * jitter + m
-                motions = [got[p, j] @ np.linalg.inv(Xb[p]) for p in range(start, start + count)]
-                if is_left_out(t, count, axes[o]):
-                    n_left_out += 1
-                    for M in motions:
-                        assert_same_pose(M, np.eye(4))
-                    continue
-                for M in motions[1:]:
-                    assert_same_pose(M, motions[0])
-                D = motions[0] @ np.linalg.inv(T)  # the jitter, in the camera frame
-                angle = np.linalg.norm(Rotation.from_matrix(D[:3, :3]).as_rotvec())
-                if m == 0:
-                    assert_same_pose(motions[0], T)
-                else:
-                    assert 1e-4 < angle < 1.0
+        assert len(turns) == 1 + n_turns(count, roll)
+        for t in range(got.shape[1]):
+            M = object_motions(got, Xb, start, count, t)
+            if t >= len(turns) or is_left_out(t, count, axes[o]):
+                n_left_out += t < len(turns)
+                assert_same_pose(M, np.eye(4))
+            else:
+                assert_same_pose(M, turns[t])
         start += count
-    # each left-out axis takes its +roll and -roll turn, every copy
-    assert n_left_out == 2 * jitter * sum(3 - bin(a).count("1") for a in axes) * (roll > 0)
+    # each left-out axis takes its +roll and -roll turn
+    assert n_left_out == 2 * sum(3 - bin(a).count("1") for a in axes) * (roll > 0)
+
+
+@pytest.mark.parametrize(("top", "roll", "roll_axes"), [(4, 0.0, None), (3, 0.5, [6, 6]), (40, 0.5, [3, 7])])
+def test_top_turns_match_reference(device, rng, top, roll, roll_axes):
+    """Each object's top slots hold its used turns (t >= 1, left-out rolls never) of highest summed exact
+    log unary (float64 reference), best first, the lower turn first on ties; -1 past its used turns."""
+    counts = [1, 3]
+    part_object = layout(counts)
+    P = part_object.size
+    buf = ObjectFlipBuffers.allocate(part_object, device, 3, roll=roll, roll_axes=roll_axes, top=top)
+    T = n_turns(max(counts), roll)
+    K = min(top, T)
+    assert buf.top_turn.shape == (len(counts), K)
+    lu = rng.normal(size=(P, 1 + T)).astype(np.float32)
+    lu[:, 0] += 100.0  # the estimate is not a turn
+    lu[1:4, 2] = lu[1:4, 5] = 7.0  # a tie in object 1: turn 2 before turn 5
+    if roll > 0:  # object 1's +roll turn about axis 0 scores best: left out with bits 6, first with 7
+        lu[1:4, 1 + 3 * (2 * 3 + 1)] += 50.0
+    got = launch_top(buf, lu, device, roll)
+    start = 0
+    for o, count in enumerate(counts):
+        axes = 7 if roll_axes is None else roll_axes[o]
+        rows = lu[start : start + count].astype(np.float64).sum(axis=0)
+        used = [t for t in range(1, 1 + n_turns(count, roll)) if not is_left_out(t, count, axes)]
+        want = sorted(used, key=lambda t: (-rows[t], t))[:K]
+        assert got[o].tolist() == want + [-1] * (K - len(want))
+        start += count
+    if top == 4:
+        assert got[1, :2].tolist() == [2, 5]
+
+
+@pytest.mark.parametrize(("jitter", "roll"), [(2, 0.0), (4, 0.5)])
+def test_jittered_copies_match_reference(device, rng, jitter, roll):
+    """Jittered column c is copy c % (jitter - 1) + 1 of the estimate (slot 0) or of the object's slot-th top
+    turn: that turn's reference motion followed by one small rigid motion (0 < angle < 1 rad) shared by all
+    parts, a different one per copy; an empty slot (-1) holds the estimate."""
+    counts = [2, 3]
+    part_object = layout(counts)
+    P = part_object.size
+    best = random_pq(rng, (P,))
+    centers = rng.normal(scale=0.05, size=(P, 3)).astype(np.float32)
+    top = 3
+    buf = ObjectFlipBuffers.allocate(part_object, device, jitter, roll=roll, top=top)
+    tops = np.array([[4, 1, -1], [n_turns(3, roll), 9, 2]], np.int32)
+    buf.top_turn.assign(tops)
+    seed = wp.array([int(rng.integers(1 << 20))], dtype=int, device=device)
+    got = launch_jitter(buf, best, centers, jitter, seed, device, roll)
+    assert got.shape[1] == (top + 1) * (jitter - 1)
+    assert (
+        buf.n_candidates
+        == n_candidates(max(counts), jitter, roll, top)
+        == 1 + n_turns(3, roll) + got.shape[1]
+    )
+    Xb = pq_to_matrix(best.astype(np.float64))
+    start = 0
+    for o, count in enumerate(counts):
+        turns = [np.eye(4)] + reference_turns(best, centers, start, count, roll)
+        seen = []
+        for c in range(got.shape[1]):
+            slot = c // (jitter - 1)
+            t = 0 if slot == 0 else int(tops[o, slot - 1])
+            M = object_motions(got, Xb, start, count, c)
+            if t < 0:
+                assert_same_pose(M, np.eye(4))
+                continue
+            assert 1e-4 < rotation_angle(M @ np.linalg.inv(turns[t])) < 1.0
+            assert all(np.abs(M - S).max() > 1e-4 for S in seen)
+            seen.append(M)
+        start += count
 
 
 @pytest.mark.parametrize("settle", [False, True])
 def test_choose_and_apply_match_reference(device, rng, settle):
-    """Each object compares its best turn (highest summed log unary over the turns' copies) with its best
-    stay (over the estimate's copies): the turn is taken when it wins by more than the margin, else with
-    settle the stay when it beats the estimate; the motion taken moves the first n_keep particles of all of
-    the object's parts (and their estimates) and nothing else."""
-    counts = [2, 3, 2, 1]
-    jitter = 3
+    """Each object compares its best turn (highest summed log unary over its exact turns and the jittered
+    copies of its top turns) with its best stay (the estimate and its copies): the turn is taken when it
+    wins by more than the margin, else with settle the stay when it beats the estimate; the motion taken
+    (rebuilt from the candidate index) is the winning column's, and it moves the first n_keep particles of
+    all of the object's parts (and their estimates) and nothing else."""
+    counts = [2, 3, 2, 1, 2]
+    jitter, top = 3, 2
     part_object = layout(counts)
     P, n_keep, n_cap = part_object.size, 50, 60
     best = random_pq(rng, (P,))
     centers = rng.normal(scale=0.05, size=(P, 3)).astype(np.float32)
-    buf = ObjectFlipBuffers.allocate(part_object, device, jitter)
+    buf = ObjectFlipBuffers.allocate(part_object, device, jitter, top=top)
     seed = wp.array([int(rng.integers(1 << 20))], dtype=int, device=device)
-    cand = launch_candidates(buf, best, centers, jitter, seed, device)
-    C = cand.shape[1]
-    lu = rng.normal(scale=0.1, size=(P, C)).astype(np.float32)
-    # object 0: a clear winner among the turns (a jittered copy); object 1: the exact estimate beats every
-    # other candidate; object 2: a turn that wins by less than the margin; object 3: a jittered stay wins
-    lu[0:2, jitter + 5] += 10.0
-    lu[2:5, 0] += 10.0
-    lu[5:7, :] = 0.0
-    lu[5:7, jitter + 1] = 0.1
-    lu[7, 2] += 10.0
+    exact = launch_exact(buf, best, centers, device)
+    lu_e = rng.normal(scale=0.1, size=(P, exact.shape[1])).astype(np.float32)
+    lu_e[0:2, 4] += 1.0  # object 0's top turns 4 and 7
+    lu_e[0:2, 7] += 0.8
+    tops = launch_top(buf, lu_e, device)
+    assert tops[0].tolist() == [4, 7]
+    jit = launch_jitter(buf, best, centers, jitter, seed, device)
+    lu_j = rng.normal(scale=0.1, size=(P, jit.shape[1])).astype(np.float32)
+    # object 0: a jittered copy of its second top turn wins; object 1: the exact estimate beats every other
+    # candidate; object 2: an exact turn that wins by less than the margin; object 3: a jittered stay wins;
+    # object 4: an exact turn wins by far
+    lu_j[0:2, 2 * (jitter - 1) + 1] += 10.0
+    lu_e[2:5, 0] += 10.0
+    lu_e[5:7, :] = lu_j[5:7, :] = 0.0
+    lu_e[5:7, 1] = 0.1
+    lu_j[7, 1] += 10.0
+    lu_e[8:10, 9] += 10.0
+    tops = launch_top(buf, lu_e, device)
     margin = 0.5
-    launch_choose(buf, lu, best, centers, margin, settle, jitter, 0.0, seed, device)
+    launch_choose(buf, lu_e, lu_j, best, centers, margin, settle, jitter, 0.0, seed, device)
     particles = random_pq(rng, (P, n_cap))
     poses = wp.array(particles, dtype=wp.transform, device=device)
     best_dev = wp.array(best, dtype=wp.transform, device=device)
@@ -231,33 +343,44 @@ def test_choose_and_apply_match_reference(device, rng, settle):
     got_best = pq_to_matrix(best_dev.numpy().astype(np.float64))
     start = 0
     for o, count in enumerate(counts):
-        rows = lu[start : start + count].astype(np.float64).sum(axis=0)[: n_candidates(count, jitter)]
-        i_stay = int(np.argmax(rows[:jitter]))
-        i_turn = jitter + int(np.argmax(rows[jitter:]))
-        np.testing.assert_allclose(buf.flip_base.numpy()[o], rows[0], atol=1e-4)
-        np.testing.assert_allclose(buf.stay_score.numpy()[o], rows[i_stay], atol=1e-4)
-        np.testing.assert_allclose(buf.turn_score.numpy()[o], rows[i_turn], atol=1e-4)
-        np.testing.assert_allclose(gain[o], rows[i_turn] - rows[i_stay], atol=1e-4)
-        if rows[i_turn] - rows[i_stay] > margin:
-            want, j = 1, i_turn
-        elif settle and rows[i_stay] > rows[0]:
-            want, j = 2, i_stay
+        rows_e = lu_e[start : start + count].astype(np.float64).sum(axis=0)
+        rows_j = lu_j[start : start + count].astype(np.float64).sum(axis=0)
+        # candidates as (score, motion): exact columns first, then jittered, the first on ties
+        stay = [(rows_e[0], np.eye(4))]
+        turns = [
+            (rows_e[t], object_motions(exact, Xb, start, count, t)) for t in range(1, 1 + n_turns(count))
+        ]
+        for c in range(jit.shape[1]):
+            slot = c // (jitter - 1)
+            if slot > 0 and tops[o, slot - 1] < 0:
+                continue
+            (turns if slot else stay).append((rows_j[c], object_motions(jit, Xb, start, count, c)))
+        s_stay, M_stay = stay[int(np.argmax([v for v, _ in stay]))]
+        s_turn, M_turn = turns[int(np.argmax([v for v, _ in turns]))]
+        np.testing.assert_allclose(buf.flip_base.numpy()[o], rows_e[0], atol=1e-4)
+        np.testing.assert_allclose(buf.stay_score.numpy()[o], s_stay, atol=1e-4)
+        np.testing.assert_allclose(buf.turn_score.numpy()[o], s_turn, atol=1e-4)
+        np.testing.assert_allclose(gain[o], s_turn - s_stay, atol=1e-4)
+        assert_same_pose(pq_to_matrix(buf.turn.numpy()[o].astype(np.float64)), M_turn)
+        assert_same_pose(pq_to_matrix(buf.stay.numpy()[o].astype(np.float64)), M_stay)
+        if s_turn - s_stay > margin:
+            want, T = 1, M_turn
+        elif settle and s_stay > rows_e[0]:
+            want, T = 2, M_stay
         else:
-            want, j = 0, 0
+            want, T = 0, np.eye(4)
         assert on[o] == want
-        T = cand[start, j] @ np.linalg.inv(Xb[start])
         for p in range(start, start + count):
             assert_same_pose(got[p, :n_keep], np.einsum("ij,njk->nik", T, X[p, :n_keep]))
             assert_same_pose(got[p, n_keep:], X[p, n_keep:])
             assert_same_pose(got_best[p], T @ Xb[p])  # the estimate moves with its particles
         start += count
-    assert on.tolist() == [1, 0, 0, 2 if settle else 0]
+    assert on.tolist() == [1, 0, 0, 2 if settle else 0, 1]
 
 
 def test_choose_skips_left_out_roll_turns(device, rng):
     """A roll turn about an axis left out of an object's ``roll_axes`` is never chosen, however well it
-    scores: the chosen turn is the best of the turns used (float64 sums); the same turn about an axis kept
-    is chosen."""
+    scores, neither exact nor as a top turn's copy; the same turn about an axis kept is chosen."""
     counts = [2, 2]
     jitter, roll = 2, 0.5
     part_object = layout(counts)
@@ -267,23 +390,21 @@ def test_choose_skips_left_out_roll_turns(device, rng):
     axes = [6, 7]  # object 0 leaves out axis 0
     buf = ObjectFlipBuffers.allocate(part_object, device, jitter, roll=roll, roll_axes=axes)
     seed = wp.array([int(rng.integers(1 << 20))], dtype=int, device=device)
-    cand = launch_candidates(buf, best, centers, jitter, seed, device, roll=roll)
-    C = cand.shape[1]
-    lu = rng.normal(scale=0.1, size=(P, C)).astype(np.float32)
+    exact = launch_exact(buf, best, centers, device, roll)
+    lu_e = rng.normal(scale=0.1, size=(P, exact.shape[1])).astype(np.float32)
     t_roll = 1 + 3 * (2 * 2 + 1)  # the +roll turn about axis 0
-    lu[:, t_roll * jitter + 1] += 10.0  # a jittered copy of it, in both objects
-    launch_choose(buf, lu, best, centers, 0.0, False, jitter, roll, seed, device)
+    lu_e[:, t_roll] += 10.0
+    tops = launch_top(buf, lu_e, device, roll)
+    assert t_roll not in tops[0] and tops[1, 0] == t_roll
+    jit = launch_jitter(buf, best, centers, jitter, seed, device, roll)
+    lu_j = rng.normal(scale=0.1, size=(P, jit.shape[1])).astype(np.float32)
+    launch_choose(buf, lu_e, lu_j, best, centers, 0.0, False, jitter, roll, seed, device)
     Xb = pq_to_matrix(best.astype(np.float64))
     got_turn = pq_to_matrix(buf.turn.numpy().astype(np.float64))
-    start = 0
-    for o, count in enumerate(counts):
-        rows = lu[start : start + count].astype(np.float64).sum(axis=0)
-        used = [j for j in range(jitter, C) if not is_left_out(j // jitter, count, axes[o])]
-        j_best = used[int(np.argmax(rows[used]))]
-        assert (j_best == t_roll * jitter + 1) == (o == 1)
-        np.testing.assert_allclose(buf.turn_score.numpy()[o], rows[j_best], atol=1e-4)
-        assert_same_pose(got_turn[o], cand[start, j_best] @ np.linalg.inv(Xb[start]))
-        start += count
+    rolled = [object_motions(exact, Xb, 2 * o, 2, t_roll) for o in range(2)]
+    assert_same_pose(rolled[0], np.eye(4))  # held at the estimate
+    assert_same_pose(got_turn[1], rolled[1])
+    assert rotation_angle(got_turn[0] @ np.linalg.inv(rolled[0])) > 1.0  # a turn by pi, not the roll
 
 
 def cylinder_part(name: str, length: float, radius: float, rng: np.random.Generator) -> Part:

@@ -2,10 +2,11 @@
 mode (kernels in ``wbp.kernels.object_flip``, which explains the candidates; ``roll_axes_of`` leaves out the
 rolls about an axis a tool is round about).
 
-Every ``Config.object_flip_every`` iterations the solver scores, for every object, the candidate turns of its
-estimate and jittered copies of the estimate itself with the unary, refines the best of each by
-``Config.object_flip_refine`` rounds of local search and, where the refined turn beats the refined estimate,
-applies that turn to every particle of every part of the object, and to its estimate. Allocation happens
+Every ``Config.object_flip_every`` iterations the solver scores, for every object, every exact turn of its
+estimate with the unary, then jittered copies of the estimate and of its ``Config.object_flip_top`` best
+turns, refines the best turn and the best stay by ``Config.object_flip_refine`` rounds of local search and,
+where the refined turn beats the refined estimate, applies that turn to every particle of every part of the
+object, and to its estimate. Allocation happens
 once (``ObjectFlipBuffers.allocate``); ``object_flip`` only launches, so it runs between graph replays
 without a host round trip.
 """
@@ -23,13 +24,20 @@ from .kernels import object_flip as flip_k
 from .model import ObjectModel, axis_angle_matrix
 from .types import Config
 
-__all__ = ["ObjectFlipBuffers", "n_candidates", "object_flip", "roll_axes_of", "roll_symmetry"]
+__all__ = ["ObjectFlipBuffers", "n_candidates", "n_turns", "object_flip", "roll_axes_of", "roll_symmetry"]
 
 
-def n_candidates(n_parts: int, jitter: int = 1, roll: float = 0.0) -> int:
-    """Candidates of an object of n_parts parts, the estimate and its jittered copies included:
-    jitter (1 + 3 (2 n + 1)), and 6 jitter more with roll turns (roll > 0)."""
-    return jitter * (1 + 3 * (2 * n_parts + 1) + (6 if roll > 0 else 0))
+def n_turns(n_parts: int, roll: float = 0.0) -> int:
+    """Turns of an object of n_parts parts, the identity not counted: 3 (2 n + 1), and 6 more with roll
+    turns (roll > 0)."""
+    return 3 * (2 * n_parts + 1) + (6 if roll > 0 else 0)
+
+
+def n_candidates(n_parts: int, jitter: int = 1, roll: float = 0.0, top: int = Config.object_flip_top) -> int:
+    """Candidates scored per call for an object of n_parts parts: the estimate and every exact turn, then
+    jitter - 1 copies of the estimate and of its ``top`` best turns."""
+    T = n_turns(n_parts, roll)
+    return 1 + T + (min(top, T) + 1) * (jitter - 1)
 
 
 def roll_symmetry(model: ObjectModel, meshes: list[wp.Mesh], roll: float, device: str) -> np.ndarray:
@@ -104,12 +112,22 @@ class ObjectFlipBuffers:
     """Parts of each object, (n_objects,) int32."""
     roll_axes: wp.array
     """Root-part axes each object's roll turns are tried about, bit k for axis k, (n_objects,) int32."""
-    cand_pose: wp.array2d
-    """Part poses under every candidate of their object, (n_parts, n_cand) transform."""
-    cand_log_unary: wp.array2d
-    """log phi of every candidate pose, (n_parts, n_cand) float32."""
-    cand_stats: wp.array2d
-    """Unary statistics of every candidate pose, (n_parts, n_cand) vec4 (unused, the unary writes them)."""
+    exact_pose: wp.array2d
+    """Part poses under every exact turn of their object (column 0 the estimate), (n_parts, 1 + T) transform
+    (T the most turns of an object)."""
+    exact_log_unary: wp.array2d
+    """log phi of every exact-turn pose, (n_parts, 1 + T) float32."""
+    exact_stats: wp.array2d
+    """Unary statistics of the exact-turn poses, (n_parts, 1 + T) vec4 (unused, the unary writes them)."""
+    top_turn: wp.array2d
+    """Each object's best exact turns at the last call, best first (-1: none), (n_objects, K) int32."""
+    jit_pose: wp.array2d
+    """Part poses under the jittered copies of the estimate and of the K best turns, (n_parts,
+    (K + 1) (jitter - 1)) transform."""
+    jit_log_unary: wp.array2d
+    """log phi of the jittered poses, (n_parts, (K + 1) (jitter - 1)) float32."""
+    jit_stats: wp.array2d
+    """Unary statistics of the jittered poses (unused)."""
     turn: wp.array
     """Best turn of each object at the last call, (n_objects,) transform."""
     turn_score: wp.array
@@ -137,6 +155,11 @@ class ObjectFlipBuffers:
     roll: float = 0.0
     """Angle [rad] of the roll turns (``Config.object_flip_roll``); 0: none."""
 
+    @property
+    def n_candidates(self) -> int:
+        """Candidate columns scored per call (exact turns and jittered copies), refinement not counted."""
+        return self.exact_pose.shape[1] + self.jit_pose.shape[1]
+
     @classmethod
     def allocate(
         cls,
@@ -146,14 +169,16 @@ class ObjectFlipBuffers:
         refine_samples: int = 1,
         roll: float = 0.0,
         roll_axes: np.ndarray | None = None,
+        top: int = Config.object_flip_top,
     ) -> ObjectFlipBuffers:
         """Buffers for the objects of ``part_object`` (object index of each global part, objects contiguous);
         ``roll_axes`` (n_objects,) are the bits of ``ObjectFlipBuffers.roll_axes`` (default: all three axes
-        of every object; ``roll_axes_of`` leaves out near-symmetries).
+        of every object; ``roll_axes_of`` leaves out near-symmetries); ``top`` best exact turns get jittered
+        copies (``Config.object_flip_top``; at most the most turns of an object are kept).
 
         Raises:
-            ValueError: The parts of an object are not contiguous in ``part_object``, or ``roll_axes`` is not
-                one value in 0..7 per object.
+            ValueError: The parts of an object are not contiguous in ``part_object``, ``roll_axes`` is not
+                one value in 0..7 per object, or ``jitter`` or ``top`` is below 1.
         """
         part_object = np.asarray(part_object, dtype=np.int32)
         n_obj = int(part_object.max()) + 1 if part_object.size else 0
@@ -164,16 +189,24 @@ class ObjectFlipBuffers:
         axes = np.full(n_obj, 7, np.int32) if roll_axes is None else np.asarray(roll_axes, dtype=np.int32)
         if axes.shape != (n_obj,) or axes.min(initial=0) < 0 or axes.max(initial=0) > 7:
             raise ValueError(f"roll_axes must be one value in 0..7 per object ({n_obj}), got {axes.tolist()}")
+        if jitter < 1 or top < 1:
+            raise ValueError(f"jitter and top must be >= 1, got {jitter} and {top}")
         P = part_object.size
-        n_cand = n_candidates(int(counts.max()), jitter, roll) if n_obj else 1
+        T = n_turns(int(counts.max()), roll) if n_obj else 0
+        K = min(int(top), T) if n_obj else 1
+        n_jit = (K + 1) * (jitter - 1)
         return cls(
             part_object=wp.array(part_object, dtype=int, device=device),
             object_start=wp.array(starts, dtype=int, device=device),
             object_count=wp.array(counts, dtype=int, device=device),
             roll_axes=wp.array(axes, dtype=int, device=device),
-            cand_pose=wp.zeros((P, n_cand), dtype=wp.transform, device=device),
-            cand_log_unary=wp.zeros((P, n_cand), dtype=float, device=device),
-            cand_stats=wp.zeros((P, n_cand), dtype=wp.vec4, device=device),
+            exact_pose=wp.zeros((P, 1 + T), dtype=wp.transform, device=device),
+            exact_log_unary=wp.zeros((P, 1 + T), dtype=float, device=device),
+            exact_stats=wp.zeros((P, 1 + T), dtype=wp.vec4, device=device),
+            top_turn=wp.full((n_obj, K), -1, dtype=int, device=device),
+            jit_pose=wp.zeros((P, n_jit), dtype=wp.transform, device=device),
+            jit_log_unary=wp.zeros((P, n_jit), dtype=float, device=device),
+            jit_stats=wp.zeros((P, n_jit), dtype=wp.vec4, device=device),
             turn=wp.zeros(n_obj, dtype=wp.transform, device=device),
             turn_score=wp.zeros(n_obj, dtype=float, device=device),
             stay=wp.zeros(n_obj, dtype=wp.transform, device=device),
@@ -230,22 +263,41 @@ def object_flip(
             (``Config.object_flip_settle``).
     """
     b = buffers
+    layout = [b.part_object, b.object_start, b.object_count]
     jit = [b.jitter, b.roll, seed, float(sigma_pos), float(sigma_rot)]
     tracks = [b.turn, b.turn_score, b.stay, b.stay_score]
     decision = [b.flip, b.flip_on, b.flip_gain]
     wp.launch(
-        flip_k.flip_candidates,
-        dim=b.cand_pose.shape,
-        inputs=[best_pose, part_center, b.part_object, b.object_start, b.object_count, b.roll_axes, *jit],
-        outputs=[b.cand_pose],
+        flip_k.flip_exact,
+        dim=b.exact_pose.shape,
+        inputs=[best_pose, part_center, *layout, b.roll_axes, b.roll],
+        outputs=[b.exact_pose],
         device=device,
     )
-    unary(b.cand_pose, b.cand_log_unary, b.cand_stats)
+    unary(b.exact_pose, b.exact_log_unary, b.exact_stats)
+    wp.launch(
+        flip_k.flip_top,
+        dim=b.top_turn.shape[0],
+        inputs=[b.exact_log_unary, b.object_start, b.object_count, b.roll_axes, b.roll],
+        outputs=[b.top_turn],
+        device=device,
+    )
+    if b.jit_pose.shape[1] > 0:  # jitter 1: the exact turns alone
+        wp.launch(
+            flip_k.flip_jitter,
+            dim=b.jit_pose.shape,
+            inputs=[best_pose, part_center, *layout, b.top_turn, *jit],
+            outputs=[b.jit_pose],
+            device=device,
+        )
+        unary(b.jit_pose, b.jit_log_unary, b.jit_stats)
     wp.launch(
         flip_k.flip_choose,
         dim=b.flip.shape[0],
         inputs=[
-            b.cand_log_unary,
+            b.exact_log_unary,
+            b.jit_log_unary,
+            b.top_turn,
             best_pose,
             part_center,
             b.object_start,
@@ -264,8 +316,7 @@ def object_flip(
         wp.launch(
             flip_k.refine_candidates,
             dim=b.ref_pose.shape,
-            inputs=[best_pose, part_center, b.part_object, b.object_start, b.object_count, b.turn, b.stay]
-            + args,
+            inputs=[best_pose, part_center, *layout, b.turn, b.stay] + args,
             outputs=[b.ref_pose],
             device=device,
         )

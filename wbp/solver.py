@@ -193,6 +193,7 @@ class Solver:
                 roll_axes_of(
                     self.models, self.warp_meshes, cfg.object_flip_roll, cfg.object_flip_roll_symmetry, dev
                 ),
+                cfg.object_flip_top,
             )
 
         # Initialisation (paper): positions from high-heat pixels at their depth, orientations uniform; a part

@@ -134,8 +134,11 @@ class Config:
     """Where no turn is taken, move the object's particles by its refined stay if that scores higher than
     the estimate (a whole-object local move; False: only turns move them)."""
     object_flip_jitter: int = 8
-    """Copies of each candidate turn, and of the estimate, scored: the exact one and jitter - 1 randomly
-    perturbed ones."""
+    """Copies of the estimate and of each of its object_flip_top best turns scored: the exact one and
+    jitter - 1 randomly perturbed ones."""
+    object_flip_top: int = 4
+    """The exact turns of each object's estimate are scored first; this many of the best get jittered
+    copies (at least the most turns of an object: every turn, the one-stage search)."""
     object_flip_jitter_pos: float = 0.01
     """Position std [m] of the perturbation of the jittered copies."""
     object_flip_jitter_rot: float = 0.15
@@ -200,8 +203,9 @@ class Config:
             raise ConfigError(f"alpha must be >= 1, got {self.alpha}")
         if self.object_flip_every < 0 or self.object_flip_refine < 0:
             raise ConfigError("object_flip_every and object_flip_refine must be >= 0")
-        if self.object_flip_jitter < 1 or self.object_flip_refine_samples < 1:
-            raise ConfigError("object_flip_jitter and object_flip_refine_samples must be >= 1")
+        for name in ("object_flip_jitter", "object_flip_refine_samples", "object_flip_top"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not 0.0 <= self.object_flip_roll < math.pi:
             raise ConfigError(f"object_flip_roll must be in [0, pi), got {self.object_flip_roll}")
         if not 0.0 <= self.object_flip_roll_symmetry <= 1.0:
