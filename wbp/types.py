@@ -138,7 +138,9 @@ class Config:
     jitter - 1 randomly perturbed ones."""
     object_flip_top: int = 4
     """The exact turns of each object's estimate are scored first; this many of the best get jittered
-    copies (at least the most turns of an object: every turn, the one-stage search)."""
+    copies (at least the most turns of an object, 33 for the clamp: every turn, the one-stage search). The
+    taken turn's exact candidate ranked < 4 in 96 % of the turns taken (CPU benchmark sample); with 4 a
+    flip call costs 2.2-2.5x less than with every turn, at the same pass rate (benchmarks/NOTES.md)."""
     object_flip_jitter_pos: float = 0.01
     """Position std [m] of the perturbation of the jittered copies."""
     object_flip_jitter_rot: float = 0.15
