@@ -71,20 +71,23 @@ def assert_same_pose(a: np.ndarray, b: np.ndarray, atol: float = 1e-4) -> None:
     np.testing.assert_allclose(a, b, atol=atol)
 
 
+def part_inputs(buf, best, centers, device) -> list:
+    """The first inputs of the per-part candidate kernels: estimates, centres and the object layout."""
+    return [
+        wp.array(best, dtype=wp.transform, device=device),
+        wp.array(centers, dtype=wp.vec3, device=device),
+        buf.part_object,
+        buf.object_start,
+        buf.object_count,
+    ]
+
+
 def launch_exact(buf, best, centers, device, roll=0.0):
     """Run flip_exact; returns the exact-turn poses as (n_parts, 1 + T, 4, 4) float64."""
     wp.launch(
         flip_k.flip_exact,
         dim=buf.exact_pose.shape,
-        inputs=[
-            wp.array(best, dtype=wp.transform, device=device),
-            wp.array(centers, dtype=wp.vec3, device=device),
-            buf.part_object,
-            buf.object_start,
-            buf.object_count,
-            buf.roll_axes,
-            roll,
-        ],
+        inputs=[*part_inputs(buf, best, centers, device), buf.roll_axes, roll],
         outputs=[buf.exact_pose],
         device=device,
     )
@@ -115,11 +118,7 @@ def launch_jitter(buf, best, centers, jitter, seed, device, roll=0.0, sigma_pos=
         flip_k.flip_jitter,
         dim=buf.jit_pose.shape,
         inputs=[
-            wp.array(best, dtype=wp.transform, device=device),
-            wp.array(centers, dtype=wp.vec3, device=device),
-            buf.part_object,
-            buf.object_start,
-            buf.object_count,
+            *part_inputs(buf, best, centers, device),
             buf.top_turn,
             jitter,
             roll,
