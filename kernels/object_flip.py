@@ -8,7 +8,7 @@ decides. Turns per object: pi about each of the three axes of part q's frame, wi
 bounding-sphere centre, at part q's frame origin (where its joint sits for a pliers half) or at the
 object's centre (the mean of its parts' centres, about the root part's axes), for every part q.
 
-Turn t of an object with n parts (``n_turns(n, roll)`` of them, t = 0 the identity): for t >= 1, pivot
+Turn t of an object with n parts (t = 0 the identity, then ``n_turns(n, roll)`` turns): for t >= 1, pivot
 v = (t - 1) // 3 and axis k = (t - 1) % 3: v < n the centre of local part v, n <= v < 2 n the origin of
 local part v - n, v = 2 n the object centre. With a roll angle r > 0 (``Config.object_flip_roll``) six more
 turns follow: v = 2 n + 1 turns by +r, v = 2 n + 2 by -r, about axis k of the root part through the object
@@ -32,7 +32,7 @@ Refinement (``refine_candidates``, ``refine_choose``, a few rounds) searches bot
 draws M rigid motions about the moved object's centre around the best turn and M around the best stay
 (halving the scale each round; drawn from the solver's device seed, so fresh at every call) and each track
 keeps its best sample if it scores higher. A turn is taken only where the refined turn beats the refined
-stay by more than the margin: comparing a turn picked from hundreds of perturbed candidates and then
+stay by more than the margin: comparing a turn picked from dozens of perturbed candidates and then
 polished against the single unpolished estimate would favour the turn by the search alone, and did (a
 hammer flipped back and forth between its two modes at every call). Where no turn is taken and
 ``settle`` is on, the refined stay moves the object's particles if it beats the estimate.
