@@ -18,15 +18,15 @@ it cannot be told apart in the image, and taken on noise it moves the ADD); a le
 estimate and takes no part in the choice.
 
 The search has two stages. First every exact turn is scored (``flip_exact``, one column per turn, column
-0 the estimate) and ``flip_top`` keeps each object's K best (``Config.object_flip_top``). Then the
-estimate and each of those K turns come in ``jitter - 1`` more copies, each followed by a random small
-rigid motion about the moved object's centre (std sigma_pos, sigma_rot; ``flip_jitter``), since a wrong
-mode is rarely an exact turn of the right pose; the estimate and its copies are the "stay" track that the
-best turn must beat. A copy is candidate j = t jitter + m (copy m = 1 .. jitter - 1 of turn t; j = t
-jitter is the exact turn) and its jitter is drawn from the device seed, the object and j, so the choosing
-kernel rebuilds the same motion from j alone. With K at least the number of turns this scores every copy
-of every turn; the exact turns' ranking leaves out the copies of turns that score poorly unjittered,
-which are rarely the ones taken (benchmarks/NOTES.md).
+0 the estimate) and ``flip_top`` keeps each object's K best (``Config.object_flip_top``; 0, the default,
+keeps every turn). Then the estimate and each of those turns come in ``jitter - 1`` more copies, each
+followed by a random small rigid motion about the moved object's centre (std sigma_pos, sigma_rot;
+``flip_jitter``), since a wrong mode is rarely an exact turn of the right pose; the estimate and its copies
+are the "stay" track that the best turn must beat. A copy is candidate j = t jitter + m (copy m = 1 ..
+jitter - 1 of turn t; j = t jitter is the exact turn) and its jitter is drawn from the device seed, the
+object and j, so the choosing kernel rebuilds the same motion from j alone. A K > 0 leaves out the copies
+of the turns that score poorly unjittered, and those are often the turns that rescue a tool
+(benchmarks/NOTES.md, session 10).
 
 Refinement (``refine_candidates``, ``refine_choose``, a few rounds) searches both tracks alike: every round
 draws M rigid motions about the moved object's centre around the best turn and M around the best stay
@@ -218,13 +218,28 @@ def flip_top(
     # Data out:
     top_turn_out: wp.array2d(dtype=int),
 ):
-    """Per object, its K = top_turn_out.shape[1] used turns (t >= 1) of highest summed exact log unary,
-    best first (the lower t on ties); -1 in the slots past its used turns. Launch (n_objects,)."""
+    """Per object, its K = top_turn_out.shape[1] used turns (t >= 1, left-out rolls never) of highest summed
+    exact log unary, best first (the lower t on ties); where K is at least its used turns, all of them in
+    turn order (no ranking needed); -1 in the slots past its used turns. Launch (n_objects,)."""
     o = wp.tid()
     start = object_start[o]
     n = object_count[o]
     axes = roll_axes[o]
-    for s in range(top_turn_out.shape[1]):
+    K = top_turn_out.shape[1]
+    n_used = int(0)
+    for t in range(1, n_object_turns(n, roll) + 1):
+        if turn_used(t, n, roll, axes):
+            n_used += 1
+    if n_used <= K:
+        s = int(0)
+        for t in range(1, n_object_turns(n, roll) + 1):
+            if turn_used(t, n, roll, axes):
+                top_turn_out[o, s] = t
+                s += 1
+        for r in range(s, K):
+            top_turn_out[o, r] = -1
+        return
+    for s in range(K):
         best = float(-wp.inf)
         arg = int(-1)
         for t in range(1, n_object_turns(n, roll) + 1):

@@ -139,7 +139,7 @@ def test_config_overrides_parse_and_refuse():
         ("max_rays=1.5", "int value expected"),
         ("n_particles=0", "n_particles must be >= 1"),
         ("object_flip_jitter=0", "object_flip_jitter must be >= 1, got 0"),
-        ("object_flip_top=-2", "object_flip_top must be >= 1, got -2"),
+        ("object_flip_top=-2", r"object_flip_top must be >= 0 \(0: every turn\), got -2"),
         ("object_flip_refine=-1", "object_flip_every and object_flip_refine must be >= 0"),
     ]:
         with pytest.raises(WbpError, match=message):

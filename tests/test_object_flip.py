@@ -16,7 +16,7 @@ from wbp.geometry import matrix_to_pq, pq_to_matrix
 from wbp.kernels import object_flip as flip_k
 from wbp.localize import format_profile
 from wbp.model import Joint, ObjectModel, Part, axis_angle_matrix
-from wbp.object_flip import ObjectFlipBuffers, n_candidates, n_turns, roll_axes_of, roll_symmetry
+from wbp.object_flip import ObjectFlipBuffers, n_candidates, n_top, n_turns, roll_axes_of, roll_symmetry
 from wbp.render import build_warp_mesh
 from wbp.solver import STAGES, Solver
 from wbp.synth import tool_model
@@ -221,17 +221,20 @@ def test_exact_turns_match_reference(device, rng, roll, roll_axes):
     assert n_left_out == 2 * sum(3 - bin(a).count("1") for a in axes) * (roll > 0)
 
 
-@pytest.mark.parametrize(("top", "roll", "roll_axes"), [(4, 0.0, None), (3, 0.5, [6, 6]), (40, 0.5, [3, 7])])
+@pytest.mark.parametrize(
+    ("top", "roll", "roll_axes"), [(4, 0.0, None), (3, 0.5, [6, 6]), (9, 0.0, None), (0, 0.5, [3, 7])]
+)
 def test_top_turns_match_reference(device, rng, top, roll, roll_axes):
     """Each object's top slots hold its used turns (t >= 1, left-out rolls never) of highest summed exact
-    log unary (float64 reference), best first, the lower turn first on ties; -1 past its used turns."""
+    log unary (float64 reference), best first, the lower turn first on ties; an object with no more used
+    turns than slots (every object for top 0) holds all of them in turn order; -1 past its used turns."""
     counts = [1, 3]
     part_object = layout(counts)
     P = part_object.size
     buf = ObjectFlipBuffers.allocate(part_object, device, 3, roll=roll, roll_axes=roll_axes, top=top)
     T = n_turns(max(counts), roll)
-    K = min(top, T)
-    assert buf.top_turn.shape == (len(counts), K)
+    K = n_top(T, top)
+    assert buf.top_turn.shape == (len(counts), K) and K == (T if top == 0 else min(top, T))
     lu = rng.normal(size=(P, 1 + T)).astype(np.float32)
     lu[:, 0] += 100.0  # the estimate is not a turn
     lu[1:4, 2] = lu[1:4, 5] = 7.0  # a tie in object 1: turn 2 before turn 5
@@ -243,11 +246,13 @@ def test_top_turns_match_reference(device, rng, top, roll, roll_axes):
         axes = 7 if roll_axes is None else roll_axes[o]
         rows = lu[start : start + count].astype(np.float64).sum(axis=0)
         used = [t for t in range(1, 1 + n_turns(count, roll)) if not is_left_out(t, count, axes)]
-        want = sorted(used, key=lambda t: (-rows[t], t))[:K]
+        want = used if len(used) <= K else sorted(used, key=lambda t: (-rows[t], t))[:K]
         assert got[o].tolist() == want + [-1] * (K - len(want))
         start += count
     if top == 4:
         assert got[1, :2].tolist() == [2, 5]
+    # every turn jittered (top 0): every copy of every turn, jitter (1 + T) candidates (272 for the clamp)
+    assert n_candidates(4, 8, 0.5, 0) == 8 * (1 + n_turns(4, 0.5)) == 272
 
 
 @pytest.mark.parametrize(("jitter", "roll"), [(2, 0.0), (4, 0.5)])
@@ -387,7 +392,7 @@ def test_choose_skips_left_out_roll_turns(device, rng):
     best = random_pq(rng, (P,))
     centers = rng.normal(scale=0.05, size=(P, 3)).astype(np.float32)
     axes = [6, 7]  # object 0 leaves out axis 0
-    buf = ObjectFlipBuffers.allocate(part_object, device, jitter, roll=roll, roll_axes=axes)
+    buf = ObjectFlipBuffers.allocate(part_object, device, jitter, roll=roll, roll_axes=axes, top=4)
     seed = wp.array([int(rng.integers(1 << 20))], dtype=int, device=device)
     exact = launch_exact(buf, best, centers, device, roll)
     lu_e = rng.normal(scale=0.1, size=(P, exact.shape[1])).astype(np.float32)

@@ -3,10 +3,10 @@ mode (kernels in ``wbp.kernels.object_flip``, which explains the candidates; ``r
 rolls about an axis a tool is round about).
 
 Every ``Config.object_flip_every`` iterations the solver scores, for every object, every exact turn of its
-estimate with the unary, then jittered copies of the estimate and of its ``Config.object_flip_top`` best
-turns, refines the best turn and the best stay by ``Config.object_flip_refine`` rounds of local search and,
-where the refined turn beats the refined estimate, applies that turn to every particle of every part of the
-object, and to its estimate. Allocation happens
+estimate with the unary, then jittered copies of the estimate and of its turns (of the
+``Config.object_flip_top`` best only, where that is set), refines the best turn and the best stay by
+``Config.object_flip_refine`` rounds of local search and, where the refined turn beats the refined estimate,
+applies that turn to every particle of every part of the object, and to its estimate. Allocation happens
 once (``ObjectFlipBuffers.allocate``); ``object_flip`` only launches, so it runs between graph replays
 without a host round trip.
 """
@@ -24,7 +24,15 @@ from .kernels import object_flip as flip_k
 from .model import ObjectModel, axis_angle_matrix
 from .types import Config
 
-__all__ = ["ObjectFlipBuffers", "n_candidates", "n_turns", "object_flip", "roll_axes_of", "roll_symmetry"]
+__all__ = [
+    "ObjectFlipBuffers",
+    "n_candidates",
+    "n_top",
+    "n_turns",
+    "object_flip",
+    "roll_axes_of",
+    "roll_symmetry",
+]
 
 
 def n_turns(n_parts: int, roll: float = 0.0) -> int:
@@ -33,11 +41,16 @@ def n_turns(n_parts: int, roll: float = 0.0) -> int:
     return 3 * (2 * n_parts + 1) + (6 if roll > 0 else 0)
 
 
+def n_top(n_turns: int, top: int) -> int:
+    """Turns that get jittered copies, of an object with n_turns turns (``Config.object_flip_top``; 0 all)."""
+    return n_turns if top <= 0 else min(top, n_turns)
+
+
 def n_candidates(n_parts: int, jitter: int = 1, roll: float = 0.0, top: int = Config.object_flip_top) -> int:
     """Candidates scored per call for an object of n_parts parts: the estimate and every exact turn, then
-    jitter - 1 copies of the estimate and of its ``top`` best turns."""
+    jitter - 1 copies of the estimate and of its ``top`` best turns (0: of every turn)."""
     T = n_turns(n_parts, roll)
-    return 1 + T + (min(top, T) + 1) * (jitter - 1)
+    return 1 + T + (n_top(T, top) + 1) * (jitter - 1)
 
 
 def roll_symmetry(model: ObjectModel, meshes: list[wp.Mesh], roll: float, device: str) -> np.ndarray:
@@ -173,12 +186,12 @@ class ObjectFlipBuffers:
     ) -> ObjectFlipBuffers:
         """Buffers for the objects of ``part_object`` (object index of each global part, objects contiguous);
         ``roll_axes`` (n_objects,) are the bits of ``ObjectFlipBuffers.roll_axes`` (default: all three axes
-        of every object; ``roll_axes_of`` leaves out near-symmetries); ``top`` best exact turns get jittered
-        copies (``Config.object_flip_top``; at most the most turns of an object are kept).
+        of every object; ``roll_axes_of`` leaves out near-symmetries); the ``top`` best exact turns get
+        jittered copies (``Config.object_flip_top``; 0: every turn).
 
         Raises:
             ValueError: The parts of an object are not contiguous in ``part_object``, ``roll_axes`` is not
-                one value in 0..7 per object, or ``jitter`` or ``top`` is below 1.
+                one value in 0..7 per object, ``jitter`` is below 1 or ``top`` below 0.
         """
         part_object = np.asarray(part_object, dtype=np.int32)
         n_obj = int(part_object.max()) + 1 if part_object.size else 0
@@ -189,11 +202,11 @@ class ObjectFlipBuffers:
         axes = np.full(n_obj, 7, np.int32) if roll_axes is None else np.asarray(roll_axes, dtype=np.int32)
         if axes.shape != (n_obj,) or axes.min(initial=0) < 0 or axes.max(initial=0) > 7:
             raise ValueError(f"roll_axes must be one value in 0..7 per object ({n_obj}), got {axes.tolist()}")
-        if jitter < 1 or top < 1:
-            raise ValueError(f"jitter and top must be >= 1, got {jitter} and {top}")
+        if jitter < 1 or top < 0:
+            raise ValueError(f"jitter must be >= 1 and top >= 0, got {jitter} and {top}")
         P = part_object.size
         T = n_turns(int(counts.max()), roll) if n_obj else 0
-        K = min(int(top), T) if n_obj else 1
+        K = max(1, n_top(T, int(top)))
         n_jit = (K + 1) * (jitter - 1)
         return cls(
             part_object=wp.array(part_object, dtype=int, device=device),

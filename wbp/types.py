@@ -134,13 +134,13 @@ class Config:
     """Where no turn is taken, move the object's particles by its refined stay if that scores higher than
     the estimate (a whole-object local move; False: only turns move them)."""
     object_flip_jitter: int = 8
-    """Copies of the estimate and of each of its object_flip_top best turns scored: the exact one and
+    """Copies of the estimate and of each of its turns (object_flip_top) scored: the exact one and
     jitter - 1 randomly perturbed ones."""
-    object_flip_top: int = 4
-    """The exact turns of each object's estimate are scored first; this many of the best get jittered
-    copies (at least the most turns of an object, 33 for the clamp: every turn, the one-stage search). The
-    taken turn's exact candidate ranked < 4 in 96 % of the turns taken (CPU benchmark sample); with 4 a
-    flip call costs 2.2-2.5x less than with every turn, at the same pass rate (benchmarks/NOTES.md)."""
+    object_flip_top: int = 0
+    """The exact turns of each object's estimate are scored first; where this is > 0 only that many of the
+    best get jittered copies, else every turn does. 4 makes a flip call 2.2-2.5x cheaper on the CPU but
+    lost 4 of 196 instances of the full CPU benchmark (pass rate 0.969 -> 0.944): the turns that rescue a
+    tool often score poorly until jittered (benchmarks/NOTES.md)."""
     object_flip_jitter_pos: float = 0.01
     """Position std [m] of the perturbation of the jittered copies."""
     object_flip_jitter_rot: float = 0.15
@@ -205,9 +205,11 @@ class Config:
             raise ConfigError(f"alpha must be >= 1, got {self.alpha}")
         if self.object_flip_every < 0 or self.object_flip_refine < 0:
             raise ConfigError("object_flip_every and object_flip_refine must be >= 0")
-        for name in ("object_flip_jitter", "object_flip_refine_samples", "object_flip_top"):
+        for name in ("object_flip_jitter", "object_flip_refine_samples"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.object_flip_top < 0:
+            raise ConfigError(f"object_flip_top must be >= 0 (0: every turn), got {self.object_flip_top}")
         if not 0.0 <= self.object_flip_roll < math.pi:
             raise ConfigError(f"object_flip_roll must be in [0, pi), got {self.object_flip_roll}")
         if not 0.0 <= self.object_flip_roll_symmetry <= 1.0:
