@@ -8,11 +8,11 @@ synchronised perf_counter on the CPU) and reports the amortised share: flip_ms /
 Rows go to benchmarks/results/object_flip.json (other devices' rows kept): {"device", "object",
 "n_particles", "jitter", "top", "refine_rounds", "refine_samples", "roll", "candidates", "flip_ms",
 "step_ms", "every", "amortised_pct"} (roll: ``Config.object_flip_roll``, 0 without roll turns; top:
-``Config.object_flip_top``, the best exact turns that get jittered copies, timed for jitter > 1 only;
+``Config.object_flip_top``, the best exact turns that get jittered copies (0 all), timed for jitter > 1 only;
 candidates: columns scored per call, refinement not counted).
 
 Usage: python benchmarks/bench_object_flip.py [--device cpu|cuda:0] [--particles 300] [--jitter 1,8]
-       [--refine 0,3] [--roll 0,0.5] [--top 4,40]
+       [--refine 0,3] [--roll 0,0.5] [--top 0,4]
 """
 
 from __future__ import annotations
@@ -71,8 +71,8 @@ def main() -> None:
     )
     ap.add_argument(
         "--top",
-        default=f"{Config.object_flip_top},40",
-        help="best exact turns jittered (Config.object_flip_top; 40: all of them, the one-stage search)",
+        default="0,4",
+        help="best exact turns jittered (Config.object_flip_top; 0: every turn, the default)",
     )
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--width", type=int, default=640)
