@@ -133,7 +133,8 @@ class ObjectFlipBuffers:
     exact_stats: wp.array2d
     """Unary statistics of the exact-turn poses, (n_parts, 1 + T) vec4 (unused, the unary writes them)."""
     top_turn: wp.array2d
-    """Each object's best exact turns at the last call, best first (-1: none), (n_objects, K) int32."""
+    """The turns each object jittered at the last call (``flip_top``: its K best exact turns, best first, or
+    all of its turns in order where K holds them; -1: none), (n_objects, K) int32."""
     jit_pose: wp.array2d
     """Part poses under the jittered copies of the estimate and of the K best turns, (n_parts,
     (K + 1) (jitter - 1)) transform."""
