@@ -495,6 +495,30 @@ def test_flip_brings_turned_over_hammer_back(device):
         assert err["object"]["add"] < (0.003 if settle else 1e-5), err
 
 
+@pytest.mark.parametrize("top", [0, 2])
+def test_flip_with_jittered_copies_brings_the_hammer_back(device, top):
+    """Through the solver with both stages (jittered copies, of every turn or of the best two, and three
+    refinement rounds): the turned-over hammer is turned back (ADD 4+ cm -> < 3 mm), and the turns jittered
+    are the object's used turns (every one for top 0, in order)."""
+    model, frame, gt, _ = make_frame("hammer", seed=3, device=device)
+    names = [p.name for p in model.parts]
+    cfg = dataclasses.replace(CONFIG, object_flip_jitter=4, object_flip_top=top)
+    solver = Solver([model], frame, cfg, device)
+    set_particles(solver, turned_over(model, gt), names)
+    solver._object_flip()
+    b = solver.flip_buffers
+    assert b.n_candidates == n_candidates(len(names), 4, cfg.object_flip_roll, top)
+    T = n_turns(len(names), cfg.object_flip_roll)
+    tops = b.top_turn.numpy()[0]
+    assert len(tops) == n_top(T, top) and set(tops) <= set(range(1, T + 1))
+    if top == 0:  # the hammer leaves no roll axis out: every turn, in order
+        assert tops.tolist() == list(range(1, T + 1))
+    assert b.flip_on.numpy().tolist() == [1]
+    after = pq_to_matrix(solver.poses.numpy()[:, 0].astype(np.float64))
+    err = metrics.object_errors(model, gt, dict(zip(names, after, strict=True)))
+    assert err["object"]["add"] < 0.003, err
+
+
 def rolled(model, gt: dict[str, np.ndarray], angle: float) -> dict[str, np.ndarray]:
     """The tool turned by ``angle`` about part 0's x axis through the mean of its parts' sphere centres."""
     X = gt[model.parts[0].name]
