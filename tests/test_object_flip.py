@@ -313,7 +313,7 @@ def test_choose_and_apply_match_reference(device, rng, settle):
     exact = launch_exact(buf, best, centers, device)
     lu_e = rng.normal(scale=0.1, size=(P, exact.shape[1])).astype(np.float32)
     lu_e[0:2, 4] += 1.0  # object 0's top turns 4 and 7
-    lu_e[0:2, 7] += 0.8
+    lu_e[0:2, 7] += 0.5  # apart by 1.0 in the sum, 5 noise standard deviations
     tops = launch_top(buf, lu_e, device)
     assert tops[0].tolist() == [4, 7]
     jit = launch_jitter(buf, best, centers, jitter, seed, device)
@@ -408,7 +408,20 @@ def test_choose_skips_left_out_roll_turns(device, rng):
     rolled = [object_motions(exact, Xb, 2 * o, 2, t_roll) for o in range(2)]
     assert_same_pose(rolled[0], np.eye(4))  # held at the estimate
     assert_same_pose(got_turn[1], rolled[1])
-    assert rotation_angle(got_turn[0] @ np.linalg.inv(rolled[0])) > 1.0  # a turn by pi, not the roll
+    # object 0: the best of the candidates used (float64), the left-out roll's +20 never among them
+    rows_e, rows_j = (lu[0:2].astype(np.float64).sum(axis=0) for lu in (lu_e, lu_j))
+    turns = [
+        (rows_e[t], object_motions(exact, Xb, 0, 2, t))
+        for t in range(1, 1 + n_turns(2, roll))
+        if not is_left_out(t, 2, axes[0])
+    ]
+    for c in range(jitter - 1, jit.shape[1]):  # the copies of the top turns (slot 0 is the stay's)
+        if tops[0, c // (jitter - 1) - 1] >= 0:
+            turns.append((rows_j[c], object_motions(jit, Xb, 0, 2, c)))
+    score, motion = max(turns, key=lambda x: x[0])
+    assert score < 10.0
+    np.testing.assert_allclose(buf.turn_score.numpy()[0], score, atol=1e-4)
+    assert_same_pose(got_turn[0], motion)
 
 
 def cylinder_part(name: str, length: float, radius: float, rng: np.random.Generator) -> Part:
