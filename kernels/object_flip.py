@@ -40,9 +40,11 @@ hammer flipped back and forth between its two modes at every call). Where no tur
 Layout: ``best_pose`` (n_parts,) is the estimate (maximum-weight particle) of every global part,
 ``part_object`` (n_parts,) its object, ``object_start`` / ``object_count`` (n_objects,) the global index of
 each object's first part and its part count; exact-turn poses are (n_parts, 1 + T) with T the most turns of
-an object (columns past an object's own turns repeat the estimate), jittered poses (n_parts, (K + 1)
-(jitter - 1)), the stay track's copies first; refinement poses are (n_parts, 2 M), the turn track's M
-samples first.
+an object, jittered poses (n_parts, (K + 1) (jitter - 1)), the stay track's copies first; refinement poses
+are (n_parts, 2 M), the turn track's M samples first. A column that takes no part in an object's choice
+(past its own turns, a left-out roll turn, an empty jitter slot) holds ``unscored_pose``, behind the camera,
+where the unary casts no ray: in a scene of tools of different part counts the widths are the widest
+object's, and these columns were a third of the candidates of the two-part tools.
 """
 
 import warp as wp
@@ -53,6 +55,15 @@ STAGE_OBJECT_FLIP = wp.constant(15)
 """Random stage (kernels/common.py stage_rng) of the jittered candidates."""
 STAGE_OBJECT_REFINE = wp.constant(16)
 """Random stage of the refinement samples (drawn from the device seed, offset by 65537 per round)."""
+UNSCORED_Z = wp.constant(-1.0e3)
+"""Camera z [m] of ``unscored_pose``: every part's bounding sphere lies behind the unary's near plane."""
+
+
+@wp.func
+def unscored_pose() -> wp.transform:
+    """The pose of a candidate column that no choice reads: 1 km behind the camera, so the unary's pixel box
+    is empty and it casts no ray (its log unary is the nothing-visible value, never read)."""
+    return wp.transform(wp.vec3(0.0, 0.0, UNSCORED_Z), wp.quat_identity())
 
 
 @wp.func
@@ -185,14 +196,18 @@ def flip_exact(
     # Data out:
     exact_pose_out: wp.array2d(dtype=wp.transform),
 ):
-    """Pose of global part p under exact turn t of its object (column t; the estimate at t = 0, past the
-    object's turns and for a left-out roll turn). Launch (n_parts, 1 + most turns of an object)."""
+    """Pose of global part p under exact turn t of its object (column t; the estimate at t = 0;
+    ``unscored_pose`` past the object's turns and for a left-out roll turn). Launch (n_parts, 1 + most turns
+    of an object)."""
     p, t = wp.tid()
     o = part_object[p]
     n = object_count[o]
     x = best_pose[p]
-    if t == 0 or not turn_used(t, n, roll, roll_axes[o]):
+    if t == 0:
         exact_pose_out[p, t] = x
+        return
+    if not turn_used(t, n, roll, roll_axes[o]):
+        exact_pose_out[p, t] = unscored_pose()
         return
     turn = candidate_turn(best_pose, part_center, object_start[o], n, t, roll)
     exact_pose_out[p, t] = wp.transform_multiply(turn, x)
@@ -288,14 +303,14 @@ def flip_jitter(
     # Data out:
     jit_pose_out: wp.array2d(dtype=wp.transform),
 ):
-    """Pose of global part p under jittered column c of its object (``jitter_candidate``; the estimate for
-    an empty slot). Launch (n_parts, (K + 1) (jitter - 1)), jitter >= 2."""
+    """Pose of global part p under jittered column c of its object (``jitter_candidate``; ``unscored_pose``
+    for an empty slot). Launch (n_parts, (K + 1) (jitter - 1)), jitter >= 2."""
     p, c = wp.tid()
     o = part_object[p]
     j = jitter_candidate(top_turn, o, c, jitter)
     x = best_pose[p]
     if j < 0:
-        jit_pose_out[p, c] = x
+        jit_pose_out[p, c] = unscored_pose()
         return
     n = object_count[o]
     t = candidate_motion(

@@ -176,6 +176,14 @@ def is_left_out(t: int, count: int, axes: int) -> bool:
     return t > 3 * (2 * count + 1) and not (axes >> k) & 1
 
 
+def assert_unscored(poses: np.ndarray) -> None:
+    """Candidate poses (..., 4, 4) are the unscored pose: identity rotation, 1 km behind the camera."""
+    want = np.eye(4)
+    want[2, 3] = flip_k.UNSCORED_Z
+    for X in poses.reshape(-1, 4, 4):
+        assert_same_pose(X, want)
+
+
 def object_motions(poses: np.ndarray, Xb: np.ndarray, start: int, count: int, column: int) -> np.ndarray:
     """The rigid motion of column ``column`` of one object's candidate poses (n_parts, C, 4, 4), checked to
     be one motion for all of its parts."""
@@ -192,9 +200,9 @@ def rotation_angle(M: np.ndarray) -> float:
 @pytest.mark.parametrize(("roll", "roll_axes"), [(0.0, None), (0.5, None), (0.5, [5, 2, 6])])
 def test_exact_turns_match_reference(device, rng, roll, roll_axes):
     """Exact-turn column t holds, per part, reference turn t (with roll > 0 the roll turns too) applied to
-    the estimate, one rigid motion for all parts of an object (joints stay as they were); column 0, the
-    columns past an object's own turns and a roll turn about an axis left out of its ``roll_axes`` hold the
-    estimate."""
+    the estimate, one rigid motion for all parts of an object (joints stay as they were); column 0 holds
+    the estimate; the columns past an object's own turns and a roll turn about an axis left out of its
+    ``roll_axes`` hold the unscored pose (behind the camera)."""
     counts = [2, 4, 1]
     part_object = layout(counts)
     P = part_object.size
@@ -210,12 +218,11 @@ def test_exact_turns_match_reference(device, rng, roll, roll_axes):
         turns = [np.eye(4)] + reference_turns(best, centers, start, count, roll)
         assert len(turns) == 1 + n_turns(count, roll)
         for t in range(got.shape[1]):
-            M = object_motions(got, Xb, start, count, t)
             if t >= len(turns) or is_left_out(t, count, axes[o]):
                 n_left_out += t < len(turns)
-                assert_same_pose(M, np.eye(4))
+                assert_unscored(got[start : start + count, t])
             else:
-                assert_same_pose(M, turns[t])
+                assert_same_pose(object_motions(got, Xb, start, count, t), turns[t])
         start += count
     # each left-out axis takes its +roll and -roll turn
     assert n_left_out == 2 * sum(3 - bin(a).count("1") for a in axes) * (roll > 0)
@@ -259,7 +266,7 @@ def test_top_turns_match_reference(device, rng, top, roll, roll_axes):
 def test_jittered_copies_match_reference(device, rng, jitter, roll):
     """Jittered column c is copy c % (jitter - 1) + 1 of the estimate (slot 0) or of the object's slot-th top
     turn: that turn's reference motion followed by one small rigid motion (0 < angle < 1 rad) shared by all
-    parts, a different one per copy; an empty slot (-1) holds the estimate."""
+    parts, a different one per copy; an empty slot (-1) holds the unscored pose."""
     counts = [2, 3]
     part_object = layout(counts)
     P = part_object.size
@@ -285,10 +292,10 @@ def test_jittered_copies_match_reference(device, rng, jitter, roll):
         for c in range(got.shape[1]):
             slot = c // (jitter - 1)
             t = 0 if slot == 0 else int(tops[o, slot - 1])
-            M = object_motions(got, Xb, start, count, c)
             if t < 0:
-                assert_same_pose(M, np.eye(4))
+                assert_unscored(got[start : start + count, c])
                 continue
+            M = object_motions(got, Xb, start, count, c)
             assert 1e-4 < rotation_angle(M @ np.linalg.inv(turns[t])) < 1.0
             assert all(np.abs(M - S).max() > 1e-4 for S in seen)
             seen.append(M)
@@ -405,9 +412,8 @@ def test_choose_skips_left_out_roll_turns(device, rng):
     launch_choose(buf, lu_e, lu_j, best, centers, 0.0, False, jitter, roll, seed, device)
     Xb = pq_to_matrix(best.astype(np.float64))
     got_turn = pq_to_matrix(buf.turn.numpy().astype(np.float64))
-    rolled = [object_motions(exact, Xb, 2 * o, 2, t_roll) for o in range(2)]
-    assert_same_pose(rolled[0], np.eye(4))  # held at the estimate
-    assert_same_pose(got_turn[1], rolled[1])
+    assert_unscored(exact[0:2, t_roll])  # left out: no candidate there
+    assert_same_pose(got_turn[1], object_motions(exact, Xb, 2, 2, t_roll))
     # object 0: the best of the candidates used (float64), the left-out roll's +20 never among them
     rows_e, rows_j = (lu[0:2].astype(np.float64).sum(axis=0) for lu in (lu_e, lu_j))
     turns = [
@@ -530,6 +536,44 @@ def test_flip_with_jittered_copies_brings_the_hammer_back(device, top):
     after = pq_to_matrix(solver.poses.numpy()[:, 0].astype(np.float64))
     err = metrics.object_errors(model, gt, dict(zip(names, after, strict=True)))
     assert err["object"]["add"] < 0.003, err
+
+
+def test_unscored_columns_cast_no_rays(device):
+    """Through the solver on a screwdriver (round about its long axis, so its two rolls about it are left
+    out): the exact columns of the left-out rolls and the jittered columns of the empty slots hold the
+    unscored pose and the unary cast no ray there (zero mask area), while every column that is scored sees
+    the tool."""
+    model, frame, gt, _ = make_frame("screwdriver", seed=3, device=device)
+    names = [p.name for p in model.parts]
+    jitter = 3
+    cfg = dataclasses.replace(CONFIG, object_flip_jitter=jitter, object_flip_top=0)
+    solver = Solver([model], frame, cfg, device)
+    set_particles(solver, gt, names)
+    solver._object_flip()
+    b = solver.flip_buffers
+    axes = int(b.roll_axes.numpy()[0])
+    T = n_turns(len(names), cfg.object_flip_roll)
+    left_out = [t for t in range(1, T + 1) if is_left_out(t, len(names), axes)]
+    assert axes == 6 and len(left_out) == 2
+    exact_pose = pq_to_matrix(b.exact_pose.numpy().astype(np.float64))
+    area = b.exact_stats.numpy()[..., 0].sum(axis=0)  # over the parts
+    for t in range(1 + T):
+        if t in left_out:
+            assert_unscored(exact_pose[:, t])
+            assert area[t] == 0.0
+        else:
+            assert area[t] > 0.0, t
+    tops = b.top_turn.numpy()[0]
+    assert (tops < 0).sum() == len(left_out)
+    jit_pose = pq_to_matrix(b.jit_pose.numpy().astype(np.float64))
+    jit_area = b.jit_stats.numpy()[..., 0].sum(axis=0)
+    for c in range(jit_pose.shape[1]):
+        slot = c // (jitter - 1)
+        if slot > 0 and tops[slot - 1] < 0:
+            assert_unscored(jit_pose[:, c])
+            assert jit_area[c] == 0.0
+        else:
+            assert jit_area[c] > 0.0, c
 
 
 def rolled(model, gt: dict[str, np.ndarray], angle: float) -> dict[str, np.ndarray]:

@@ -57,3 +57,41 @@ def test_run_parallel_calls_every_range_at_once_and_reraises():
     with pytest.raises(RuntimeError, match="slice 2 failed"):
         run_parallel(failing, ranges)
     assert sorted(done) == [0, 4]
+
+
+def test_run_parallel_with_fewer_workers_takes_calls_as_workers_free():
+    """With 2 workers for 7 calls every call is made once, never more than two at a time, on two threads
+    (this one among them), and a slow call does not hold back the others: the other worker takes them; an
+    error is raised after every call is made."""
+    import time
+
+    lock = threading.Lock()
+    running, peak, seen, threads = [0], [0], [], {}
+
+    def fn(k):
+        with lock:
+            running[0] += 1
+            peak[0] = max(peak[0], running[0])
+        time.sleep(0.6 if k == 0 else 0.01)
+        with lock:
+            running[0] -= 1
+            seen.append(k)
+            threads[k] = threading.get_ident()
+
+    calls = [(k,) for k in range(7)]
+    run_parallel(fn, calls, workers=2)
+    assert sorted(seen) == list(range(7)) and peak[0] == 2
+    assert len(set(threads.values())) == 2 and threading.get_ident() in threads.values()
+    # the slow first call's thread made no other: the other worker took all six meanwhile
+    assert all(threads[k] != threads[0] for k in range(1, 7))
+
+    done = []
+
+    def failing(k):
+        if k == 1:
+            raise RuntimeError("call 1 failed")
+        done.append(k)
+
+    with pytest.raises(RuntimeError, match="call 1 failed"):
+        run_parallel(failing, calls, workers=3)
+    assert sorted(done) == [0, 2, 3, 4, 5, 6]

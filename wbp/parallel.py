@@ -53,11 +53,11 @@ def slices(n: int, threads: int, min_items: int = 8) -> list[tuple[int, int]]:
 
 
 def cpu_ranges(
-    device, n: int, threads: int | None, kernel, block_dim: int | None = None
+    device, n: int, threads: int | None, kernel, block_dim: int | None = None, per_thread: int = 1
 ) -> list[tuple[int, int]]:
-    """The item slices of a launch over n items: ``slices(n, threads or cpu_threads())`` on a CPU device, one
-    range (0, n) elsewhere. When there are several, ``kernel``'s module is loaded here first, so that the
-    pool threads do not all compile or load it at once.
+    """The item slices of a launch over n items: ``slices(n, threads * per_thread)`` on a CPU device
+    (threads: ``cpu_threads()`` when None), one range (0, n) elsewhere. When there are several,
+    ``kernel``'s module is loaded here first, so that the pool threads do not all compile or load it at once.
 
     Args:
         device: The launch's Warp device.
@@ -65,10 +65,12 @@ def cpu_ranges(
         threads: Host threads; None: ``cpu_threads()``.
         kernel: The Warp kernel to be launched on the slices (tile-free).
         block_dim: The block size it will be launched with (its module is compiled per block size).
+        per_thread: Slices per thread, for ``run_parallel(..., workers=threads)`` to balance items of
+            unequal cost (a thread that finishes early takes the next slice).
     """
     if not device.is_cpu:
         return [(0, n)]
-    ranges = slices(n, cpu_threads() if threads is None else threads)
+    ranges = slices(n, (cpu_threads() if threads is None else threads) * max(1, int(per_thread)))
     if len(ranges) > 1:
         wp.load_module(kernel.module, device=device, block_dim=block_dim)
     return ranges
@@ -85,19 +87,33 @@ def _executor(workers: int) -> concurrent.futures.ThreadPoolExecutor:
         return _pool
 
 
-def run_parallel(fn: Callable[..., None], calls: list[tuple]) -> None:
-    """Call ``fn(*args)`` for every argument tuple of ``calls`` (a slice's start and stop, say): the first on
-    this thread, the others on pool threads at the same time; returns when all are done and re-raises the
-    first error."""
-    if len(calls) == 1:
-        fn(*calls[0])
-        return
-    pool = _executor(len(calls) - 1)
-    futures = [pool.submit(fn, *args) for args in calls[1:]]
-    try:
-        fn(*calls[0])
-    finally:
-        errors = [f.exception() for f in futures]
-    for e in errors:
-        if e is not None:
-            raise e
+def run_parallel(fn: Callable[..., None], calls: list[tuple], workers: int | None = None) -> None:
+    """Call ``fn(*args)`` once for every argument tuple of ``calls`` (a slice's start and stop, say) on
+    ``workers`` threads at the same time (default: one per call), this thread among them; with fewer workers
+    than calls each takes the next call not yet taken whenever it is free. Every call is made, also after
+    one fails; returns when all are done and re-raises the first error."""
+    n_workers = len(calls) if workers is None else max(1, min(int(workers), len(calls)))
+    pending = iter(calls)
+    lock = threading.Lock()
+    errors: list[BaseException] = []
+
+    def work() -> None:
+        while True:
+            with lock:
+                args = next(pending, None)
+            if args is None:
+                return
+            try:
+                fn(*args)
+            except BaseException as e:  # noqa: BLE001 - re-raised below, after every call is made
+                errors.append(e)
+
+    if n_workers > 1:
+        pool = _executor(n_workers - 1)
+        futures = [pool.submit(work) for _ in range(n_workers - 1)]
+        work()
+        concurrent.futures.wait(futures)
+    else:
+        work()
+    if errors:
+        raise errors[0]

@@ -12,11 +12,16 @@ import warp as wp
 
 from wbp.geometry import bounding_box, bounding_sphere, matrix_to_pq
 from wbp.kernels.unary import make_unary_kernel
-from wbp.parallel import cpu_ranges, run_parallel
+from wbp.parallel import cpu_ranges, cpu_threads, run_parallel
 from wbp.types import Config
 
 DEFAULT_BLOCK_DIM_CUDA = 128
 """Lanes per particle on CUDA (S = 32 gives at most 1024 rays, 8 per lane)."""
+
+
+CPU_SLICES_PER_THREAD = 4
+"""Particle slices per host thread on the CPU: particles differ in cost (rays cast; an unscored object-flip
+column casts none), so a thread that finishes its slice early takes the next one."""
 
 
 def default_block_dim(device: wp.context.Device | str | None) -> int:
@@ -120,7 +125,9 @@ def launch_unary(
         float(config.occlusion_margin) if config.use_depth else 0.0,
         int(bool(config.ray_jitter)),
     ]
-    ranges = cpu_ranges(device, n_cap, threads, kernel, block_dim) if block_dim == 1 else [(0, n_cap)]
+    ranges = [(0, n_cap)]
+    if block_dim == 1:
+        ranges = cpu_ranges(device, n_cap, threads, kernel, block_dim, per_thread=CPU_SLICES_PER_THREAD)
 
     def launch(i0: int, i1: int) -> None:
         whole = (i0, i1) == (0, n_cap)
@@ -133,7 +140,7 @@ def launch_unary(
             device=device,
         )
 
-    run_parallel(launch, ranges)
+    run_parallel(launch, ranges, workers=(threads or cpu_threads()) if len(ranges) > 1 else 1)
 
 
 def compute_unary(
