@@ -22,8 +22,11 @@ Rows go to benchmarks/results/iteration.json (other devices' rows kept, this dev
 --merge only those of the same device, object and N): {"device" ("cpu" or the CUDA device name), "object",
 "n_parts", "n_particles", "message_particles", "stage" (augment | unary | messages | resample | total |
 unary_peer), "median_ms", "p10_ms", "p90_ms", "iterations", "graph", ...}. Stage rows: ``step_profiled``
-medians; "total": the full step (graph replay on CUDA), with "stage_sum_ms" and "profiled_total_ms". wbp
-rows also hold setup_s, compile_s, first_step_s, capture_s, mem_mb (CUDA: the delta of the mempool in use,
+medians; "total": the full step (graph replay on CUDA), with "stage_sum_ms", "profiled_total_ms" and
+"mean_ms" (the mean step, the object flips amortised in it: they follow one step in object_flip_every,
+which the median leaves out) and "object_flip_ms" (median of one call, eager, from the profiled steps). wbp
+rows also hold setup_s, compile_s, first_step_s, capture_s, flip_capture_s (the object flips' own graph,
+captured at their first call in the warm-up), mem_mb (CUDA: the delta of the mempool in use,
 or of used device memory, over the measured solver's life; CPU: the process RSS after the timing),
 buffers_mb (the solver's Warp arrays), rays_per_iter and pairs_per_iter. Peer rows: "peer", "ratio"
 (peer ms / wbp unary ms), "wbp_unary_ms", "agree", "max_iou_diff", "max_depth_err_diff_mm", or
@@ -582,6 +585,7 @@ def bench_wbp(
         "cold_setup_s": round(cold_setup, 4),
         "cold_first_step_s": round(cold_first, 4),
         "capture_s": round(capture_s, 4) if solver.use_graph else None,
+        "flip_capture_s": round(solver.flip_capture_s, 4) if solver.flip_capture_s is not None else None,
         "rays_per_iter": int(boxes["n_rays"].sum()),
         "pairs_per_iter": int(solver.joints.n_msgs * n_cap * m_eff) if config.use_messages else 0,
         "buffers_mb": round(warp_array_bytes(solver) / 2**20, 3),
@@ -603,6 +607,10 @@ def bench_wbp(
     values["total"] = quantiles(steps)
     values["total"]["stage_sum_ms"] = round(sum(values[st]["median_ms"] for st in STAGES), 4)
     values["total"]["profiled_total_ms"] = round(float(np.median([p["total"] for p in prof])), 4)
+    # The object flips follow one step in object_flip_every: the median leaves them out, the mean has them.
+    values["total"]["mean_ms"] = round(float(np.mean(steps)), 4)
+    flips = [p["object_flip"] for p in prof if "object_flip" in p]
+    values["total"]["object_flip_ms"] = round(float(np.median(flips)), 4) if flips else None
     return shared, values, solver
 
 

@@ -2,8 +2,9 @@
 
 The flips run after every object_flip_every-th iteration, so ``bench_iteration.py``'s medians do not show
 them. For each object ("clamp", "scene8", 640x480, as in bench_iteration) and jitter, this times one call of
-``Solver._object_flip`` and one full step (medians over --repeats, after warm-up; CUDA events on CUDA,
-synchronised perf_counter on the CPU) and reports the amortised share: flip_ms / (every * step_ms).
+``Solver.object_flips`` (on CUDA the replay of their graph, as in a run) and one full step (medians over
+--repeats, after warm-up; CUDA events on CUDA, synchronised perf_counter on the CPU) and reports the
+amortised share: flip_ms / (every * step_ms).
 
 Rows go to benchmarks/results/object_flip.json (other devices' rows kept): {"device", "object",
 "n_particles", "jitter", "top", "refine_rounds", "refine_samples", "roll", "candidates", "flip_ms",
@@ -103,9 +104,9 @@ def main() -> None:
             solver = Solver(models, frame, cfg, dev, object_names=names)
             for _ in range(3):
                 solver.step()
-            solver._object_flip()
+            solver.object_flips()  # on CUDA: captures their graph
             step_ms = timed_ms(solver.step, dev, args.repeats)
-            flip_ms = timed_ms(solver._object_flip, dev, args.repeats)
+            flip_ms = timed_ms(solver.object_flips, dev, args.repeats)
             row = {
                 "device": device_name(dev),
                 "object": obj,

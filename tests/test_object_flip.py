@@ -514,6 +514,32 @@ def test_flip_brings_turned_over_hammer_back(device):
         assert err["object"]["add"] < (0.003 if settle else 1e-5), err
 
 
+def test_flips_captured_as_a_graph_replay_as_launched(device, monkeypatch):
+    """The object flips' launches captured once as a graph (a CUDA graph; on the CPU Warp's recorded
+    launches, one host thread) and replayed give what eager launches give: the same turn of a turned-over
+    hammer, the same scores and particles; the replay reads the particles set after the capture."""
+    monkeypatch.setenv("WBP_CPU_THREADS", "1")  # a capture records the launches of its own thread only
+    model, frame, gt, _ = make_frame("hammer", seed=3, device=device)
+    names = [p.name for p in model.parts]
+    cfg = dataclasses.replace(CONFIG, object_flip_jitter=4)
+    eager, replayed = (Solver([model], frame, cfg, device, use_graph=False) for _ in range(2))
+    with wp.ScopedCapture(device=device) as capture:
+        replayed._object_flip()
+    for solver in (eager, replayed):
+        set_particles(solver, turned_over(model, gt), names)
+        solver.flip_buffers.turn_score.zero_()
+    eager._object_flip()
+    wp.capture_launch(capture.graph)
+    for solver in (eager, replayed):
+        assert solver.flip_buffers.flip_on.numpy().tolist() == [1]
+    np.testing.assert_array_equal(
+        replayed.flip_buffers.turn_score.numpy(), eager.flip_buffers.turn_score.numpy()
+    )
+    np.testing.assert_array_equal(replayed.poses.numpy(), eager.poses.numpy())
+    after = pq_to_matrix(replayed.poses.numpy()[:, 0].astype(np.float64))
+    assert metrics.object_errors(model, gt, dict(zip(names, after, strict=True)))["object"]["add"] < 0.003
+
+
 @pytest.mark.parametrize("top", [0, 2])
 def test_flip_with_jittered_copies_brings_the_hammer_back(device, top):
     """Through the solver with both stages (jittered copies, of every turn or of the best two, and three

@@ -80,15 +80,43 @@ def test_batched_objects_match_separate(device):
 
 @pytest.mark.skipif(not wp.is_cuda_available(), reason="CUDA graph capture needs a GPU")
 def test_cuda_graph_matches_eager():
-    """On CUDA the captured graph replay gives the same estimate as eager launches."""
+    """On CUDA the replays of the captured graphs (the iteration's and, every object_flip_every iterations,
+    the object flips') give the same estimate as eager launches."""
     model, frame, _, _ = make_frame("clamp", seed=2, device="cuda:0")
     cfg = dataclasses.replace(CONFIG, n_iterations=15)
     g = Solver([model], frame, cfg, "cuda:0", use_graph=True)
     e = Solver([model], frame, cfg, "cuda:0", use_graph=False)
     est_g, est_e = g.run()[model.name], e.run()[model.name]
-    assert g._graph is not None
+    assert g._graph is not None and g._flip_graph is not None and g.flip_capture_s > 0
+    assert g.last_flip()["iteration"] == e.last_flip()["iteration"] == 15
     for part in est_g.parts:
         np.testing.assert_allclose(est_g.parts[part], est_e.parts[part], atol=1e-5)
+
+
+@pytest.mark.parametrize("extra", [{}, {"use_augmentation": True, "ray_jitter": True}])
+def test_captured_launches_replay_as_launched(extra, monkeypatch):
+    """The CPU stand-in for the CUDA graphs: one iteration's launches, and the object flips', recorded once
+    by Warp's capture on the CPU (one host thread) and replayed give bitwise the particles of eager launches
+    over seven iterations with two flip calls, so no launch takes a host value that changes between
+    iterations (the device seed is advanced on the device); the capture itself runs nothing."""
+    monkeypatch.setenv("WBP_CPU_THREADS", "1")  # a capture records the launches of its own thread only
+    model, frame, _, _ = make_frame("clamp", seed=2, device="cpu")
+    cfg = dataclasses.replace(CONFIG, **extra)
+    eager, replayed = (Solver([model], frame, cfg, "cpu") for _ in range(2))
+    with wp.ScopedCapture(device="cpu") as step:
+        replayed._launch_step()
+    with wp.ScopedCapture(device="cpu") as flips:
+        replayed._object_flip()
+    np.testing.assert_array_equal(replayed.poses.numpy(), eager.poses.numpy())
+    for k in range(1, 8):
+        eager._launch_step()
+        wp.capture_launch(step.graph)
+        if k % cfg.object_flip_every == 0:
+            eager._object_flip()
+            wp.capture_launch(flips.graph)
+    assert not np.array_equal(replayed.poses.numpy(), Solver([model], frame, cfg, "cpu").poses.numpy())
+    np.testing.assert_array_equal(replayed.poses.numpy(), eager.poses.numpy())
+    np.testing.assert_array_equal(replayed.seed.numpy(), eager.seed.numpy())
 
 
 def test_method_configs():

@@ -76,7 +76,7 @@ class LocalizeResult:
     graph: bool = False
     """Whether the iterations replayed a captured CUDA graph."""
     capture_seconds: float | None = None
-    """Time to capture the CUDA graph, when one was captured."""
+    """Time to capture the CUDA graphs (the iteration's and the object flips'), when any was captured."""
     trace_seconds: float | None = None
     """The part of ``seconds`` spent recording the trace, when one was written."""
     trace_render_seconds: float | None = None
@@ -147,7 +147,9 @@ def localize(
         iterations=config.n_iterations,
         profile=stages,
         graph=solver.use_graph,
-        capture_seconds=solver.capture_s,
+        capture_seconds=(
+            None if solver.capture_s is None else solver.capture_s + (solver.flip_capture_s or 0.0)
+        ),
         trace_seconds=None if observer is None else observer.seconds,
         trace_render_seconds=None if observer is None else observer.render_seconds,
         trace_iterations=0 if observer is None else len(observer.recorded),

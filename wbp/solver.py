@@ -89,7 +89,8 @@ class Solver:
         config: Method settings (defaults: the paper's MP+RGB-D).
         device: Warp device, e.g. ``"cuda:0"`` or ``"cpu"``.
         object_names: Name of each object instance (keys of heatmaps and estimates); default: model names.
-        use_graph: Capture one iteration as a CUDA graph and replay it (CUDA only; default True there).
+        use_graph: Capture one iteration, and the object flips, as CUDA graphs and replay them (CUDA only;
+            default True there).
     """
 
     def __init__(
@@ -232,6 +233,10 @@ class Solver:
         self.iteration = 0
         self._graph = None
         self.capture_s: float | None = None
+        """Seconds the capture of the iteration's CUDA graph took (None before it, and without a graph)."""
+        self._flip_graph = None
+        self.flip_capture_s: float | None = None
+        """Seconds the capture of the object flips' CUDA graph took, at their first call (None before it)."""
 
     def _initialise(self, pixels: PixelProposals, fallback: np.ndarray) -> None:
         """Draw the initial particles; with ``init_oversample`` > 1, draw that many times more (at most
@@ -381,7 +386,8 @@ class Solver:
             stage()
 
     def step(self) -> None:
-        """One NBP iteration, asynchronous on the device (replays the captured CUDA graph on CUDA)."""
+        """One NBP iteration, asynchronous on the device (replays the captured CUDA graph on CUDA), and the
+        object flips where they are due (``object_flips``)."""
         if self.use_graph:
             if self._graph is None:
                 t0 = time.perf_counter()
@@ -393,8 +399,24 @@ class Solver:
         else:
             self._launch_step()
         self.iteration += 1
-        if self._flip_due(self.iteration):  # a few launches every object_flip_every iterations, off the graph
+        if self._flip_due(self.iteration):  # every object_flip_every iterations: a graph of their own
+            self.object_flips()
+
+    def object_flips(self) -> None:
+        """The object flips that follow the last iteration run, asynchronous on the device: on CUDA with
+        ``use_graph`` their launches are captured as a second CUDA graph at the first call and replayed
+        after (they read every input, the device seed included, on the device), else launched eagerly."""
+        if not self.use_graph:
             self._object_flip()
+            return
+        self.flip_iteration = self.iteration
+        if self._flip_graph is None:
+            t0 = time.perf_counter()
+            with wp.ScopedCapture(device=self.device) as capture:
+                self._object_flip()
+            self._flip_graph = capture.graph
+            self.flip_capture_s = time.perf_counter() - t0
+        wp.capture_launch(self._flip_graph)
 
     def step_profiled(self) -> dict[str, float]:
         """One iteration run stage by stage with device timing; returns milliseconds per stage and in total.
