@@ -8,12 +8,14 @@ amortised share: flip_ms / (every * step_ms).
 
 Rows go to benchmarks/results/object_flip.json (other devices' rows kept): {"device", "object",
 "n_particles", "jitter", "top", "refine_rounds", "refine_samples", "roll", "candidates", "flip_ms",
-"step_ms", "every", "amortised_pct"} (roll: ``Config.object_flip_roll``, 0 without roll turns; top:
-``Config.object_flip_top``, the best exact turns that get jittered copies (0 all), timed for jitter > 1 only;
-candidates: columns scored per call, refinement not counted).
+"step_ms", "every", "amortised_pct", "coarse_rays", "rescored"} (roll: ``Config.object_flip_roll``, 0 without
+roll turns; top: ``Config.object_flip_top``, the best exact turns that get jittered copies (0 all), timed for
+jitter > 1 only; candidates: columns scored per call, refinement not counted; coarse_rays:
+``Config.object_flip_coarse_rays``, the candidates' ray cap on a first look (0: none), and rescored the
+columns scored again at max_rays after it).
 
 Usage: python benchmarks/bench_object_flip.py [--device cpu|cuda:0] [--particles 300] [--jitter 1,8]
-       [--refine 0,3] [--roll 0,0.5] [--top 0,4]
+       [--refine 0,3] [--roll 0,0.5] [--top 0,4] [--coarse 0,16]
 """
 
 from __future__ import annotations
@@ -75,6 +77,12 @@ def main() -> None:
         default="0,4",
         help="best exact turns jittered (Config.object_flip_top; 0: every turn, the default)",
     )
+    ap.add_argument(
+        "--coarse",
+        default="0,16",
+        help="ray caps of a coarse first look (Config.object_flip_coarse_rays; 0: none, the default), timed "
+        "with the first --top",
+    )
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--height", type=int, default=480)
@@ -86,20 +94,23 @@ def main() -> None:
     for obj in args.objects.split(","):
         models, frame, names = build_scene(obj, args.width, args.height, seed=0, device=dev)
         tops = [int(k) for k in args.top.split(",")]
+        coarse = [int(c) for c in args.coarse.split(",")]
         variants = [
-            (int(j), int(r), float(a), k)
+            (int(j), int(r), float(a), k, c)
             for j in args.jitter.split(",")
             for r in args.refine.split(",")
             for a in args.roll.split(",")
             for k in (tops if int(j) > 1 else tops[:1])  # without copies the top turns change nothing
+            for c in (coarse if k == tops[0] else coarse[:1])
         ]
-        for jitter, refine, roll, top in variants:
+        for jitter, refine, roll, top, coarse_rays in variants:
             cfg = Config(
                 n_particles=args.particles,
                 object_flip_jitter=jitter,
                 object_flip_refine=refine,
                 object_flip_roll=roll,
                 object_flip_top=top,
+                object_flip_coarse_rays=coarse_rays,
             )
             solver = Solver(models, frame, cfg, dev, object_names=names)
             for _ in range(3):
@@ -117,6 +128,8 @@ def main() -> None:
                 "refine_samples": cfg.object_flip_refine_samples,
                 "roll": cfg.object_flip_roll,
                 "candidates": solver.flip_buffers.n_candidates,
+                "coarse_rays": coarse_rays,
+                "rescored": solver.flip_buffers.n_rescore + (jitter if coarse_rays else 0),
                 "flip_ms": round(flip_ms, 3),
                 "step_ms": round(step_ms, 3),
                 "every": cfg.object_flip_every,

@@ -28,6 +28,12 @@ object and j, so the choosing kernel rebuilds the same motion from j alone. A K 
 of the turns that score poorly unjittered, and those are often the turns that rescue a tool
 (benchmarks/NOTES.md, session 10).
 
+A coarse first look (``Config.object_flip_coarse_rays`` > 0) scores those candidates at a smaller ray cap
+(about a third of the cost at 16 rays against 32), then ``flip_rescore_pick`` keeps each object's R best
+turn candidates (``Config.object_flip_rescore``), ``flip_rescore_pose`` rebuilds them and the stay track
+(the estimate and its copies) from their candidate indices, and they are scored again at the full cap
+before ``flip_rescore_choose`` chooses: the ranking is coarse, the comparison that decides is not.
+
 Refinement (``refine_candidates``, ``refine_choose``, a few rounds) searches both tracks alike: every round
 draws M rigid motions about the moved object's centre around the best turn and M around the best stay
 (halving the scale each round; drawn from the solver's device seed, so fresh at every call) and each track
@@ -402,6 +408,178 @@ def flip_choose(
         if j < 0:
             continue
         v = object_log_unary(jit_log_unary, start, n, c)
+        if j < jitter:
+            if v > best_stay:
+                best_stay = v
+                arg_stay = j
+        elif v > best_turn:
+            best_turn = v
+            arg_turn = j
+    seed0 = seed[0]
+    turn_out[o] = candidate_motion(
+        best_pose, part_center, start, n, arg_turn, jitter, roll, seed0, o, sigma_pos, sigma_rot
+    )
+    stay_out[o] = candidate_motion(
+        best_pose, part_center, start, n, arg_stay, jitter, roll, seed0, o, sigma_pos, sigma_rot
+    )
+    turn_score_out[o] = best_turn
+    stay_score_out[o] = best_stay
+    decide(
+        o,
+        margin,
+        settle,
+        turn_out,
+        turn_score_out,
+        stay_out,
+        stay_score_out,
+        base_out,
+        flip_out,
+        flip_on_out,
+        flip_gain_out,
+    )
+
+
+@wp.kernel
+def flip_rescore_pick(
+    # Data in:
+    exact_log_unary: wp.array2d(dtype=float),
+    jit_log_unary: wp.array2d(dtype=float),
+    top_turn: wp.array2d(dtype=int),
+    object_start: wp.array(dtype=int),
+    object_count: wp.array(dtype=int),
+    roll_axes: wp.array(dtype=int),
+    jitter: int,
+    roll: float,
+    # Data out:
+    rescore_turn_out: wp.array2d(dtype=int),
+):
+    """Per object, the candidate indices j of its R = rescore_turn_out.shape[1] turn candidates (the exact
+    turns used and the jittered copies of the top turns, as ``flip_choose`` reads them) of highest summed log
+    unary on the first, coarse look, best first (the one ``flip_choose`` reads first on ties); -1 past its
+    candidates. ``jit_log_unary`` has (K + 1) (jitter - 1) columns (none for jitter 1). Launch
+    (n_objects,)."""
+    o = wp.tid()
+    start = object_start[o]
+    n = object_count[o]
+    axes = roll_axes[o]
+    n_exact = n_object_turns(n, roll)
+    R = rescore_turn_out.shape[1]
+    for r in range(R):
+        best = float(-wp.inf)
+        arg = int(-1)
+        # exact columns t = 1 .. n_exact, then jittered columns; the copies of the estimate are not turns
+        for k in range(n_exact + jit_log_unary.shape[1]):
+            j = int(-1)
+            v = float(0.0)
+            if k < n_exact:
+                if turn_used(k + 1, n, roll, axes):
+                    j = (k + 1) * jitter
+                    v = object_log_unary(exact_log_unary, start, n, k + 1)
+            else:
+                c = k - n_exact
+                j = jitter_candidate(top_turn, o, c, jitter)
+                if j >= jitter:
+                    v = object_log_unary(jit_log_unary, start, n, c)
+                else:
+                    j = -1
+            if j < 0:
+                continue
+            taken = bool(False)
+            for q in range(r):
+                if rescore_turn_out[o, q] == j:
+                    taken = True
+            if taken:
+                continue
+            if arg < 0 or v > best:
+                best = v
+                arg = j
+        rescore_turn_out[o, r] = arg
+
+
+@wp.func
+def rescore_candidate(rescore_turn: wp.array2d(dtype=int), o: int, c: int, jitter: int) -> int:
+    """Candidate index j of rescored column c: the stay track's j = c for c < jitter (the estimate and its
+    copies), then the object's picked turn candidates (-1: none)."""
+    if c < jitter:
+        return c
+    return rescore_turn[o, c - jitter]
+
+
+@wp.kernel
+def flip_rescore_pose(
+    # Data in:
+    best_pose: wp.array(dtype=wp.transform),
+    part_center: wp.array(dtype=wp.vec3),
+    part_object: wp.array(dtype=int),
+    object_start: wp.array(dtype=int),
+    object_count: wp.array(dtype=int),
+    rescore_turn: wp.array2d(dtype=int),
+    jitter: int,
+    roll: float,
+    seed: wp.array(dtype=int),
+    sigma_pos: float,
+    sigma_rot: float,
+    # Data out:
+    rescore_pose_out: wp.array2d(dtype=wp.transform),
+):
+    """Pose of global part p under rescored column c of its object (``rescore_candidate``; the motion of
+    ``candidate_motion``, so the same pose as its column of the first look; ``unscored_pose`` for none).
+    Launch (n_parts, jitter + R)."""
+    p, c = wp.tid()
+    o = part_object[p]
+    j = rescore_candidate(rescore_turn, o, c, jitter)
+    if j < 0:
+        rescore_pose_out[p, c] = unscored_pose()
+        return
+    start = object_start[o]
+    n = object_count[o]
+    t = candidate_motion(best_pose, part_center, start, n, j, jitter, roll, seed[0], o, sigma_pos, sigma_rot)
+    rescore_pose_out[p, c] = wp.transform_multiply(t, best_pose[p])
+
+
+@wp.kernel
+def flip_rescore_choose(
+    # Data in:
+    rescore_log_unary: wp.array2d(dtype=float),
+    rescore_turn: wp.array2d(dtype=int),
+    best_pose: wp.array(dtype=wp.transform),
+    part_center: wp.array(dtype=wp.vec3),
+    object_start: wp.array(dtype=int),
+    object_count: wp.array(dtype=int),
+    margin: float,
+    settle: int,
+    jitter: int,
+    roll: float,
+    seed: wp.array(dtype=int),
+    sigma_pos: float,
+    sigma_rot: float,
+    # Data out:
+    turn_out: wp.array(dtype=wp.transform),
+    turn_score_out: wp.array(dtype=float),
+    stay_out: wp.array(dtype=wp.transform),
+    stay_score_out: wp.array(dtype=float),
+    base_out: wp.array(dtype=float),
+    flip_out: wp.array(dtype=wp.transform),
+    flip_on_out: wp.array(dtype=int),
+    flip_gain_out: wp.array(dtype=float),
+):
+    """``flip_choose`` on the rescored columns (the full ray cap): the best of the stay track (column 0 the
+    estimate, whose score is ``base``) and the best of the picked turn candidates (the first on ties), then
+    the decision (``decide``). Launch (n_objects,)."""
+    o = wp.tid()
+    start = object_start[o]
+    n = object_count[o]
+    base = object_log_unary(rescore_log_unary, start, n, 0)
+    base_out[o] = base
+    best_stay = base
+    best_turn = float(-wp.inf)
+    arg_stay = int(0)
+    arg_turn = int(jitter)
+    for c in range(1, rescore_log_unary.shape[1]):
+        j = rescore_candidate(rescore_turn, o, c, jitter)
+        if j < 0:
+            continue
+        v = object_log_unary(rescore_log_unary, start, n, c)
         if j < jitter:
             if v > best_stay:
                 best_stay = v

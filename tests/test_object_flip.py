@@ -430,6 +430,209 @@ def test_choose_skips_left_out_roll_turns(device, rng):
     assert_same_pose(got_turn[0], motion)
 
 
+def turn_candidates(lu_e, lu_j, tops, start, count, jitter, roll, axes) -> list[tuple[int, float, str, int]]:
+    """The turn candidates of one object in the order the choosing kernels read them, as (j, summed score
+    (float64), array "exact" | "jit", column): the exact turns used, then the copies of its top turns."""
+    rows_e = lu_e[start : start + count].astype(np.float64).sum(axis=0)
+    rows_j = lu_j[start : start + count].astype(np.float64).sum(axis=0)
+    out = [
+        (t * jitter, rows_e[t], "exact", t)
+        for t in range(1, 1 + n_turns(count, roll))
+        if not is_left_out(t, count, axes)
+    ]
+    for c in range(lu_j.shape[1]):
+        slot = c // (jitter - 1)
+        if slot > 0 and tops[slot - 1] >= 0:
+            out.append((int(tops[slot - 1]) * jitter + c % (jitter - 1) + 1, rows_j[c], "jit", c))
+    return out
+
+
+def rescore_setup(device, rng, top, rescore, roll=0.5, axes=(6, 7, 7)):
+    """Buffers, estimates, first-look scores and poses of three objects (1, 3 and 2 parts) with a tie."""
+    counts = [1, 3, 2]
+    jitter = 3
+    part_object = layout(counts)
+    P = part_object.size
+    best = random_pq(rng, (P,))
+    centers = rng.normal(scale=0.05, size=(P, 3)).astype(np.float32)
+    buf = ObjectFlipBuffers.allocate(
+        part_object, device, jitter, roll=roll, roll_axes=list(axes), top=top, rescore=rescore
+    )
+    seed = wp.array([int(rng.integers(1 << 20))], dtype=int, device=device)
+    exact = launch_exact(buf, best, centers, device, roll)
+    lu_e = rng.normal(size=(P, exact.shape[1])).astype(np.float32)
+    lu_e[1:4, 2] = lu_e[1:4, 5] = 9.0  # a tie in object 1: exact turn 2 before exact turn 5
+    tops = launch_top(buf, lu_e, device, roll)
+    jit = launch_jitter(buf, best, centers, jitter, seed, device, roll)
+    lu_j = rng.normal(size=(P, jit.shape[1])).astype(np.float32)
+    return counts, jitter, roll, list(axes), buf, best, centers, seed, exact, jit, lu_e, lu_j, tops
+
+
+def launch_rescore_pick(buf, lu_e, lu_j, jitter, roll, device):
+    wp.launch(
+        flip_k.flip_rescore_pick,
+        dim=buf.rescore_turn.shape[0],
+        inputs=[
+            wp.array(lu_e, dtype=float, device=device),
+            wp.array(lu_j, dtype=float, device=device),
+            buf.top_turn,
+            buf.object_start,
+            buf.object_count,
+            buf.roll_axes,
+            jitter,
+            roll,
+        ],
+        outputs=[buf.rescore_turn],
+        device=device,
+    )
+    return buf.rescore_turn.numpy()
+
+
+@pytest.mark.parametrize(("top", "rescore"), [(0, 5), (4, 3), (2, 40)])
+def test_rescore_pick_matches_reference(device, rng, top, rescore):
+    """Each object's rescore slots hold the candidate indices of its turn candidates (exact turns used,
+    copies of its top turns; never a copy of the estimate nor a left-out roll) of highest summed first-look
+    log unary (float64 reference), best first, the one read first on ties; -1 past its candidates."""
+    counts, jitter, roll, axes, buf, _, _, _, _, _, lu_e, lu_j, tops = rescore_setup(
+        device, rng, top, rescore
+    )
+    got = launch_rescore_pick(buf, lu_e, lu_j, jitter, roll, device)
+    assert got.shape == (len(counts), rescore)
+    start = 0
+    for o, count in enumerate(counts):
+        cands = turn_candidates(lu_e, lu_j, tops[o], start, count, jitter, roll, axes[o])
+        order = sorted(range(len(cands)), key=lambda i: (-cands[i][1], i))[:rescore]
+        want = [cands[i][0] for i in order]
+        assert got[o].tolist() == want + [-1] * (rescore - len(want))
+        if o == 1:  # the tie: exact turn 2 first
+            assert got[o, :2].tolist() == [2 * jitter, 5 * jitter]
+        start += count
+
+
+def test_rescore_poses_are_the_first_looks(device, rng):
+    """Rescored column c holds, for every part, the pose its candidate had on the first look: the estimate
+    (c = 0), the estimate's copies (jittered slot 0), then the picked turn candidates' exact or jittered
+    columns; an empty pick holds the unscored pose."""
+    counts, jitter, roll, _, buf, best, centers, seed, exact, jit, lu_e, lu_j, tops = rescore_setup(
+        device, rng, 0, 40
+    )
+    picks = launch_rescore_pick(buf, lu_e, lu_j, jitter, roll, device)
+    assert (picks[0] < 0).any()  # the one-part object has fewer than 40 turn candidates
+    wp.launch(
+        flip_k.flip_rescore_pose,
+        dim=buf.rescore_pose.shape,
+        inputs=[
+            *part_inputs(buf, best, centers, device),
+            buf.rescore_turn,
+            jitter,
+            roll,
+            seed,
+            0.01,
+            0.15,
+        ],
+        outputs=[buf.rescore_pose],
+        device=device,
+    )
+    got = pq_to_matrix(buf.rescore_pose.numpy().astype(np.float64))
+    start = 0
+    for o, count in enumerate(counts):
+        rows = slice(start, start + count)
+        first = {0: exact[rows, 0]} | {j: jit[rows, j - 1] for j in range(1, jitter)}
+        for t in range(1, exact.shape[1]):
+            first[t * jitter] = exact[rows, t]
+        for c in range(jit.shape[1]):
+            slot = c // (jitter - 1)
+            if slot > 0 and tops[o, slot - 1] >= 0:
+                first[int(tops[o, slot - 1]) * jitter + c % (jitter - 1) + 1] = jit[rows, c]
+        for c in range(got.shape[1]):
+            j = c if c < jitter else int(picks[o, c - jitter])
+            if j < 0:
+                assert_unscored(got[rows, c])
+            else:
+                assert_same_pose(got[rows, c], first[j])
+        start += count
+
+
+@pytest.mark.parametrize("settle", [False, True])
+def test_rescore_choose_matches_reference(device, rng, settle):
+    """On the rescored scores each object compares its best picked turn candidate with its best stay (the
+    estimate, column 0, is the base): the turn is taken when it wins by more than the margin, else with
+    settle the stay when it beats the estimate; the motions are the winning candidates'."""
+    counts, jitter, roll, _, buf, best, centers, seed, _, _, lu_e, lu_j, _ = rescore_setup(device, rng, 0, 4)
+    picks = launch_rescore_pick(buf, lu_e, lu_j, jitter, roll, device)
+    P = best.shape[0]
+    lu_r = rng.normal(scale=0.1, size=(P, jitter + picks.shape[1])).astype(np.float32)
+    lu_r[0, 0] += 10.0  # object 0: the estimate beats everything
+    lu_r[1:4, jitter + 2] += 2.0  # object 1: its third pick wins by far
+    lu_r[4:6, 1] += 2.0  # object 2: a copy of the estimate wins
+    wp.launch(
+        flip_k.flip_rescore_pose,
+        dim=buf.rescore_pose.shape,
+        inputs=[*part_inputs(buf, best, centers, device), buf.rescore_turn, jitter, roll, seed, 0.01, 0.15],
+        outputs=[buf.rescore_pose],
+        device=device,
+    )
+    poses = pq_to_matrix(buf.rescore_pose.numpy().astype(np.float64))
+    margin = 0.5
+    wp.launch(
+        flip_k.flip_rescore_choose,
+        dim=buf.flip.shape[0],
+        inputs=[
+            wp.array(lu_r, dtype=float, device=device),
+            buf.rescore_turn,
+            wp.array(best, dtype=wp.transform, device=device),
+            wp.array(centers, dtype=wp.vec3, device=device),
+            buf.object_start,
+            buf.object_count,
+            margin,
+            int(settle),
+            jitter,
+            roll,
+            seed,
+            0.01,
+            0.15,
+        ],
+        outputs=[
+            buf.turn,
+            buf.turn_score,
+            buf.stay,
+            buf.stay_score,
+            buf.flip_base,
+            buf.flip,
+            buf.flip_on,
+            buf.flip_gain,
+        ],
+        device=device,
+    )
+    Xb = pq_to_matrix(best.astype(np.float64))
+    on = buf.flip_on.numpy()
+    start = 0
+    for o, count in enumerate(counts):
+        rows = lu_r[start : start + count].astype(np.float64).sum(axis=0)
+        stay = [(rows[c], c) for c in range(jitter)]
+        turns = [(rows[jitter + r], jitter + r) for r in range(picks.shape[1]) if picks[o, r] >= 0]
+        s_stay, c_stay = stay[int(np.argmax([v for v, _ in stay]))]
+        s_turn, c_turn = turns[int(np.argmax([v for v, _ in turns]))]
+        np.testing.assert_allclose(buf.flip_base.numpy()[o], rows[0], atol=1e-4)
+        np.testing.assert_allclose(buf.stay_score.numpy()[o], s_stay, atol=1e-4)
+        np.testing.assert_allclose(buf.turn_score.numpy()[o], s_turn, atol=1e-4)
+        turn = pq_to_matrix(buf.turn.numpy()[o].astype(np.float64))
+        assert_same_pose(turn, object_motions(poses, Xb, start, count, c_turn))
+        assert_same_pose(
+            pq_to_matrix(buf.stay.numpy()[o].astype(np.float64)),
+            object_motions(poses, Xb, start, count, c_stay),
+        )
+        if s_turn - s_stay > margin:
+            want = 1
+        elif settle and s_stay > rows[0]:
+            want = 2
+        else:
+            want = 0
+        assert on[o] == want
+        start += count
+    assert on.tolist() == [0, 1, 2 if settle else 0]
+
+
 def cylinder_part(name: str, length: float, radius: float, rng: np.random.Generator) -> Part:
     """A part of a cylinder along its frame's x axis, centred on the origin (64 sides)."""
     mesh = trimesh.creation.cylinder(radius=radius, height=length, sections=64)
@@ -600,6 +803,32 @@ def test_unscored_columns_cast_no_rays(device):
             assert jit_area[c] == 0.0
         else:
             assert jit_area[c] > 0.0, c
+
+
+def test_flip_with_a_coarse_first_look_brings_the_hammer_back(device):
+    """Through the solver with a coarse first look (8 rays) and the best 3 turn candidates rescored at the
+    full cap: the turned-over hammer is turned back (ADD 4+ cm -> < 3 mm); the rescored columns are the
+    stay track and three distinct turn candidates, and the decision's base is the estimate's full-cap
+    score (the first column rescored), not its coarse one."""
+    model, frame, gt, _ = make_frame("hammer", seed=3, device=device)
+    names = [p.name for p in model.parts]
+    cfg = dataclasses.replace(
+        CONFIG, object_flip_jitter=4, object_flip_coarse_rays=8, object_flip_rescore=3, max_rays=32
+    )
+    solver = Solver([model], frame, cfg, device)
+    set_particles(solver, turned_over(model, gt), names)
+    solver._object_flip()
+    b = solver.flip_buffers
+    assert b.n_rescore == 3 and b.rescore_pose.shape[1] == 4 + 3
+    picks = b.rescore_turn.numpy()[0]
+    assert len(set(picks.tolist())) == 3 and picks.min() >= 4  # turn candidates j >= jitter
+    full = b.rescore_log_unary.numpy()[:, 0].astype(np.float64).sum()
+    coarse = b.exact_log_unary.numpy()[:, 0].astype(np.float64).sum()
+    assert b.flip_base.numpy()[0] == pytest.approx(full, abs=1e-4) and abs(full - coarse) > 1e-4
+    assert b.flip_on.numpy().tolist() == [1]
+    after = pq_to_matrix(solver.poses.numpy()[:, 0].astype(np.float64))
+    err = metrics.object_errors(model, gt, dict(zip(names, after, strict=True)))
+    assert err["object"]["add"] < 0.003, err
 
 
 def rolled(model, gt: dict[str, np.ndarray], angle: float) -> dict[str, np.ndarray]:

@@ -164,6 +164,16 @@ class ObjectFlipBuffers:
     """log phi of the refinement samples, (n_parts, 2 M) float32."""
     ref_stats: wp.array2d
     """Unary statistics of the refinement samples, (n_parts, 2 M) vec4 (unused)."""
+    rescore_turn: wp.array2d | None = None
+    """With a coarse first look: each object's R turn candidates picked for rescoring (candidate indices,
+    best first; -1: none), (n_objects, R) int32; None without."""
+    rescore_pose: wp.array2d | None = None
+    """Part poses of the rescored columns: the stay track's jitter columns, then the R picks, (n_parts,
+    jitter + R) transform."""
+    rescore_log_unary: wp.array2d | None = None
+    """log phi of the rescored columns at the full ray cap, (n_parts, jitter + R) float32."""
+    rescore_stats: wp.array2d | None = None
+    """Unary statistics of the rescored columns (unused)."""
     jitter: int = 1
     """Copies of each turn (the first exact, the others jittered)."""
     roll: float = 0.0
@@ -171,8 +181,14 @@ class ObjectFlipBuffers:
 
     @property
     def n_candidates(self) -> int:
-        """Candidate columns scored per call (exact turns and jittered copies), refinement not counted."""
+        """Candidate columns scored per call (exact turns and jittered copies), refinement and rescoring not
+        counted."""
         return self.exact_pose.shape[1] + self.jit_pose.shape[1]
+
+    @property
+    def n_rescore(self) -> int:
+        """Turn candidates rescored per object after a coarse first look (0: no coarse look)."""
+        return 0 if self.rescore_turn is None else self.rescore_turn.shape[1]
 
     @classmethod
     def allocate(
@@ -184,15 +200,17 @@ class ObjectFlipBuffers:
         roll: float = 0.0,
         roll_axes: np.ndarray | None = None,
         top: int = Config.object_flip_top,
+        rescore: int = 0,
     ) -> ObjectFlipBuffers:
         """Buffers for the objects of ``part_object`` (object index of each global part, objects contiguous);
         ``roll_axes`` (n_objects,) are the bits of ``ObjectFlipBuffers.roll_axes`` (default: all three axes
         of every object; ``roll_axes_of`` leaves out near-symmetries); the ``top`` best exact turns get
-        jittered copies (``Config.object_flip_top``; 0: every turn).
+        jittered copies (``Config.object_flip_top``; 0: every turn); ``rescore`` > 0 allocates the rescoring
+        of a coarse first look, that many turn candidates per object (``Config.object_flip_rescore``).
 
         Raises:
             ValueError: The parts of an object are not contiguous in ``part_object``, ``roll_axes`` is not
-                one value in 0..7 per object, ``jitter`` is below 1 or ``top`` below 0.
+                one value in 0..7 per object, ``jitter`` is below 1 or ``top`` or ``rescore`` below 0.
         """
         part_object = np.asarray(part_object, dtype=np.int32)
         n_obj = int(part_object.max()) + 1 if part_object.size else 0
@@ -203,8 +221,8 @@ class ObjectFlipBuffers:
         axes = np.full(n_obj, 7, np.int32) if roll_axes is None else np.asarray(roll_axes, dtype=np.int32)
         if axes.shape != (n_obj,) or axes.min(initial=0) < 0 or axes.max(initial=0) > 7:
             raise ValueError(f"roll_axes must be one value in 0..7 per object ({n_obj}), got {axes.tolist()}")
-        if jitter < 1 or top < 0:
-            raise ValueError(f"jitter must be >= 1 and top >= 0, got {jitter} and {top}")
+        if jitter < 1 or top < 0 or rescore < 0:
+            raise ValueError(f"jitter must be >= 1, top and rescore >= 0, got {jitter}, {top} and {rescore}")
         P = part_object.size
         T = n_turns(int(counts.max()), roll) if n_obj else 0
         K = max(1, n_top(T, int(top)))
@@ -234,7 +252,17 @@ class ObjectFlipBuffers:
             ref_stats=wp.zeros((P, 2 * refine_samples), dtype=wp.vec4, device=device),
             jitter=int(jitter),
             roll=float(roll),
+            **(cls._rescore_arrays(n_obj, P, int(jitter), int(rescore), device) if rescore > 0 else {}),
         )
+
+    @staticmethod
+    def _rescore_arrays(n_obj: int, P: int, jitter: int, rescore: int, device: str) -> dict[str, wp.array]:
+        return {
+            "rescore_turn": wp.full((n_obj, rescore), -1, dtype=int, device=device),
+            "rescore_pose": wp.zeros((P, jitter + rescore), dtype=wp.transform, device=device),
+            "rescore_log_unary": wp.zeros((P, jitter + rescore), dtype=float, device=device),
+            "rescore_stats": wp.zeros((P, jitter + rescore), dtype=wp.vec4, device=device),
+        }
 
 
 def object_flip(
@@ -251,6 +279,7 @@ def object_flip(
     device: str,
     refine_rounds: int = Config.object_flip_refine,
     settle: bool = Config.object_flip_settle,
+    coarse_unary: Callable[[wp.array2d, wp.array2d, wp.array2d], None] | None = None,
 ) -> None:
     """Score every object's candidate turns and stays, refine the best of each, apply the decision.
 
@@ -275,8 +304,17 @@ def object_flip(
             at half the previous round's scale.
         settle: Where no turn is taken, move the object by its best stay if that beats the estimate
             (``Config.object_flip_settle``).
+        coarse_unary: The unary at the coarse ray cap (``Config.object_flip_coarse_rays``), for buffers
+            allocated with ``rescore`` > 0: the candidates are scored with it, then the stay track and each
+            object's ``buffers.n_rescore`` best turn candidates again with ``unary`` before the choice.
+
+    Raises:
+        ValueError: ``coarse_unary`` is given without rescoring buffers, or not given with them.
     """
     b = buffers
+    if (coarse_unary is None) != (b.n_rescore == 0):
+        raise ValueError("a coarse unary needs buffers allocated with rescore > 0, and they need one")
+    first = unary if coarse_unary is None else coarse_unary
     layout = [b.part_object, b.object_start, b.object_count]
     jit = [b.jitter, b.roll, seed, float(sigma_pos), float(sigma_rot)]
     tracks = [b.turn, b.turn_score, b.stay, b.stay_score]
@@ -288,7 +326,7 @@ def object_flip(
         outputs=[b.exact_pose],
         device=device,
     )
-    unary(b.exact_pose, b.exact_log_unary, b.exact_stats)
+    first(b.exact_pose, b.exact_log_unary, b.exact_stats)
     wp.launch(
         flip_k.flip_top,
         dim=b.top_turn.shape[0],
@@ -304,26 +342,29 @@ def object_flip(
             outputs=[b.jit_pose],
             device=device,
         )
-        unary(b.jit_pose, b.jit_log_unary, b.jit_stats)
-    wp.launch(
-        flip_k.flip_choose,
-        dim=b.flip.shape[0],
-        inputs=[
-            b.exact_log_unary,
-            b.jit_log_unary,
-            b.top_turn,
-            best_pose,
-            part_center,
-            b.object_start,
-            b.object_count,
-            b.roll_axes,
-            float(margin),
-            int(settle),
-            *jit,
-        ],
-        outputs=[*tracks, b.flip_base, *decision],
-        device=device,
-    )
+        first(b.jit_pose, b.jit_log_unary, b.jit_stats)
+    if coarse_unary is None:
+        wp.launch(
+            flip_k.flip_choose,
+            dim=b.flip.shape[0],
+            inputs=[
+                b.exact_log_unary,
+                b.jit_log_unary,
+                b.top_turn,
+                best_pose,
+                part_center,
+                b.object_start,
+                b.object_count,
+                b.roll_axes,
+                float(margin),
+                int(settle),
+                *jit,
+            ],
+            outputs=[*tracks, b.flip_base, *decision],
+            device=device,
+        )
+    else:
+        _rescore(best_pose, part_center, unary, margin, settle, b, layout, jit, device)
     for r in range(refine_rounds):
         scale = 0.5**r
         args = [seed, int(r), float(sigma_pos * scale), float(sigma_rot * scale)]
@@ -357,5 +398,61 @@ def object_flip(
         dim=(poses.shape[0], n_keep),
         inputs=[b.part_object, b.flip, b.flip_on],
         outputs=[poses, best_pose],
+        device=device,
+    )
+
+
+def _rescore(
+    best_pose: wp.array,
+    part_center: wp.array,
+    unary: Callable[[wp.array2d, wp.array2d, wp.array2d], None],
+    margin: float,
+    settle: bool,
+    b: ObjectFlipBuffers,
+    layout: list[wp.array],
+    jit: list,
+    device: str,
+) -> None:
+    """After a coarse first look: pick each object's best turn candidates, score them and the stay track at
+    the full ray cap, choose (``object_flip`` runs the refinement after)."""
+    wp.launch(
+        flip_k.flip_rescore_pick,
+        dim=b.rescore_turn.shape[0],
+        inputs=[
+            b.exact_log_unary,
+            b.jit_log_unary,
+            b.top_turn,
+            b.object_start,
+            b.object_count,
+            b.roll_axes,
+            b.jitter,
+            b.roll,
+        ],
+        outputs=[b.rescore_turn],
+        device=device,
+    )
+    wp.launch(
+        flip_k.flip_rescore_pose,
+        dim=b.rescore_pose.shape,
+        inputs=[best_pose, part_center, *layout, b.rescore_turn, *jit],
+        outputs=[b.rescore_pose],
+        device=device,
+    )
+    unary(b.rescore_pose, b.rescore_log_unary, b.rescore_stats)
+    wp.launch(
+        flip_k.flip_rescore_choose,
+        dim=b.flip.shape[0],
+        inputs=[
+            b.rescore_log_unary,
+            b.rescore_turn,
+            best_pose,
+            part_center,
+            b.object_start,
+            b.object_count,
+            float(margin),
+            int(settle),
+            *jit,
+        ],
+        outputs=[b.turn, b.turn_score, b.stay, b.stay_score, b.flip_base, b.flip, b.flip_on, b.flip_gain],
         device=device,
     )

@@ -182,6 +182,7 @@ class Solver:
         self.joint_log_psi = wp.zeros(max(1, self.joints.n_joints), dtype=float, device=dev)
         self.joint_q = wp.zeros(max(1, self.joints.n_joints), dtype=float, device=dev)
         self.flip_buffers = None
+        self._coarse_config = dataclasses.replace(cfg, max_rays=cfg.object_flip_coarse_rays)
         self.flip_iteration: int | None = None
         """Iterations completed when the object flips last ran (None before the first)."""
         if cfg.use_messages and cfg.object_flip_every > 0:
@@ -195,6 +196,7 @@ class Solver:
                     self.models, self.warp_meshes, cfg.object_flip_roll, cfg.object_flip_roll_symmetry, dev
                 ),
                 cfg.object_flip_top,
+                cfg.object_flip_rescore if cfg.object_flip_coarse_rays > 0 else 0,
             )
 
         # Initialisation (paper): positions from high-heat pixels at their depth, orientations uniform; a part
@@ -279,7 +281,17 @@ class Solver:
                 cfg.aug_axis_frac,
             )
 
-    def _unary(self, poses: wp.array2d, log_unary_out: wp.array2d, stats_out: wp.array2d) -> None:
+    def _coarse_unary(self, poses: wp.array2d, log_unary_out: wp.array2d, stats_out: wp.array2d) -> None:
+        """The unary at ``Config.object_flip_coarse_rays`` rays (the object flips' first look)."""
+        self._unary(poses, log_unary_out, stats_out, self._coarse_config)
+
+    def _unary(
+        self,
+        poses: wp.array2d,
+        log_unary_out: wp.array2d,
+        stats_out: wp.array2d,
+        config: Config | None = None,
+    ) -> None:
         fx, fy, cx, cy = self.intrinsics
         launch_unary(
             self.mesh_ids,
@@ -295,7 +307,7 @@ class Solver:
             fy,
             cx,
             cy,
-            self.config,
+            self.config if config is None else config,
             log_unary_out,
             stats_out,
             device=self.device,
@@ -370,6 +382,7 @@ class Solver:
             self.device,
             cfg.object_flip_refine,
             cfg.object_flip_settle,
+            self._coarse_unary if self.flip_buffers.n_rescore > 0 else None,
         )
 
     def _stages(self) -> dict[str, Callable[[], None]]:

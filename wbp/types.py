@@ -141,6 +141,13 @@ class Config:
     best get jittered copies, else every turn does. 4 makes a flip call 2.2-2.5x cheaper on the CPU but
     lost 4 of 196 instances of the full CPU benchmark (pass rate 0.969 -> 0.944): the turns that rescue a
     tool often score poorly until jittered (benchmarks/NOTES.md)."""
+    object_flip_coarse_rays: int = 0
+    """Ray cap S of a coarse first look at the object flips' candidates (0: none, they are scored at
+    max_rays): with S > 0 every candidate is scored at S, then the estimate and its copies and each object's
+    object_flip_rescore best turn candidates are scored again at max_rays, and the choice and refinement
+    use those scores. At 16 the candidates cost about a third (benchmarks/NOTES.md)."""
+    object_flip_rescore: int = 8
+    """Turn candidates per object rescored at max_rays after the coarse look (object_flip_coarse_rays)."""
     object_flip_jitter_pos: float = 0.01
     """Position std [m] of the perturbation of the jittered copies."""
     object_flip_jitter_rot: float = 0.15
@@ -208,6 +215,11 @@ class Config:
         for name in ("object_flip_jitter", "object_flip_refine_samples"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.object_flip_coarse_rays < 0:
+            coarse = self.object_flip_coarse_rays
+            raise ConfigError(f"object_flip_coarse_rays must be >= 0 (0: no coarse look), got {coarse}")
+        if self.object_flip_rescore < 1:
+            raise ConfigError(f"object_flip_rescore must be >= 1, got {self.object_flip_rescore}")
         if self.object_flip_top < 0:
             raise ConfigError(f"object_flip_top must be >= 0 (0: every turn), got {self.object_flip_top}")
         if not 0.0 <= self.object_flip_roll < math.pi:
