@@ -48,8 +48,8 @@ core)
   t 35 python3 -P benchmarks/bench_unary.py --device $DEV 2>&1 | tee "$res/bench_unary.log" | tail -12
   t 35 python3 -P benchmarks/bench_messages.py --devices $DEV 2>&1 | tee "$res/bench_messages.log" | tail -12
   t 25 python3 -P benchmarks/bench_render.py --devices $DEV 2>&1 | tee "$res/bench_render.log" | tail -6
-  # the defaults (jitter 8, three rounds), with and without roll turns, four best turns jittered or all
-  t 45 python3 -P benchmarks/bench_object_flip.py --device $DEV --jitter 8 --refine 3 2>&1 \
+  # the defaults (jitter 8, three rounds, roll turns): every turn jittered or the four best, a coarse look or not
+  t 45 python3 -P benchmarks/bench_object_flip.py --device $DEV --jitter 8 --refine 3 --roll 0.5 2>&1 \
     | tee "$res/bench_object_flip.log" | tail -8
   cp benchmarks/results/*.json "$res"/
   ;;

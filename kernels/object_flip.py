@@ -353,6 +353,58 @@ def decide(
         flip_out[o] = stay[o]
 
 
+@wp.func
+def choose_tracks(
+    o: int,
+    start: int,
+    n: int,
+    arg_turn: int,
+    best_turn: float,
+    arg_stay: int,
+    best_stay: float,
+    best_pose: wp.array(dtype=wp.transform),
+    part_center: wp.array(dtype=wp.vec3),
+    margin: float,
+    settle: int,
+    jitter: int,
+    roll: float,
+    seed: int,
+    sigma_pos: float,
+    sigma_rot: float,
+    turn_out: wp.array(dtype=wp.transform),
+    turn_score_out: wp.array(dtype=float),
+    stay_out: wp.array(dtype=wp.transform),
+    stay_score_out: wp.array(dtype=float),
+    base: wp.array(dtype=float),
+    flip_out: wp.array(dtype=wp.transform),
+    flip_on_out: wp.array(dtype=int),
+    flip_gain_out: wp.array(dtype=float),
+):
+    """Write object o's best turn and best stay (candidates arg_turn, arg_stay, motions rebuilt by
+    ``candidate_motion``) with their scores, then its decision (``decide``)."""
+    turn_out[o] = candidate_motion(
+        best_pose, part_center, start, n, arg_turn, jitter, roll, seed, o, sigma_pos, sigma_rot
+    )
+    stay_out[o] = candidate_motion(
+        best_pose, part_center, start, n, arg_stay, jitter, roll, seed, o, sigma_pos, sigma_rot
+    )
+    turn_score_out[o] = best_turn
+    stay_score_out[o] = best_stay
+    decide(
+        o,
+        margin,
+        settle,
+        turn_out,
+        turn_score_out,
+        stay_out,
+        stay_score_out,
+        base,
+        flip_out,
+        flip_on_out,
+        flip_gain_out,
+    )
+
+
 @wp.kernel
 def flip_choose(
     # Data in:
@@ -415,19 +467,23 @@ def flip_choose(
         elif v > best_turn:
             best_turn = v
             arg_turn = j
-    seed0 = seed[0]
-    turn_out[o] = candidate_motion(
-        best_pose, part_center, start, n, arg_turn, jitter, roll, seed0, o, sigma_pos, sigma_rot
-    )
-    stay_out[o] = candidate_motion(
-        best_pose, part_center, start, n, arg_stay, jitter, roll, seed0, o, sigma_pos, sigma_rot
-    )
-    turn_score_out[o] = best_turn
-    stay_score_out[o] = best_stay
-    decide(
+    choose_tracks(
         o,
+        start,
+        n,
+        arg_turn,
+        best_turn,
+        arg_stay,
+        best_stay,
+        best_pose,
+        part_center,
         margin,
         settle,
+        jitter,
+        roll,
+        seed[0],
+        sigma_pos,
+        sigma_rot,
         turn_out,
         turn_score_out,
         stay_out,
@@ -587,19 +643,23 @@ def flip_rescore_choose(
         elif v > best_turn:
             best_turn = v
             arg_turn = j
-    seed0 = seed[0]
-    turn_out[o] = candidate_motion(
-        best_pose, part_center, start, n, arg_turn, jitter, roll, seed0, o, sigma_pos, sigma_rot
-    )
-    stay_out[o] = candidate_motion(
-        best_pose, part_center, start, n, arg_stay, jitter, roll, seed0, o, sigma_pos, sigma_rot
-    )
-    turn_score_out[o] = best_turn
-    stay_score_out[o] = best_stay
-    decide(
+    choose_tracks(
         o,
+        start,
+        n,
+        arg_turn,
+        best_turn,
+        arg_stay,
+        best_stay,
+        best_pose,
+        part_center,
         margin,
         settle,
+        jitter,
+        roll,
+        seed[0],
+        sigma_pos,
+        sigma_rot,
         turn_out,
         turn_score_out,
         stay_out,
