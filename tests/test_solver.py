@@ -78,6 +78,34 @@ def test_batched_objects_match_separate(device):
         assert metrics.object_errors(m, gt, est[m.name].parts)["object"]["add"] < 0.03
 
 
+def test_coarse_looks_score_at_their_caps_and_localise(device, monkeypatch):
+    """With init_coarse_rays and object_flip_coarse_rays the initial draw and the flips' candidates are
+    scored at their caps, every other unary (the iterations', the flips' rescoring and refinement) at
+    max_rays; MP+RGB-D with both still localises a two-part tool in a clean frame to ADD < 2 cm."""
+    caps = []
+    unary = Solver._unary
+
+    def recording(self, poses, log_unary_out, stats_out, config=None):
+        caps.append((poses.shape[1], (config or self.config).max_rays))
+        unary(self, poses, log_unary_out, stats_out, config)
+
+    monkeypatch.setattr(Solver, "_unary", recording)
+    model, frame, gt, _ = make_frame("longnose_pliers", seed=7, device=device)
+    cfg = dataclasses.replace(
+        CONFIG, n_particles=200, n_iterations=60, max_rays=24, init_coarse_rays=8, object_flip_coarse_rays=12
+    )
+    solver = Solver([model], frame, cfg, device)
+    b = solver.flip_buffers
+    assert caps == [(cfg.init_oversample * solver.n_cap, 8)]
+    est = solver.run()[model.name]
+    first_look = {b.exact_pose.shape[1], b.jit_pose.shape[1]}
+    for n, cap in caps[1:]:
+        assert cap == (12 if n in first_look else 24), (n, cap)
+    assert sum(cap == 12 for _, cap in caps) == 2 * (cfg.n_iterations // cfg.object_flip_every)
+    err = metrics.object_errors(model, gt, est.parts)
+    assert err["object"]["add"] < 0.02, err
+
+
 @pytest.mark.skipif(not wp.is_cuda_available(), reason="CUDA graph capture needs a GPU")
 def test_cuda_graph_matches_eager():
     """On CUDA the replays of the captured graphs (the iteration's and, every object_flip_every iterations,

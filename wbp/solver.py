@@ -258,7 +258,8 @@ class Solver:
         stats = wp.zeros((P, n_init), dtype=wp.vec4, device=dev)
         provenance = AugmentBuffers.allocate(P, n_init, dev)
         init_particles(poses, self.seed, pixels, self.joints, fallback, 0.05, provenance, dev, axis)
-        self._unary(poses, log_unary, stats)
+        coarse = cfg.init_coarse_rays
+        self._unary(poses, log_unary, stats, dataclasses.replace(cfg, max_rays=coarse) if coarse > 0 else cfg)
         res = ResampleBuffers.allocate(P, n_init, self.n_cap, dev)
         resample(poses, log_unary, self.seed, res, self.poses, dev)
 

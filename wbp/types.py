@@ -194,6 +194,10 @@ class Config:
     resampling (1 = the paper's initialisation)."""
     init_max: int = 30_000
     """Cap on the initial draw per part with init_oversample (large N needs no oversampling)."""
+    init_coarse_rays: int = 0
+    """Ray cap S of the unary that scores the oversampled initial draw (0: max_rays). The draw is scored
+    once per frame and only weights its resampling, so a coarse look (16 against 32 costs about a third)
+    shortens the set-up."""
     init_axis_frac: float = 0.8
     """Share of the initial proposals of a part that lay its long axis along the observed one: where the
     part's surface points and its heat pixels back-projected with their depth both have a long principal
@@ -215,6 +219,8 @@ class Config:
         for name in ("object_flip_jitter", "object_flip_refine_samples"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.init_coarse_rays < 0:
+            raise ConfigError(f"init_coarse_rays must be >= 0 (0: max_rays), got {self.init_coarse_rays}")
         if self.object_flip_coarse_rays < 0:
             coarse = self.object_flip_coarse_rays
             raise ConfigError(f"object_flip_coarse_rays must be >= 0 (0: no coarse look), got {coarse}")
