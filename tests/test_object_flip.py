@@ -132,6 +132,20 @@ def launch_jitter(buf, best, centers, jitter, seed, device, roll=0.0, sigma_pos=
     return pq_to_matrix(buf.jit_pose.numpy().astype(np.float64))
 
 
+def choice_outputs(buf) -> list:
+    """The outputs of the choosing kernels: both tracks, the base and the decision."""
+    return [
+        buf.turn,
+        buf.turn_score,
+        buf.stay,
+        buf.stay_score,
+        buf.flip_base,
+        buf.flip,
+        buf.flip_on,
+        buf.flip_gain,
+    ]
+
+
 def launch_choose(buf, lu_exact, lu_jit, best, centers, margin, settle, jitter, roll, seed, device):
     """Run flip_choose on the log unaries of the exact turns and of the jittered copies (``buf.top_turn``'s);
     results land in ``buf``."""
@@ -155,16 +169,7 @@ def launch_choose(buf, lu_exact, lu_jit, best, centers, margin, settle, jitter, 
             0.01,
             0.15,
         ],
-        outputs=[
-            buf.turn,
-            buf.turn_score,
-            buf.stay,
-            buf.stay_score,
-            buf.flip_base,
-            buf.flip,
-            buf.flip_on,
-            buf.flip_gain,
-        ],
+        outputs=choice_outputs(buf),
         device=device,
     )
 
@@ -592,16 +597,7 @@ def test_rescore_choose_matches_reference(device, rng, settle):
             0.01,
             0.15,
         ],
-        outputs=[
-            buf.turn,
-            buf.turn_score,
-            buf.stay,
-            buf.stay_score,
-            buf.flip_base,
-            buf.flip,
-            buf.flip_on,
-            buf.flip_gain,
-        ],
+        outputs=choice_outputs(buf),
         device=device,
     )
     Xb = pq_to_matrix(best.astype(np.float64))

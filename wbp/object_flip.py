@@ -364,7 +364,9 @@ def object_flip(
             device=device,
         )
     else:
-        _rescore(best_pose, part_center, unary, margin, settle, b, layout, jit, device)
+        _rescore(
+            best_pose, part_center, unary, margin, settle, b, layout, jit, [*tracks, b.flip_base, *decision]
+        )
     for r in range(refine_rounds):
         scale = 0.5**r
         args = [seed, int(r), float(sigma_pos * scale), float(sigma_rot * scale)]
@@ -411,10 +413,12 @@ def _rescore(
     b: ObjectFlipBuffers,
     layout: list[wp.array],
     jit: list,
-    device: str,
+    choice: list[wp.array],
 ) -> None:
     """After a coarse first look: pick each object's best turn candidates, score them and the stay track at
-    the full ray cap, choose (``object_flip`` runs the refinement after)."""
+    the full ray cap, choose into ``choice`` (the tracks, the base and the decision; ``object_flip`` runs
+    the refinement after)."""
+    device = b.flip.device
     wp.launch(
         flip_k.flip_rescore_pick,
         dim=b.rescore_turn.shape[0],
@@ -453,6 +457,6 @@ def _rescore(
             int(settle),
             *jit,
         ],
-        outputs=[b.turn, b.turn_score, b.stay, b.stay_score, b.flip_base, b.flip, b.flip_on, b.flip_gain],
+        outputs=choice,
         device=device,
     )

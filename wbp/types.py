@@ -141,11 +141,13 @@ class Config:
     best get jittered copies, else every turn does. 4 makes a flip call 2.2-2.5x cheaper on the CPU but
     lost 4 of 196 instances of the full CPU benchmark (pass rate 0.969 -> 0.944): the turns that rescue a
     tool often score poorly until jittered (benchmarks/NOTES.md)."""
-    object_flip_coarse_rays: int = 0
+    object_flip_coarse_rays: int = 16
     """Ray cap S of a coarse first look at the object flips' candidates (0: none, they are scored at
     max_rays): with S > 0 every candidate is scored at S, then the estimate and its copies and each object's
     object_flip_rescore best turn candidates are scored again at max_rays, and the choice and refinement
-    use those scores. At 16 the candidates cost about a third (benchmarks/NOTES.md)."""
+    use those scores. At 16 the candidates cost 2.4x less on the CPU, and on the full CPU benchmark 194 of
+    196 MP+RGB-D results were bitwise those of one look at max_rays (the winner is nearly always among the
+    coarse look's best 8; benchmarks/NOTES.md)."""
     object_flip_rescore: int = 8
     """Turn candidates per object rescored at max_rays after the coarse look (object_flip_coarse_rays)."""
     object_flip_jitter_pos: float = 0.01
