@@ -196,10 +196,11 @@ class Config:
     resampling (1 = the paper's initialisation)."""
     init_max: int = 30_000
     """Cap on the initial draw per part with init_oversample (large N needs no oversampling)."""
-    init_coarse_rays: int = 0
+    init_coarse_rays: int = 16
     """Ray cap S of the unary that scores the oversampled initial draw (0: max_rays). The draw is scored
-    once per frame and only weights its resampling, so a coarse look (16 against 32 costs about a third)
-    shortens the set-up."""
+    once per frame and only weights its resampling: at 16 against 32 the set-up is 2.5x shorter on the CPU
+    (eight-tool scene 4.4 -> 1.7 s), and MP+RGB-D on the full CPU benchmark moved within noise (1.04 -> 0.96
+    cm, -0.08 +- 0.07 paired; benchmarks/ACCURACY.md)."""
     init_axis_frac: float = 0.8
     """Share of the initial proposals of a part that lay its long axis along the observed one: where the
     part's surface points and its heat pixels back-projected with their depth both have a long principal
