@@ -104,6 +104,12 @@ def test_coarse_looks_score_at_their_caps_and_localise(device, monkeypatch):
     assert sum(cap == 12 for _, cap in caps) == 2 * (cfg.n_iterations // cfg.object_flip_every)
     err = metrics.object_errors(model, gt, est.parts)
     assert err["object"]["add"] < 0.02, err
+    # a cap at or above max_rays is no coarser: one look, at max_rays
+    caps.clear()
+    same = Solver(
+        [model], frame, dataclasses.replace(cfg, init_coarse_rays=24, object_flip_coarse_rays=32), device
+    )
+    assert caps == [(cfg.init_oversample * same.n_cap, 24)] and same.flip_buffers.n_rescore == 0
 
 
 @pytest.mark.skipif(not wp.is_cuda_available(), reason="CUDA graph capture needs a GPU")

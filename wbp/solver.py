@@ -79,6 +79,14 @@ class Snapshot:
     """Effective sample size of the last reweight, shape (n_parts,)."""
 
 
+def coarse_cap(rays: int, config: Config) -> int:
+    """The ray cap of a coarse look (``Config.init_coarse_rays``, ``Config.object_flip_coarse_rays``), or 0
+    where there is none: a cap at or above ``config.max_rays`` (when that caps at all) is no coarser."""
+    if rays <= 0 or (0 < config.max_rays <= rays):
+        return 0
+    return int(rays)
+
+
 class Solver:
     """NBP over the part poses of every object of one frame.
 
@@ -182,7 +190,7 @@ class Solver:
         self.joint_log_psi = wp.zeros(max(1, self.joints.n_joints), dtype=float, device=dev)
         self.joint_q = wp.zeros(max(1, self.joints.n_joints), dtype=float, device=dev)
         self.flip_buffers = None
-        self._coarse_config = dataclasses.replace(cfg, max_rays=cfg.object_flip_coarse_rays)
+        self._coarse_config = dataclasses.replace(cfg, max_rays=coarse_cap(cfg.object_flip_coarse_rays, cfg))
         self.flip_iteration: int | None = None
         """Iterations completed when the object flips last ran (None before the first)."""
         if cfg.use_messages and cfg.object_flip_every > 0:
@@ -196,7 +204,7 @@ class Solver:
                     self.models, self.warp_meshes, cfg.object_flip_roll, cfg.object_flip_roll_symmetry, dev
                 ),
                 cfg.object_flip_top,
-                cfg.object_flip_rescore if cfg.object_flip_coarse_rays > 0 else 0,
+                cfg.object_flip_rescore if coarse_cap(cfg.object_flip_coarse_rays, cfg) > 0 else 0,
             )
 
         # Initialisation (paper): positions from high-heat pixels at their depth, orientations uniform; a part
@@ -258,7 +266,7 @@ class Solver:
         stats = wp.zeros((P, n_init), dtype=wp.vec4, device=dev)
         provenance = AugmentBuffers.allocate(P, n_init, dev)
         init_particles(poses, self.seed, pixels, self.joints, fallback, 0.05, provenance, dev, axis)
-        coarse = cfg.init_coarse_rays
+        coarse = coarse_cap(cfg.init_coarse_rays, cfg)
         self._unary(poses, log_unary, stats, dataclasses.replace(cfg, max_rays=coarse) if coarse > 0 else cfg)
         res = ResampleBuffers.allocate(P, n_init, self.n_cap, dev)
         resample(poses, log_unary, self.seed, res, self.poses, dev)

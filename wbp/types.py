@@ -145,9 +145,9 @@ class Config:
     """Ray cap S of a coarse first look at the object flips' candidates (0: none, they are scored at
     max_rays): with S > 0 every candidate is scored at S, then the estimate and its copies and each object's
     object_flip_rescore best turn candidates are scored again at max_rays, and the choice and refinement
-    use those scores. At 16 the candidates cost 2.4x less on the CPU, and on the full CPU benchmark 194 of
-    196 MP+RGB-D results were bitwise those of one look at max_rays (the winner is nearly always among the
-    coarse look's best 8; benchmarks/NOTES.md)."""
+    use those scores (a cap at or above max_rays is no coarser: one look). At 16 the candidates cost 2.4x
+    less on the CPU, and on the full CPU benchmark 194 of 196 MP+RGB-D results were bitwise those of one
+    look at max_rays (the winner is nearly always among the coarse look's best 8; benchmarks/NOTES.md)."""
     object_flip_rescore: int = 8
     """Turn candidates per object rescored at max_rays after the coarse look (object_flip_coarse_rays)."""
     object_flip_jitter_pos: float = 0.01
@@ -197,10 +197,10 @@ class Config:
     init_max: int = 30_000
     """Cap on the initial draw per part with init_oversample (large N needs no oversampling)."""
     init_coarse_rays: int = 16
-    """Ray cap S of the unary that scores the oversampled initial draw (0: max_rays). The draw is scored
-    once per frame and only weights its resampling: at 16 against 32 the set-up is 2.5x shorter on the CPU
-    (eight-tool scene 4.4 -> 1.7 s), and MP+RGB-D on the full CPU benchmark moved within noise (1.04 -> 0.96
-    cm, -0.08 +- 0.07 paired; benchmarks/ACCURACY.md)."""
+    """Ray cap S of the unary that scores the oversampled initial draw (0, or S >= max_rays: max_rays). The
+    draw is scored once per frame and only weights its resampling: at 16 against 32 the set-up is 2.5x
+    shorter on the CPU (eight-tool scene 4.4 -> 1.7 s), and MP+RGB-D on the full CPU benchmark moved within
+    noise (1.04 -> 0.96 cm, -0.08 +- 0.07 paired; benchmarks/ACCURACY.md)."""
     init_axis_frac: float = 0.8
     """Share of the initial proposals of a part that lay its long axis along the observed one: where the
     part's surface points and its heat pixels back-projected with their depth both have a long principal
