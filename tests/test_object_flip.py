@@ -862,7 +862,8 @@ def test_roll_turn_brings_rolled_pliers_back(device):
 
 
 def test_flips_run_on_schedule_and_off_for_parts_pf(device):
-    """Flips follow every object_flip_every-th iteration; with 0, or without messages, none are allocated."""
+    """Flips follow every object_flip_every-th iteration; with 0, or without messages, none are allocated and
+    asking for them is an error."""
     model, frame, _, _ = make_frame("hammer", seed=3, device=device)
     cfg = dataclasses.replace(CONFIG, n_iterations=4, object_flip_every=2)
     s = Solver([model], frame, cfg, device)
@@ -872,7 +873,10 @@ def test_flips_run_on_schedule_and_off_for_parts_pf(device):
     flip = s.last_flip()
     assert flip["iteration"] == 2 and flip["gain"].shape == (1,) and flip["taken"].dtype == bool
     assert Solver([model], frame, dataclasses.replace(cfg, object_flip_every=0), device).flip_buffers is None
-    assert Solver([model], frame, dataclasses.replace(cfg, use_messages=False), device).flip_buffers is None
+    pf = Solver([model], frame, dataclasses.replace(cfg, use_messages=False), device)
+    assert pf.flip_buffers is None
+    with pytest.raises(RuntimeError, match="no object flips"):
+        pf.object_flips()
 
 
 @pytest.mark.parametrize("settle", [False, True])

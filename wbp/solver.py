@@ -190,7 +190,9 @@ class Solver:
         self.joint_log_psi = wp.zeros(max(1, self.joints.n_joints), dtype=float, device=dev)
         self.joint_q = wp.zeros(max(1, self.joints.n_joints), dtype=float, device=dev)
         self.flip_buffers = None
-        self._coarse_config = dataclasses.replace(cfg, max_rays=coarse_cap(cfg.object_flip_coarse_rays, cfg))
+        flip_cap = coarse_cap(cfg.object_flip_coarse_rays, cfg)
+        self._coarse_config = dataclasses.replace(cfg, max_rays=flip_cap) if flip_cap > 0 else None
+        """The settings of the object flips' coarse first look (None: none)."""
         self.flip_iteration: int | None = None
         """Iterations completed when the object flips last ran (None before the first)."""
         if cfg.use_messages and cfg.object_flip_every > 0:
@@ -204,7 +206,7 @@ class Solver:
                     self.models, self.warp_meshes, cfg.object_flip_roll, cfg.object_flip_roll_symmetry, dev
                 ),
                 cfg.object_flip_top,
-                cfg.object_flip_rescore if coarse_cap(cfg.object_flip_coarse_rays, cfg) > 0 else 0,
+                cfg.object_flip_rescore if flip_cap > 0 else 0,
             )
 
         # Initialisation (paper): positions from high-heat pixels at their depth, orientations uniform; a part
@@ -391,7 +393,7 @@ class Solver:
             self.device,
             cfg.object_flip_refine,
             cfg.object_flip_settle,
-            self._coarse_unary if self.flip_buffers.n_rescore > 0 else None,
+            None if self._coarse_config is None else self._coarse_unary,
         )
 
     def _stages(self) -> dict[str, Callable[[], None]]:
@@ -427,7 +429,13 @@ class Solver:
     def object_flips(self) -> None:
         """The object flips that follow the last iteration run, asynchronous on the device: on CUDA with
         ``use_graph`` their launches are captured as a second CUDA graph at the first call and replayed
-        after (they read every input, the device seed included, on the device), else launched eagerly."""
+        after (they read every input, the device seed included, on the device), else launched eagerly.
+
+        Raises:
+            RuntimeError: The solver runs no object flips (``Config.object_flip_every`` 0, or no messages).
+        """
+        if self.flip_buffers is None:
+            raise RuntimeError("this solver runs no object flips (object_flip_every = 0 or no messages)")
         if not self.use_graph:
             self._object_flip()
             return
