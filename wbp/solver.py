@@ -414,11 +414,7 @@ class Solver:
         object flips where they are due (``object_flips``)."""
         if self.use_graph:
             if self._graph is None:
-                t0 = time.perf_counter()
-                with wp.ScopedCapture(device=self.device) as capture:
-                    self._launch_step()
-                self._graph = capture.graph
-                self.capture_s = time.perf_counter() - t0
+                self._graph, self.capture_s = self._capture(self._launch_step)
             wp.capture_launch(self._graph)
         else:
             self._launch_step()
@@ -441,12 +437,15 @@ class Solver:
             return
         self.flip_iteration = self.iteration
         if self._flip_graph is None:
-            t0 = time.perf_counter()
-            with wp.ScopedCapture(device=self.device) as capture:
-                self._object_flip()
-            self._flip_graph = capture.graph
-            self.flip_capture_s = time.perf_counter() - t0
+            self._flip_graph, self.flip_capture_s = self._capture(self._object_flip)
         wp.capture_launch(self._flip_graph)
+
+    def _capture(self, launches: Callable[[], None]) -> tuple[wp.Graph, float]:
+        """The CUDA graph of ``launches`` (captured, not run) and the seconds its capture took."""
+        t0 = time.perf_counter()
+        with wp.ScopedCapture(device=self.device) as capture:
+            launches()
+        return capture.graph, time.perf_counter() - t0
 
     def step_profiled(self) -> dict[str, float]:
         """One iteration run stage by stage with device timing; returns milliseconds per stage and in total.
