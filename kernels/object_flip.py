@@ -354,6 +354,29 @@ def decide(
 
 
 @wp.func
+def keep_best(
+    j: int,
+    v: float,
+    jitter: int,
+    best_stay: float,
+    arg_stay: int,
+    best_turn: float,
+    arg_turn: int,
+):
+    """The tracks' bests after candidate j scored v: j < ``jitter`` is a copy of the estimate (the stay
+    track), the rest turns; a track keeps its first best on ties. Returns (best_stay, arg_stay, best_turn,
+    arg_turn)."""
+    if j < jitter:
+        if v > best_stay:
+            best_stay = v
+            arg_stay = j
+    elif v > best_turn:
+        best_turn = v
+        arg_turn = j
+    return best_stay, arg_stay, best_turn, arg_turn
+
+
+@wp.func
 def choose_tracks(
     o: int,
     start: int,
@@ -460,13 +483,9 @@ def flip_choose(
         if j < 0:
             continue
         v = object_log_unary(jit_log_unary, start, n, c)
-        if j < jitter:
-            if v > best_stay:
-                best_stay = v
-                arg_stay = j
-        elif v > best_turn:
-            best_turn = v
-            arg_turn = j
+        best_stay, arg_stay, best_turn, arg_turn = keep_best(
+            j, v, jitter, best_stay, arg_stay, best_turn, arg_turn
+        )
     choose_tracks(
         o,
         start,
@@ -636,13 +655,9 @@ def flip_rescore_choose(
         if j < 0:
             continue
         v = object_log_unary(rescore_log_unary, start, n, c)
-        if j < jitter:
-            if v > best_stay:
-                best_stay = v
-                arg_stay = j
-        elif v > best_turn:
-            best_turn = v
-            arg_turn = j
+        best_stay, arg_stay, best_turn, arg_turn = keep_best(
+            j, v, jitter, best_stay, arg_stay, best_turn, arg_turn
+        )
     choose_tracks(
         o,
         start,
