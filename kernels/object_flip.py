@@ -357,23 +357,22 @@ def decide(
 def keep_best(
     j: int,
     v: float,
-    jitter: int,
-    best_stay: float,
-    arg_stay: int,
-    best_turn: float,
-    arg_turn: int,
+    split: int,
+    best_a: float,
+    arg_a: int,
+    best_b: float,
+    arg_b: int,
 ):
-    """The tracks' bests after candidate j scored v: j < ``jitter`` is a copy of the estimate (the stay
-    track), the rest turns; a track keeps its first best on ties. Returns (best_stay, arg_stay, best_turn,
-    arg_turn)."""
-    if j < jitter:
-        if v > best_stay:
-            best_stay = v
-            arg_stay = j
-    elif v > best_turn:
-        best_turn = v
-        arg_turn = j
-    return best_stay, arg_stay, best_turn, arg_turn
+    """Two tracks' bests after candidate j scored v: candidates below ``split`` belong to track a, the rest
+    to track b; a track keeps its first best on ties. Returns (best_a, arg_a, best_b, arg_b)."""
+    if j < split:
+        if v > best_a:
+            best_a = v
+            arg_a = j
+    elif v > best_b:
+        best_b = v
+        arg_b = j
+    return best_a, arg_a, best_b, arg_b
 
 
 @wp.func
@@ -761,15 +760,11 @@ def refine_choose(
     best_stay = stay_score[o]
     arg_turn = int(-1)
     arg_stay = int(-1)
-    for m in range(2 * M):
+    for m in range(2 * M):  # the turn track's samples first
         s = object_log_unary(ref_log_unary, start, n, m)
-        if m < M:
-            if s > best_turn:
-                best_turn = s
-                arg_turn = m
-        elif s > best_stay:
-            best_stay = s
-            arg_stay = m
+        best_turn, arg_turn, best_stay, arg_stay = keep_best(
+            m, s, M, best_turn, arg_turn, best_stay, arg_stay
+        )
     if arg_turn >= 0:
         turn[o] = refine_motion(turn[o], c, s0, o, arg_turn, sigma_pos, sigma_rot)
         turn_score[o] = best_turn

@@ -569,7 +569,7 @@ def test_rescore_choose_matches_reference(device, rng, settle):
     lu_r = rng.normal(scale=0.1, size=(P, jitter + picks.shape[1])).astype(np.float32)
     lu_r[0, 0] += 10.0  # object 0: the estimate beats everything
     lu_r[1:4, jitter + 2] += 2.0  # object 1: its third pick wins by far
-    lu_r[4:6, 1] += 2.0  # object 2: a copy of the estimate wins
+    lu_r[4:6, jitter - 1] += 2.0  # object 2: a copy of the estimate wins (the last)
     wp.launch(
         flip_k.flip_rescore_pose,
         dim=buf.rescore_pose.shape,
@@ -925,10 +925,12 @@ def test_refinement_keeps_a_better_sample_only(device, rng, settle):
             motions[o, m] = ms[0]
         start += count
     lu = np.full((P, 2 * M), -10.0, np.float32)
-    lu[0:2, 3] = -0.5  # object 0: turn sample 3 scores -1 > -4: taken, and beats the stay by 2 > margin
+    lu[0:2, 3] = -0.5  # object 0: turn sample 3 scores -1 > -4: taken, and beats the stay by 1.8 > margin
+    lu[0:2, M] = -1.4  # after the stay took its first sample (-2.8 > -3)
     lu[2:5, :M] = -2.0  # object 1: turn samples -6 < -2.5 keep the turn; stay sample M + 4 scores
     lu[2:5, M + 4] = -0.8  # -2.4 > -3 and beats the turn by 0.1: no turn, the stay settles
-    lu[5, M + 1] = -1.0  # object 2: the stay improves to -1, the turn stays at -4
+    lu[5, M + 1] = -1.0  # object 2: the stay improves to -1, the turn to -3.5 by its last sample
+    lu[5, M - 1] = -3.5
     margin = 1.0
     wp.launch(
         flip_k.refine_choose,
@@ -952,14 +954,14 @@ def test_refinement_keeps_a_better_sample_only(device, rng, settle):
     got_turn = pq_to_matrix(buf.turn.numpy().astype(np.float64))
     got_stay = pq_to_matrix(buf.stay.numpy().astype(np.float64))
     assert_same_pose(got_turn[0], motions[0, 3])
-    assert_same_pose(got_stay[0], T[1][0])
+    assert_same_pose(got_stay[0], motions[0, M])
     assert_same_pose(got_turn[1], T[0][1])
     assert_same_pose(got_stay[1], motions[1, M + 4])
-    assert_same_pose(got_turn[2], T[0][2])
+    assert_same_pose(got_turn[2], motions[2, M - 1])
     assert_same_pose(got_stay[2], motions[2, M + 1])
-    np.testing.assert_allclose(buf.turn_score.numpy(), [-1.0, -2.5, -4.0], atol=1e-5)
-    np.testing.assert_allclose(buf.stay_score.numpy(), [-3.0, -2.4, -1.0], atol=1e-5)
-    np.testing.assert_allclose(buf.flip_gain.numpy(), [2.0, -0.1, -3.0], atol=1e-5)
+    np.testing.assert_allclose(buf.turn_score.numpy(), [-1.0, -2.5, -3.5], atol=1e-5)
+    np.testing.assert_allclose(buf.stay_score.numpy(), [-2.8, -2.4, -1.0], atol=1e-5)
+    np.testing.assert_allclose(buf.flip_gain.numpy(), [1.8, -0.1, -2.5], atol=1e-5)
     assert buf.flip_on.numpy().tolist() == ([1, 2, 2] if settle else [1, 0, 0])
     flip = pq_to_matrix(buf.flip.numpy().astype(np.float64))
     assert_same_pose(flip[0], motions[0, 3])
