@@ -103,8 +103,9 @@ def test_cli_smoke_eval(tmp_path):
 
 def test_merge_of_runs_apart_equals_one_run(tmp_path, capsys):
     """`wbp eval --merge`: methods run apart, and scenes run apart with one run cut short (it left only its
-    results.partial.jsonl), give the tables of one run of everything (the same JSON, settings included);
-    overlapping rows and other settings are refused with one line and exit code 2."""
+    results.partial.jsonl) and a `--config` that sets a default, give the tables of one run of everything
+    (the same JSON, settings included); overlapping rows, other settings and other solver configurations are
+    refused with one line and exit code 2."""
     common = ["--particles", "20", "--iterations", "3", "--width", "160", "--height", "120"]
     common += ["--cache", str(tmp_path / "c"), "--icp-points", "150", "--icp-iterations", "10"]
     common += ["--device", "cpu", "--quiet"]
@@ -116,7 +117,8 @@ def test_merge_of_runs_apart_equals_one_run(tmp_path, capsys):
     whole = run("whole", "--scenes", "2", "--methods", "DRN+ICP,Parts-PF")
     icp = run("icp", "--scenes", "2", "--methods", "DRN+ICP")
     first = run("pf0", "--uncluttered", "1", "--cluttered", "0", "--methods", "Parts-PF")
-    cut = run("pf1", "--uncluttered", "0", "--cluttered", "1", "--methods", "Parts-PF")
+    roll = f"object_flip_roll={Config.object_flip_roll}"  # the default, spelled out: the same solver
+    cut = run("pf1", "--uncluttered", "0", "--cluttered", "1", "--methods", "Parts-PF", "--config", roll)
     (cut / "results.jsonl").rename(cut / "results.partial.jsonl")  # as a run cut short leaves it
     for f in ("table1.json", "table1.md", "table2.json", "table2.md"):
         (cut / f).unlink()
@@ -128,7 +130,10 @@ def test_merge_of_runs_apart_equals_one_run(tmp_path, capsys):
         a, b = (json.loads((d / f).read_text()) for d in (whole, merged))
         assert a == b, f
     cpu = device_name("cpu")
-    assert f"pf1 (partial, {cpu}): scenes per method: Parts-PF 1" in (merged / "table1.md").read_text()
+    assert (
+        f"pf1 (partial, {cpu}): scenes per method: Parts-PF 1; --config {roll}\n"
+        in (merged / "table1.md").read_text()
+    )
     assert timeless(read_rows(merged)) == timeless(read_rows(whole))
 
     assert main(["eval", "--merge", str(whole), str(icp), "--out", str(tmp_path / "x")]) == 2
@@ -140,20 +145,48 @@ def test_merge_of_runs_apart_equals_one_run(tmp_path, capsys):
         == 0
     )
     assert main(["eval", "--merge", str(first), str(other), "--out", str(tmp_path / "y")]) == 2
-    assert "other settings (seed: 0 vs 1)" in capsys.readouterr().err
-    # the same settings under other solver defaults (other code): refused
+    assert (
+        "other settings (seed: 0 vs 1, solver seed: 0 vs 1 (all solver methods))" in capsys.readouterr().err
+    )
+    # the same settings, another solver (other code, or a --config): refused
     run_file = first / "run.json"
     made = json.loads(run_file.read_text())
     assert made["solver_defaults"] == json.loads(json.dumps(dataclasses.asdict(Config())))
+    assert made["solver_configs"]["Parts-PF"]["use_messages"] is False
+    assert made["solver_configs"]["MP+RGB-D"]["n_particles"] == 20
+    solvers = json.loads(json.dumps(made["solver_configs"]))
+    for config in made["solver_configs"].values():
+        config["object_flip_roll"] = 0.25
+    run_file.write_text(json.dumps(made))
+    assert main(["eval", "--merge", str(first), str(cut), "--out", str(tmp_path / "z")]) == 2
+    expected = f"solver object_flip_roll: 0.25 vs {Config.object_flip_roll!r} (all solver methods)"
+    assert expected in capsys.readouterr().err
+    # other defaults but the same solvers: merged; without the solvers on record, the defaults must agree
+    made["solver_configs"] = solvers
+    made["solver_defaults"]["n_particles"] = 7  # every method sets its own
+    run_file.write_text(json.dumps(made))
+    assert main(["eval", "--merge", str(first), str(cut), "--out", str(tmp_path / "z")]) == 0
+    made_z = json.loads((tmp_path / "z" / "run.json").read_text())
+    assert "solver_defaults" not in made_z and made_z["solver_configs"] == solvers  # the defaults differ
+    del made["solver_configs"]
     made["solver_defaults"]["object_flip_roll"] = 0.25
     run_file.write_text(json.dumps(made))
     assert main(["eval", "--merge", str(first), str(cut), "--out", str(tmp_path / "z")]) == 2
     assert f"solver default object_flip_roll: 0.25 vs {Config.object_flip_roll!r}" in capsys.readouterr().err
+    # a literal --config on one side without the solvers on record: refused too
+    made["solver_defaults"] = json.loads(json.dumps(dataclasses.asdict(Config())))
+    run_file.write_text(json.dumps(made))
+    assert main(["eval", "--merge", str(first), str(cut), "--out", str(tmp_path / "z")]) == 2
+    assert f"config: [] vs ['{roll}']" in capsys.readouterr().err
     del made["solver_defaults"]  # as a run made before they were recorded: merged, and the tables say so
+    made["settings"]["config"] = [roll]
     run_file.write_text(json.dumps(made))
     assert main(["eval", "--merge", str(cut), str(first), "--out", str(tmp_path / "z")]) == 0
     assert "pf0 (complete, " in (tmp_path / "z" / "table1.md").read_text()
-    assert "Parts-PF 1; solver defaults not on record" in (tmp_path / "z" / "table1.md").read_text()
+    assert (
+        f"Parts-PF 1; --config {roll}; solver defaults not on record"
+        in (tmp_path / "z" / "table1.md").read_text()
+    )
     assert "solver_defaults" not in json.loads((tmp_path / "z" / "run.json").read_text())
 
 
@@ -203,7 +236,16 @@ def test_resume_runs_only_the_scenes_left(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert "cannot resume" in err and "seed: 0 vs 1" in err and len(err.splitlines()) == 1
     made = json.loads((cut / "run.json").read_text())
-    made["solver_defaults"]["n_particles"] = 7  # a run of the same settings under other defaults
+    made["solver_defaults"]["n_particles"] = 7  # other defaults, the same solvers: resumed
+    (cut / "run.json").write_text(json.dumps(made))
+    assert main(["eval", "--out", str(cut), "--resume", *common]) == 0
+    assert "; 2 scenes kept" in capsys.readouterr().out
+    assert main(["eval", "--out", str(cut), "--resume", "--config", "object_flip_roll=0.25", *common]) == 2
+    err = capsys.readouterr().err
+    assert f"solver object_flip_roll: {Config.object_flip_roll!r} vs 0.25 (all solver methods)" in err
+    made = json.loads((cut / "run.json").read_text())
+    made["solver_defaults"]["n_particles"] = 7
+    del made["solver_configs"]  # a run that did not record its solvers: the defaults must agree
     (cut / "run.json").write_text(json.dumps(made))
     assert main(["eval", "--out", str(cut), "--resume", *common]) == 2
     assert "solver default n_particles: 7 vs 300" in capsys.readouterr().err

@@ -77,8 +77,9 @@ BENCH_SEED = 2019
 
 RUN_FILE = "run.json"
 """What ``run_eval`` writes first under its output folder: {"device", "settings", "methods", "excluded":
-{scene: objects left out}, "solver_defaults": the ``Config`` defaults of the code that ran}, so that a run
-cut short still says how it was made (``merge_runs``)."""
+{scene: objects left out}, "solver_defaults": the ``Config`` defaults of the code that ran,
+"solver_configs": {solver method: the ``Config`` it ran with} (``solver_configs``)}, so that a run cut short
+still says how it was made (``merge_runs``)."""
 
 MERGE_FREE = ("scenes", "excluded_instances")
 """Settings that may differ between merged or resumed runs (they are recounted for the merge)."""
@@ -702,6 +703,7 @@ def run_eval(
         "methods": list(methods),
         "excluded": {bs.name: len(bs.excluded) for bs in scenes},
         "solver_defaults": solver_defaults(),
+        "solver_configs": solver_configs(settings),
     }
     partial = out / "results.partial.jsonl"
     kept = _resumable_rows(out, run, scenes) if resume else []
@@ -747,7 +749,7 @@ def _resumable_rows(out: Path, run: dict, scenes: Sequence[BenchScene]) -> list[
     if not (out / RUN_FILE).is_file():
         return []
     prev = json.loads((out / RUN_FILE).read_text())
-    diff = _settings_diff(prev["settings"], run["settings"]) + _defaults_diff(prev, run)
+    diff = _run_diff(prev, run)
     if prev["methods"] != run["methods"]:
         diff.insert(0, f"methods: {prev['methods']} vs {run['methods']}")
     if diff:
@@ -862,6 +864,13 @@ def solver_defaults() -> dict:
     return json.loads(json.dumps(dataclasses.asdict(Config())))
 
 
+def solver_configs(settings: EvalSettings) -> dict[str, dict]:
+    """The ``Config`` of every solver method (``METHODS``, whichever a run evaluates) under ``settings``, as
+    JSON stores them: what ``merge_runs`` and ``--resume`` compare, so that runs that ran the same solvers
+    go together however their ``--config`` overrides and the code's defaults spelled them."""
+    return {m: json.loads(json.dumps(dataclasses.asdict(settings.solver_config(m)))) for m in METHODS}
+
+
 def _dict_diff(a: dict, b: dict, label: str = "") -> list[str]:
     """ "{label}name: a vs b" for every key whose value differs between two dicts (a key missing is None)."""
     return [
@@ -879,19 +888,48 @@ def _defaults_diff(a: dict, b: dict) -> list[str]:
     return _dict_diff(da, db, "solver default ")
 
 
-def _settings_diff(a: dict, b: dict) -> list[str]:
-    """ "name: a vs b" for every setting but ``MERGE_FREE`` that differs (compared as JSON stores them)."""
-    a, b = (json.loads(json.dumps({k: v for k, v in x.items() if k not in MERGE_FREE})) for x in (a, b))
+def _settings_diff(a: dict, b: dict, free: Sequence[str] = MERGE_FREE) -> list[str]:
+    """ "name: a vs b" for every setting but ``free`` that differs (compared as JSON stores them)."""
+    a, b = (json.loads(json.dumps({k: v for k, v in x.items() if k not in free})) for x in (a, b))
     return _dict_diff(a, b)
+
+
+def _configs_diff(a: dict[str, dict], b: dict[str, dict]) -> list[str]:
+    """ "solver name: a vs b (methods)" for every ``Config`` field on which two runs' ``solver_configs``
+    differ, with the methods it differs for ("all solver methods" when every one)."""
+    by_field: dict[str, list[str]] = {}
+    for m in sorted(set(a) | set(b), key=lambda m: METHODS.index(m) if m in METHODS else len(METHODS)):
+        ca, cb = a.get(m) or {}, b.get(m) or {}
+        for k in sorted(set(ca) | set(cb)):
+            if ca.get(k) != cb.get(k):
+                by_field.setdefault(f"solver {k}: {ca.get(k)!r} vs {cb.get(k)!r}", []).append(m)
+    n = len(set(a) | set(b))
+    return [
+        f"{line} ({'all solver methods' if len(ms) == n else ', '.join(ms)})" for line, ms in by_field.items()
+    ]
+
+
+def _run_diff(a: dict, b: dict) -> list[str]:
+    """How two runs (their ``RUN_FILE`` contents) were made otherwise, one item per difference; [] when
+    their rows may go together (``merge_runs``, ``--resume``). Where both recorded their solver methods'
+    configurations, those are compared, not the ``--config`` overrides and defaults that made them (a
+    ``NAME=VALUE`` that a later default equals is the same run); else the settings and the defaults."""
+    if "solver_configs" in a and "solver_configs" in b:
+        return _settings_diff(a["settings"], b["settings"], (*MERGE_FREE, "config")) + _configs_diff(
+            a["solver_configs"], b["solver_configs"]
+        )
+    return _settings_diff(a["settings"], b["settings"]) + _defaults_diff(a, b)
 
 
 def merge_runs(folders: Sequence[str | Path], out_dir: str | Path) -> dict:
     """Tables of several ``run_eval`` outputs together: methods run apart, or scenes run apart (a run cut
     short contributes its ``results.partial.jsonl``, the scenes it finished).
 
-    The runs must share every setting but the scene count (``MERGE_FREE``), and no (method, scene, object)
-    may come twice. Writes the tables, the plot and ``results.jsonl`` of the union under ``out_dir``, with a
-    header line naming each input and how many scenes it gave each of its methods.
+    The runs must share every setting but the scene count (``MERGE_FREE``) and, where they recorded them,
+    their solver methods' configurations (``solver_configs``: ``--config`` overrides that spell the same
+    solver otherwise are no difference), and no (method, scene, object) may come twice. Writes the tables,
+    the plot and ``results.jsonl`` of the union under ``out_dir``, with a header line naming each input, how
+    many scenes it gave each of its methods and its ``--config``.
 
     Args:
         folders: ``wbp eval --out`` folders.
@@ -907,7 +945,7 @@ def merge_runs(folders: Sequence[str | Path], out_dir: str | Path) -> dict:
         raise ValueError("nothing to merge")
     runs = [(Path(f), *_run_of(Path(f))) for f in folders]
     for folder, run, _, _ in runs[1:]:
-        diff = _settings_diff(runs[0][1]["settings"], run["settings"]) + _defaults_diff(runs[0][1], run)
+        diff = _run_diff(runs[0][1], run)
         if diff:
             raise ValueError(f"{runs[0][0]} and {folder} were run with other settings ({', '.join(diff)})")
     base = {k: v for k, v in runs[0][1]["settings"].items() if k not in MERGE_FREE}
@@ -932,7 +970,11 @@ def merge_runs(folders: Sequence[str | Path], out_dir: str | Path) -> dict:
         unknown = (
             "" if "solver_defaults" in run else "; solver defaults not on record (made before they were)"
         )
-        notes.append(f"- {folder} ({state}, {run['device']}): scenes per method: {counts or 'none'}{unknown}")
+        given = run["settings"].get("config") or ()
+        given = f"; --config {' '.join(given)}" if given else ""
+        notes.append(
+            f"- {folder} ({state}, {run['device']}): scenes per method: {counts or 'none'}{given}{unknown}"
+        )
     methods = [m for m in EVAL_METHODS if any(r["method"] == m for r in rows)]
     devices = list(dict.fromkeys(run["device"] for _, run, _, _ in runs))
     scenes = sorted({r["scene"] for r in rows})
@@ -951,9 +993,10 @@ def merge_runs(folders: Sequence[str | Path], out_dir: str | Path) -> dict:
         f.writelines(json.dumps(r) + "\n" for r in rows)
     dev = " + ".join(devices)
     merged = {"device": dev, "settings": sett, "methods": methods, "excluded": excluded}
-    recorded = [run["solver_defaults"] for _, run, _, _ in runs if "solver_defaults" in run]
-    if len(recorded) == len(runs):
-        merged["solver_defaults"] = recorded[0]
+    for key in ("solver_defaults", "solver_configs"):  # kept where every input agrees on them
+        recorded = [run[key] for _, run, _, _ in runs if key in run]
+        if len(recorded) == len(runs) and all(r == recorded[0] for r in recorded):
+            merged[key] = recorded[0]
     (out / RUN_FILE).write_text(json.dumps(merged, indent=1))
     t1, t2 = write_tables(rows, methods, out, dev, sett, ["Merged from:", *notes])
     return {"table1": t1, "table2": t2, "rows": rows, "excluded": n_excluded}
