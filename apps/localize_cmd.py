@@ -103,6 +103,21 @@ class LocalizeJob:
     """``--config NAME=VALUE`` overrides of the solver settings."""
 
 
+def missing_part_heatmaps(scene, models) -> list[str]:
+    """One line per object with heatmaps for some of its parts but not all: the parts without, which count
+    as having no heat (``Solver``); an object with none at all gets the network's (``fill_heatmaps``)."""
+    lines = []
+    for o in scene.objects:
+        given = scene.frame.heatmaps.get(o.name)
+        if not given:
+            continue
+        missing = [p for p in models[o.name].part_names if p not in given]
+        if missing:
+            parts = ", ".join(missing)
+            lines.append(f"heatmaps/{o.name}: no heatmap for part(s) {parts}; they count as having no heat")
+    return lines
+
+
 def localize_job(job: LocalizeJob, device: str) -> dict:
     """Localise one scene folder of a batch on ``device`` and write its estimate.json (worker side).
 
@@ -111,8 +126,8 @@ def localize_job(job: LocalizeJob, device: str) -> dict:
         device: Warp device of this worker.
 
     Returns:
-        ``{"objects", "seconds", "iterations", "rows"}``: object count, solve time [s], iterations and the
-        ``error_rows`` when the scene has ground truth.
+        ``{"objects", "seconds", "iterations", "rows", "notes"}``: object count, solve time [s], iterations,
+        the ``error_rows`` when the scene has ground truth and ``missing_part_heatmaps``.
 
     Raises:
         SceneError: The scene folder is malformed, or it lacks heatmaps that the network cannot give.
@@ -120,6 +135,7 @@ def localize_job(job: LocalizeJob, device: str) -> dict:
     scene = read_scene(job.scene)
     models = load_scene_models(scene)
     validate_scene(scene, models, job.scene)
+    notes = missing_part_heatmaps(scene, models) if job.heatmaps == "auto" else []
     scene = fill_heatmaps(scene, models, job.scene, job.heatmaps, job.seg_weights, device, quiet=True)
     config = _config(job, device)
     out = Path(job.out)
@@ -132,6 +148,7 @@ def localize_job(job: LocalizeJob, device: str) -> dict:
         "seconds": result.seconds,
         "iterations": result.iterations,
         "rows": error_rows(scene, models, result.estimates),
+        "notes": notes,
     }
 
 
@@ -247,6 +264,8 @@ def run_localize_batch(args: argparse.Namespace) -> int:
                 rate = sum(bool(x["pass"]) for x in v["rows"]) / len(v["rows"])
                 add = f", mean ADD {100 * mean:.2f} cm, pass {rate:.2f}"
             print(f"{name}: ok, {v['objects']} objects on {r.device}, {r.seconds:.2f} s{add}")
+            for line in v["notes"]:
+                print(f"  note: {line}")
         else:
             print(f"{name}: FAILED on {r.device}: {r.one_line()}")
     where = f"ray {ray_address}" if ray_address else ", ".join(devices or [])
@@ -273,6 +292,9 @@ def run_localize(args: argparse.Namespace) -> int:
     scene = read_scene(args.scene)
     models = load_scene_models(scene)
     validate_scene(scene, models, args.scene)
+    if args.heatmaps == "auto":
+        for line in missing_part_heatmaps(scene, models):
+            print(f"note: {Path(args.scene) / line}", file=sys.stderr)
     scene = fill_heatmaps(scene, models, args.scene, args.heatmaps, args.seg_weights, device)
     config = _config(args, device)
     out = Path(args.out)

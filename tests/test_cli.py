@@ -94,6 +94,32 @@ def test_bad_scene_one_line_exit_2(scene_dir, tmp_path, capsys, what, edit, mess
     assert message in err
 
 
+def test_localize_notes_parts_without_heatmap(scene_dir, tmp_path, capsys):
+    """An object with heatmaps for some of its parts: `wbp localize` runs, and says on stderr which parts have
+    none (they count as having no heat); a scene with every heatmap gets no note."""
+
+    def drop_one(d):
+        scene = read_scene(d)
+        obj = scene.objects[1].name
+        part = sorted(scene.frame.heatmaps[obj])[0]
+        del scene.frame.heatmaps[obj][part]
+        write_scene(d, scene)
+        (d / "dropped.txt").write_text(f"{obj} {part}")
+
+    bad = _broken(scene_dir, tmp_path, drop_one)
+    obj, part = (bad / "dropped.txt").read_text().split()
+    args = ["--out", str(tmp_path / "o"), "--device", "cpu", "--particles", "20", "--iterations", "1"]
+    capsys.readouterr()
+    assert main(["localize", str(bad), *args]) == 0
+    err = capsys.readouterr().err
+    assert (
+        f"note: {bad / 'heatmaps' / obj}: no heatmap for part(s) {part}; they count as having no heat" in err
+    )
+    assert err.count("note:") == 1
+    assert main(["localize", str(scene_dir), *args]) == 0
+    assert "note:" not in capsys.readouterr().err
+
+
 def test_localize_trace_records_real_solver(scene_dir, tmp_path, capsys):
     """`wbp localize --trace` records the real solver: entities for every part, iterations 0..K-1; the
     summary says what share of the run the trace took, for the four iterations recorded."""
