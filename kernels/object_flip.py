@@ -375,51 +375,53 @@ def keep_best(
     return best_a, arg_a, best_b, arg_b
 
 
-@wp.func
-def choose_tracks(
-    o: int,
-    start: int,
-    n: int,
-    arg_turn: int,
-    best_turn: float,
-    arg_stay: int,
-    best_stay: float,
+@wp.kernel
+def flip_tracks(
+    # Data in:
+    turn_arg: wp.array(dtype=int),
+    turn_score: wp.array(dtype=float),
+    stay_arg: wp.array(dtype=int),
+    stay_score: wp.array(dtype=float),
+    base: wp.array(dtype=float),
     best_pose: wp.array(dtype=wp.transform),
     part_center: wp.array(dtype=wp.vec3),
+    object_start: wp.array(dtype=int),
+    object_count: wp.array(dtype=int),
     margin: float,
     settle: int,
     jitter: int,
     roll: float,
-    seed: int,
+    seed: wp.array(dtype=int),
     sigma_pos: float,
     sigma_rot: float,
+    # Data out:
     turn_out: wp.array(dtype=wp.transform),
-    turn_score_out: wp.array(dtype=float),
     stay_out: wp.array(dtype=wp.transform),
-    stay_score_out: wp.array(dtype=float),
-    base: wp.array(dtype=float),
     flip_out: wp.array(dtype=wp.transform),
     flip_on_out: wp.array(dtype=int),
     flip_gain_out: wp.array(dtype=float),
 ):
-    """Write object o's best turn and best stay (candidates arg_turn, arg_stay, motions rebuilt by
-    ``candidate_motion``) with their scores, then its decision (``decide``)."""
+    """Per object, the motions of the best turn and best stay candidates that ``flip_choose`` or
+    ``flip_rescore_choose`` chose (turn_arg, stay_arg; rebuilt by ``candidate_motion``), then the decision
+    (``decide``). Launch (n_objects,)."""
+    o = wp.tid()
+    start = object_start[o]
+    n = object_count[o]
+    s = seed[0]
     turn_out[o] = candidate_motion(
-        best_pose, part_center, start, n, arg_turn, jitter, roll, seed, o, sigma_pos, sigma_rot
+        best_pose, part_center, start, n, turn_arg[o], jitter, roll, s, o, sigma_pos, sigma_rot
     )
     stay_out[o] = candidate_motion(
-        best_pose, part_center, start, n, arg_stay, jitter, roll, seed, o, sigma_pos, sigma_rot
+        best_pose, part_center, start, n, stay_arg[o], jitter, roll, s, o, sigma_pos, sigma_rot
     )
-    turn_score_out[o] = best_turn
-    stay_score_out[o] = best_stay
     decide(
         o,
         margin,
         settle,
         turn_out,
-        turn_score_out,
+        turn_score,
         stay_out,
-        stay_score_out,
+        stay_score,
         base,
         flip_out,
         flip_on_out,
@@ -433,34 +435,24 @@ def flip_choose(
     exact_log_unary: wp.array2d(dtype=float),
     jit_log_unary: wp.array2d(dtype=float),
     top_turn: wp.array2d(dtype=int),
-    best_pose: wp.array(dtype=wp.transform),
-    part_center: wp.array(dtype=wp.vec3),
     object_start: wp.array(dtype=int),
     object_count: wp.array(dtype=int),
     roll_axes: wp.array(dtype=int),
-    margin: float,
-    settle: int,
     jitter: int,
     roll: float,
-    seed: wp.array(dtype=int),
-    sigma_pos: float,
-    sigma_rot: float,
     # Data out:
-    turn_out: wp.array(dtype=wp.transform),
+    turn_arg_out: wp.array(dtype=int),
     turn_score_out: wp.array(dtype=float),
-    stay_out: wp.array(dtype=wp.transform),
+    stay_arg_out: wp.array(dtype=int),
     stay_score_out: wp.array(dtype=float),
     base_out: wp.array(dtype=float),
-    flip_out: wp.array(dtype=wp.transform),
-    flip_on_out: wp.array(dtype=int),
-    flip_gain_out: wp.array(dtype=float),
 ):
     """Per object, the best candidate (highest summed log unary over its parts; exact columns first, then
     jittered, the first on ties) of the stay track (the estimate and its copies) and of the turns (the
-    exact turns used and the copies of the best K), their scores and the estimate's (``base``), then the
-    decision (``decide``). The pairwise terms are the same for every candidate (one rigid motion for all
-    parts), so they need no comparing. ``jit_log_unary`` has (K + 1) (jitter - 1) columns (none for
-    jitter 1). Launch (n_objects,)."""
+    exact turns used and the copies of the best K): their candidate indices j and scores, and the
+    estimate's score (``base``); ``flip_tracks`` decides. The pairwise terms are the same for every
+    candidate (one rigid motion for all parts), so they need no comparing. ``jit_log_unary`` has (K + 1)
+    (jitter - 1) columns (none for jitter 1). Launch (n_objects,)."""
     o = wp.tid()
     start = object_start[o]
     n = object_count[o]
@@ -485,32 +477,10 @@ def flip_choose(
         best_stay, arg_stay, best_turn, arg_turn = keep_best(
             j, v, jitter, best_stay, arg_stay, best_turn, arg_turn
         )
-    choose_tracks(
-        o,
-        start,
-        n,
-        arg_turn,
-        best_turn,
-        arg_stay,
-        best_stay,
-        best_pose,
-        part_center,
-        margin,
-        settle,
-        jitter,
-        roll,
-        seed[0],
-        sigma_pos,
-        sigma_rot,
-        turn_out,
-        turn_score_out,
-        stay_out,
-        stay_score_out,
-        base_out,
-        flip_out,
-        flip_on_out,
-        flip_gain_out,
-    )
+    turn_arg_out[o] = arg_turn
+    turn_score_out[o] = best_turn
+    stay_arg_out[o] = arg_stay
+    stay_score_out[o] = best_stay
 
 
 @wp.kernel
@@ -616,30 +586,19 @@ def flip_rescore_choose(
     # Data in:
     rescore_log_unary: wp.array2d(dtype=float),
     rescore_turn: wp.array2d(dtype=int),
-    best_pose: wp.array(dtype=wp.transform),
-    part_center: wp.array(dtype=wp.vec3),
     object_start: wp.array(dtype=int),
     object_count: wp.array(dtype=int),
-    margin: float,
-    settle: int,
     jitter: int,
-    roll: float,
-    seed: wp.array(dtype=int),
-    sigma_pos: float,
-    sigma_rot: float,
     # Data out:
-    turn_out: wp.array(dtype=wp.transform),
+    turn_arg_out: wp.array(dtype=int),
     turn_score_out: wp.array(dtype=float),
-    stay_out: wp.array(dtype=wp.transform),
+    stay_arg_out: wp.array(dtype=int),
     stay_score_out: wp.array(dtype=float),
     base_out: wp.array(dtype=float),
-    flip_out: wp.array(dtype=wp.transform),
-    flip_on_out: wp.array(dtype=int),
-    flip_gain_out: wp.array(dtype=float),
 ):
     """``flip_choose`` on the rescored columns (the full ray cap): the best of the stay track (column 0 the
-    estimate, whose score is ``base``) and the best of the picked turn candidates (the first on ties), then
-    the decision (``decide``). Launch (n_objects,)."""
+    estimate, whose score is ``base``) and the best of the picked turn candidates (the first on ties), as
+    candidate indices j and scores; ``flip_tracks`` decides. Launch (n_objects,)."""
     o = wp.tid()
     start = object_start[o]
     n = object_count[o]
@@ -657,32 +616,10 @@ def flip_rescore_choose(
         best_stay, arg_stay, best_turn, arg_turn = keep_best(
             j, v, jitter, best_stay, arg_stay, best_turn, arg_turn
         )
-    choose_tracks(
-        o,
-        start,
-        n,
-        arg_turn,
-        best_turn,
-        arg_stay,
-        best_stay,
-        best_pose,
-        part_center,
-        margin,
-        settle,
-        jitter,
-        roll,
-        seed[0],
-        sigma_pos,
-        sigma_rot,
-        turn_out,
-        turn_score_out,
-        stay_out,
-        stay_score_out,
-        base_out,
-        flip_out,
-        flip_on_out,
-        flip_gain_out,
-    )
+    turn_arg_out[o] = arg_turn
+    turn_score_out[o] = best_turn
+    stay_arg_out[o] = arg_stay
+    stay_score_out[o] = best_stay
 
 
 @wp.func

@@ -133,34 +133,21 @@ def launch_jitter(buf, best, centers, jitter, seed, device, roll=0.0, sigma_pos=
 
 
 def choice_outputs(buf) -> list:
-    """The outputs of the choosing kernels: both tracks, the base and the decision."""
-    return [
-        buf.turn,
-        buf.turn_score,
-        buf.stay,
-        buf.stay_score,
-        buf.flip_base,
-        buf.flip,
-        buf.flip_on,
-        buf.flip_gain,
-    ]
+    """The outputs of the choosing kernels: each track's best candidate and score, and the base."""
+    return [buf.turn_arg, buf.turn_score, buf.stay_arg, buf.stay_score, buf.flip_base]
 
 
-def launch_choose(buf, lu_exact, lu_jit, best, centers, margin, settle, jitter, roll, seed, device):
-    """Run flip_choose on the log unaries of the exact turns and of the jittered copies (``buf.top_turn``'s);
-    results land in ``buf``."""
+def launch_tracks(buf, best, centers, margin, settle, jitter, roll, seed, device):
+    """Run flip_tracks on the choice in ``buf``: the two tracks' motions and the decision land in ``buf``."""
     wp.launch(
-        flip_k.flip_choose,
+        flip_k.flip_tracks,
         dim=buf.flip.shape[0],
         inputs=[
-            wp.array(lu_exact, dtype=float, device=device),
-            wp.array(lu_jit, dtype=float, device=device),
-            buf.top_turn,
+            *choice_outputs(buf),
             wp.array(best, dtype=wp.transform, device=device),
             wp.array(centers, dtype=wp.vec3, device=device),
             buf.object_start,
             buf.object_count,
-            buf.roll_axes,
             float(margin),
             int(settle),
             jitter,
@@ -169,9 +156,31 @@ def launch_choose(buf, lu_exact, lu_jit, best, centers, margin, settle, jitter, 
             0.01,
             0.15,
         ],
+        outputs=[buf.turn, buf.stay, buf.flip, buf.flip_on, buf.flip_gain],
+        device=device,
+    )
+
+
+def launch_choose(buf, lu_exact, lu_jit, best, centers, margin, settle, jitter, roll, seed, device):
+    """Run flip_choose on the log unaries of the exact turns and of the jittered copies (``buf.top_turn``'s),
+    then flip_tracks; results land in ``buf``."""
+    wp.launch(
+        flip_k.flip_choose,
+        dim=buf.flip.shape[0],
+        inputs=[
+            wp.array(lu_exact, dtype=float, device=device),
+            wp.array(lu_jit, dtype=float, device=device),
+            buf.top_turn,
+            buf.object_start,
+            buf.object_count,
+            buf.roll_axes,
+            jitter,
+            float(roll),
+        ],
         outputs=choice_outputs(buf),
         device=device,
     )
+    launch_tracks(buf, best, centers, margin, settle, jitter, roll, seed, device)
 
 
 def is_left_out(t: int, count: int, axes: int) -> bool:
@@ -585,21 +594,14 @@ def test_rescore_choose_matches_reference(device, rng, settle):
         inputs=[
             wp.array(lu_r, dtype=float, device=device),
             buf.rescore_turn,
-            wp.array(best, dtype=wp.transform, device=device),
-            wp.array(centers, dtype=wp.vec3, device=device),
             buf.object_start,
             buf.object_count,
-            margin,
-            int(settle),
             jitter,
-            roll,
-            seed,
-            0.01,
-            0.15,
         ],
         outputs=choice_outputs(buf),
         device=device,
     )
+    launch_tracks(buf, best, centers, margin, settle, jitter, roll, seed, device)
     Xb = pq_to_matrix(best.astype(np.float64))
     on = buf.flip_on.numpy()
     start = 0
@@ -609,6 +611,8 @@ def test_rescore_choose_matches_reference(device, rng, settle):
         turns = [(rows[jitter + r], jitter + r) for r in range(picks.shape[1]) if picks[o, r] >= 0]
         s_stay, c_stay = stay[int(np.argmax([v for v, _ in stay]))]
         s_turn, c_turn = turns[int(np.argmax([v for v, _ in turns]))]
+        assert buf.stay_arg.numpy()[o] == c_stay  # the stay columns are the candidates j < jitter
+        assert buf.turn_arg.numpy()[o] == picks[o, c_turn - jitter]
         np.testing.assert_allclose(buf.flip_base.numpy()[o], rows[0], atol=1e-4)
         np.testing.assert_allclose(buf.stay_score.numpy()[o], s_stay, atol=1e-4)
         np.testing.assert_allclose(buf.turn_score.numpy()[o], s_turn, atol=1e-4)

@@ -146,10 +146,15 @@ class ObjectFlipBuffers:
     """Best turn of each object at the last call, (n_objects,) transform."""
     turn_score: wp.array
     """Its summed log phi, (n_objects,) float32."""
+    turn_arg: wp.array
+    """Its candidate index among the scored columns (``flip_k.candidate_motion``'s j) before the refinement,
+    (n_objects,) int32."""
     stay: wp.array
     """Best motion near the identity (the stay track) of each object at the last call, (n_objects,)."""
     stay_score: wp.array
     """Its summed log phi, (n_objects,) float32."""
+    stay_arg: wp.array
+    """Its candidate index before the refinement, (n_objects,) int32."""
     flip_base: wp.array
     """The estimate's summed log phi at the last call, (n_objects,) float32."""
     flip: wp.array
@@ -241,8 +246,10 @@ class ObjectFlipBuffers:
             jit_stats=wp.zeros((P, n_jit), dtype=wp.vec4, device=device),
             turn=wp.zeros(n_obj, dtype=wp.transform, device=device),
             turn_score=wp.zeros(n_obj, dtype=float, device=device),
+            turn_arg=wp.zeros(n_obj, dtype=int, device=device),
             stay=wp.zeros(n_obj, dtype=wp.transform, device=device),
             stay_score=wp.zeros(n_obj, dtype=float, device=device),
+            stay_arg=wp.zeros(n_obj, dtype=int, device=device),
             flip_base=wp.zeros(n_obj, dtype=float, device=device),
             flip=wp.zeros(n_obj, dtype=wp.transform, device=device),
             flip_on=wp.zeros(n_obj, dtype=int, device=device),
@@ -343,6 +350,7 @@ def object_flip(
             device=device,
         )
         first(b.jit_pose, b.jit_log_unary, b.jit_stats)
+    choice = [b.turn_arg, b.turn_score, b.stay_arg, b.stay_score, b.flip_base]
     if coarse_unary is None:
         wp.launch(
             flip_k.flip_choose,
@@ -351,22 +359,33 @@ def object_flip(
                 b.exact_log_unary,
                 b.jit_log_unary,
                 b.top_turn,
-                best_pose,
-                part_center,
                 b.object_start,
                 b.object_count,
                 b.roll_axes,
-                float(margin),
-                int(settle),
-                *jit,
+                b.jitter,
+                b.roll,
             ],
-            outputs=[*tracks, b.flip_base, *decision],
+            outputs=choice,
             device=device,
         )
     else:
-        _rescore(
-            best_pose, part_center, unary, margin, settle, b, layout, jit, [*tracks, b.flip_base, *decision]
-        )
+        _rescore(best_pose, part_center, unary, b, layout, jit, choice)
+    wp.launch(
+        flip_k.flip_tracks,
+        dim=b.flip.shape[0],
+        inputs=[
+            *choice,
+            best_pose,
+            part_center,
+            b.object_start,
+            b.object_count,
+            float(margin),
+            int(settle),
+            *jit,
+        ],
+        outputs=[b.turn, b.stay, *decision],
+        device=device,
+    )
     for r in range(refine_rounds):
         scale = 0.5**r
         args = [seed, int(r), float(sigma_pos * scale), float(sigma_rot * scale)]
@@ -408,16 +427,14 @@ def _rescore(
     best_pose: wp.array,
     part_center: wp.array,
     unary: Callable[[wp.array2d, wp.array2d, wp.array2d], None],
-    margin: float,
-    settle: bool,
     b: ObjectFlipBuffers,
     layout: list[wp.array],
     jit: list,
     choice: list[wp.array],
 ) -> None:
     """After a coarse first look: pick each object's best turn candidates, score them and the stay track at
-    the full ray cap, choose into ``choice`` (the tracks, the base and the decision; ``object_flip`` runs
-    the refinement after)."""
+    the full ray cap, choose into ``choice`` (each track's best candidate and score, and the base;
+    ``object_flip`` decides and refines after)."""
     device = b.flip.device
     wp.launch(
         flip_k.flip_rescore_pick,
@@ -449,13 +466,9 @@ def _rescore(
         inputs=[
             b.rescore_log_unary,
             b.rescore_turn,
-            best_pose,
-            part_center,
             b.object_start,
             b.object_count,
-            float(margin),
-            int(settle),
-            *jit,
+            b.jitter,
         ],
         outputs=choice,
         device=device,
