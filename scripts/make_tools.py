@@ -30,6 +30,10 @@ import manifold3d as mf
 import numpy as np
 import trimesh
 
+if not hasattr(mf, "FillRule"):  # 4.0 dropped the fill rule of CrossSection and renamed offset's arguments
+    found = ".".join(map(str, mf.version())) if hasattr(mf, "version") else "another"
+    sys.exit(f"scripts/make_tools.py needs manifold3d 3.x (found {found}): pip install 'manifold3d<4'")
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 if str(REPO_ROOT) not in sys.path:
     sys.path.insert(0, str(REPO_ROOT))
