@@ -24,7 +24,8 @@ followed by a random small rigid motion about the moved object's centre (std sig
 ``flip_jitter``), since a wrong mode is rarely an exact turn of the right pose; the estimate and its copies
 are the "stay" track that the best turn must beat. A copy is candidate j = t jitter + m (copy m = 1 ..
 jitter - 1 of turn t; j = t jitter is the exact turn) and its jitter is drawn from the device seed, the
-object and j, so the choosing kernel rebuilds the same motion from j alone. A K > 0 leaves out the copies
+object and j, so ``flip_tracks`` rebuilds the same motion from the chosen j alone (``flip_choose`` or,
+after a coarse look, ``flip_rescore_choose`` chooses it). A K > 0 leaves out the copies
 of the turns that score poorly unjittered, and those are often the turns that rescue a tool
 (benchmarks/NOTES.md, session 10).
 

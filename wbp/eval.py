@@ -970,8 +970,8 @@ def merge_runs(folders: Sequence[str | Path], out_dir: str | Path) -> dict:
         unknown = (
             "" if "solver_defaults" in run else "; solver defaults not on record (made before they were)"
         )
-        given = run["settings"].get("config") or ()
-        given = f"; --config {' '.join(given)}" if given else ""
+        overrides = run["settings"].get("config") or ()
+        given = f"; --config {' '.join(overrides)}" if overrides else ""
         notes.append(
             f"- {folder} ({state}, {run['device']}): scenes per method: {counts or 'none'}{given}{unknown}"
         )
