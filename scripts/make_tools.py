@@ -30,9 +30,9 @@ import manifold3d as mf
 import numpy as np
 import trimesh
 
-if not hasattr(mf, "FillRule"):  # 4.0 dropped the fill rule of CrossSection and renamed offset's arguments
-    found = ".".join(map(str, mf.version())) if hasattr(mf, "version") else "another"
-    sys.exit(f"scripts/make_tools.py needs manifold3d 3.x (found {found}): pip install 'manifold3d<4'")
+_MF3 = hasattr(mf, "FillRule")
+"""manifold3d 3.x: CrossSection takes a fill rule and circular arguments are `circular_segments`; 4.x fills
+by the Positive rule only and calls them `quality`."""
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 if str(REPO_ROOT) not in sys.path:
@@ -81,13 +81,23 @@ def box(x0: float, x1: float, y0: float, y1: float, z0: float, z1: float) -> mf.
 
 def outline(points: list[tuple[float, float]] | np.ndarray) -> mf.CrossSection:
     """A 2D region in the xy plane bounded by a simple polygon (either orientation)."""
-    return mf.CrossSection([np.asarray(points, dtype=np.float64)], mf.FillRule.NonZero)
+    p = np.asarray(points, dtype=np.float64)
+    if _MF3:
+        return mf.CrossSection([p], mf.FillRule.NonZero)
+    # The Positive rule fills a counter-clockwise polygon only: that is NonZero for a simple one.
+    area2 = np.sum(p[:, 0] * np.roll(p[:, 1], -1) - np.roll(p[:, 0], -1) * p[:, 1])
+    return mf.CrossSection([p if area2 > 0.0 else np.ascontiguousarray(p[::-1])])
+
+
+def _segments(n: int) -> dict[str, int]:
+    """Keyword for the segment count of a full circle, by manifold3d's major version."""
+    return {"circular_segments": n} if _MF3 else {"quality": n}
 
 
 def rounded(cs: mf.CrossSection, radius: float, segments: int = 24) -> mf.CrossSection:
     """Round the convex corners of a 2D region (a morphological opening), straight edges kept."""
     rt = mf.JoinType.Round
-    return cs.offset(-radius, rt, circular_segments=segments).offset(radius, rt, circular_segments=segments)
+    return cs.offset(-radius, rt, **_segments(segments)).offset(radius, rt, **_segments(segments))
 
 
 def extrude(cs: mf.CrossSection, z0: float, z1: float) -> mf.Manifold:
@@ -364,7 +374,7 @@ def _pliers_half(s: PliersShape) -> mf.Manifold:
     steel = extrude(steel2d, -t / 2, t / 2)
     # Lap joint: inside the boss (plus clearance) this half keeps only z > 0; the other half, its
     # copy turned over, keeps z < 0, so the halves never interpenetrate at any opening.
-    steel -= mf.Manifold.cylinder(t, s.boss_radius + 0.3, circular_segments=40).translate((0.0, 0.0, -t))
+    steel -= mf.Manifold.cylinder(t, s.boss_radius + 0.3, **_segments(40)).translate((0.0, 0.0, -t))
     xs = [x for x, _, _ in s.neck]
     ys = [y for _, y, _ in s.neck]
     # np.interp needs increasing x; the handle runs towards -x.

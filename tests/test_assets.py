@@ -5,6 +5,7 @@ The URDFs are read with yourdfpy and the meshes with trimesh directly, independe
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -241,9 +242,32 @@ def test_no_interpenetration(tool):
                 assert (parts[a] ^ parts[b]).volume() < 1e-9  # 1 mm^3
 
 
+_NUMBER = re.compile(r"-?\d+(?:\.\d*)?(?:e[-+]?\d+)?")
+
+
+def _same_geometry(fresh: Path, shipped: Path) -> None:
+    """The meshes within 0.05 mm of each other both ways; the URDF's text the same but for its numbers, which
+    agree closely (the mass properties follow the triangulation)."""
+    if fresh.suffix == ".stl":
+        a, b = trimesh.load(fresh), trimesh.load(shipped)
+        for x, y in ((a, b), (b, a)):
+            assert np.abs(trimesh.proximity.signed_distance(y, x.vertices)).max() < 5e-5, fresh
+        assert a.volume == pytest.approx(b.volume, rel=1e-4), fresh
+    else:
+        text_a, text_b = fresh.read_text(), shipped.read_text()
+        assert _NUMBER.sub("#", text_a) == _NUMBER.sub("#", text_b), fresh
+        for line_a, line_b in zip(text_a.splitlines(), text_b.splitlines(), strict=True):
+            na = np.array([float(x) for x in _NUMBER.findall(line_a)])
+            nb = np.array([float(x) for x in _NUMBER.findall(line_b)])
+            # Inertia [kg m^2] is 1e-6..1e-4 here; lengths [m] and masses [kg] agree to 10 um and 10 mg.
+            atol = 1e-9 if "<inertia" in line_a else 1e-5
+            np.testing.assert_allclose(na, nb, rtol=1e-3, atol=atol, err_msg=f"{fresh}: {line_a}")
+
+
 def test_generator_reproduces_assets(tmp_path):
-    """Re-running scripts/make_tools.py gives files byte-identical to the shipped assets."""
-    pytest.importorskip("manifold3d")
+    """Re-running scripts/make_tools.py gives files byte-identical to the shipped assets under manifold3d 3.x,
+    which made them; 4.x triangulates differently, and its files must give the same solids."""
+    mf = pytest.importorskip("manifold3d")
     subprocess.run(
         [sys.executable, str(REPO_ROOT / "scripts" / "make_tools.py"), "--out", str(tmp_path), "--quiet"],
         check=True,
@@ -254,4 +278,7 @@ def test_generator_reproduces_assets(tmp_path):
     assert fresh == shipped
     assert len(fresh) == len(TOOLS) + 18
     for rel in fresh:
-        assert (tmp_path / rel).read_bytes() == (tool_dir(TOOLS[0]).parent / rel).read_bytes(), rel
+        if hasattr(mf, "FillRule"):  # 3.x
+            assert (tmp_path / rel).read_bytes() == (tool_dir(TOOLS[0]).parent / rel).read_bytes(), rel
+        else:
+            _same_geometry(tmp_path / rel, tool_dir(TOOLS[0]).parent / rel)
