@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # wbp's GPU work, in device calls of at most 10 minutes (after the .gpu/1 stash and .gpu/2 unpack of the brief):
-#   export PYTHONPATH=/tmp/site && bash benchmarks/gpu_run.sh core       # tests on cuda:0, demo, benchmarks
+#   export PYTHONPATH=/tmp/site && bash benchmarks/gpu_run.sh bench      # iteration times, demo (~7 min)
+#   export PYTHONPATH=/tmp/site && bash benchmarks/gpu_run.sh core       # tests on cuda:0, kernel benchmarks
 #   export PYTHONPATH=/tmp/site && bash benchmarks/gpu_run.sh eval-seg   # full eval + seg training, together
 #   export PYTHONPATH=/tmp/site && bash benchmarks/gpu_run.sh eval       # the scenes eval-seg did not finish
 #   export PYTHONPATH=/tmp/site && bash benchmarks/gpu_run.sh eval-learned   # the tables on learned heatmaps
@@ -37,14 +38,19 @@ pack() { tar czf "$OUT/$stage.tgz" --exclude="*.pt" -C "$res" . && ls -la "$OUT"
 trap pack EXIT
 
 case "$stage" in
+bench)
+  # The headline numbers first, in a call of their own: a machine taken back mid-call returns nothing. A run
+  # cut short leaves the N it finished in iteration.partial.json.
+  t 380 python3 -P benchmarks/bench_iteration.py --device $DEV --budget 40 --merge --no-plot 2>&1 \
+    | tee "$res/bench_iteration.log" | tail -40
+  t 60 python3 -P -m wbp.apps.cli demo --device $DEV --profile --no-trace --json "$res/demo.json" 2>&1 \
+    | tee "$res/demo.log"
+  cp benchmarks/results/iteration*.json "$res"/
+  ;;
 core)
   t 200 env WBP_TEST_DEVICES=$DEV python3 -P -m pytest -q -p no:cacheprovider tests/test_render.py \
     tests/test_unary.py tests/test_pairwise.py tests/test_messages.py tests/test_resample.py tests/test_augment.py \
     tests/test_solver.py tests/test_object_flip.py 2>&1 | tee "$res/pytest_cuda.log" | tail -25
-  t 60 python3 -P -m wbp.apps.cli demo --device $DEV --profile --no-trace --json "$res/demo.json" 2>&1 \
-    | tee "$res/demo.log"
-  t 160 python3 -P benchmarks/bench_iteration.py --device $DEV --budget 40 --merge --no-plot 2>&1 \
-    | tee "$res/bench_iteration.log" | tail -40
   t 35 python3 -P benchmarks/bench_unary.py --device $DEV 2>&1 | tee "$res/bench_unary.log" | tail -12
   t 35 python3 -P benchmarks/bench_messages.py --devices $DEV 2>&1 | tee "$res/bench_messages.log" | tail -12
   t 25 python3 -P benchmarks/bench_render.py --devices $DEV 2>&1 | tee "$res/bench_render.log" | tail -6
@@ -91,6 +97,6 @@ ablation)
   done
   ;;
 *)
-  echo "unknown stage $stage (core | eval-seg | eval | eval-learned | ablation)" >&2; exit 2
+  echo "unknown stage $stage (bench | core | eval-seg | eval | eval-learned | ablation)" >&2; exit 2
   ;;
 esac
