@@ -6,6 +6,7 @@
 #   export PYTHONPATH=/tmp/site && bash benchmarks/gpu_run.sh eval       # the scenes eval-seg did not finish
 #   export PYTHONPATH=/tmp/site && bash benchmarks/gpu_run.sh eval-learned   # the tables on learned heatmaps
 #   export PYTHONPATH=/tmp/site && bash benchmarks/gpu_run.sh ablation       # paper vs default, three seeds
+#   export PYTHONPATH=/tmp/site && bash benchmarks/gpu_run.sh particles      # MP+RGB-D at N = 1000, 3000
 # Installs the checkout into /tmp/site (no index) and packs logs and results into $OUT/<stage>.tgz (a device
 # call returns at most 8 files); the seg weights come back beside it. Unpack here with
 #   tar xzf /work/.device/.../core.tgz -C benchmarks/results/gpu
@@ -96,7 +97,17 @@ ablation)
     done
   done
   ;;
+particles)
+  # MP+RGB-D on the full benchmark with more particles per part (ACCURACY.md: N = 1000 on the scenes of the
+  # failures, CPU). --resume: a call cut short is taken up by the next on the same warm machine.
+  for n in ${PARTICLES:-1000 3000}; do
+    mkdir -p "/tmp/wbp-eval/n$n" "$res/eval_n$n"
+    t "${EVAL_SECONDS:-270}" python3 -P -m wbp.apps.cli eval --out "/tmp/wbp-eval/n$n" --resume \
+      --methods MP+RGB-D --particles "$n" --devices $DEVS --cache /tmp/wbp-cache --quiet 2>&1 | tail -3
+    cp -r "/tmp/wbp-eval/n$n/." "$res/eval_n$n/"
+  done
+  ;;
 *)
-  echo "unknown stage $stage (bench | core | eval-seg | eval | eval-learned | ablation)" >&2; exit 2
+  echo "unknown stage $stage (bench | core | eval-seg | eval | eval-learned | ablation | particles)" >&2; exit 2
   ;;
 esac
