@@ -13,9 +13,16 @@ from wbp.types import WbpError
 
 
 def _add_run_options(p: argparse.ArgumentParser, *, device_default: str | None = None) -> None:
-    p.add_argument("--device", default=device_default, help="Warp device (default: cuda:0 if present)")
-    p.add_argument("--particles", type=int, default=None, help="particles per part (300; fewer on cpu)")
-    p.add_argument("--iterations", type=int, default=None, help="NBP iterations (100; fewer on cpu)")
+    p.add_argument(
+        "--device",
+        default=device_default,
+        help="Warp device (default: cuda:0 if present); on cpu the defaults drop to 150 particles, 60 "
+        "iterations and at most 16x16 rays per particle (--particles, --iterations, --config max_rays=32)",
+    )
+    p.add_argument("--particles", type=int, default=None, help="particles per part (300; 150 on cpu)")
+    p.add_argument(
+        "--iterations", type=int, default=None, help="NBP iterations (100, Parts-PF 85; 60 on cpu)"
+    )
     p.add_argument(
         "--seed", type=int, default=0, help="random seed of the solver (demo: and of the synthesised scene)"
     )

@@ -9,6 +9,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 from wbp.io import load_scene_models, read_scene, validate_scene, write_estimate
 from wbp.localize import (
     default_device,
@@ -20,7 +22,8 @@ from wbp.localize import (
 )
 from wbp.types import Config, SceneError
 
-# On CPU the demo uses fewer particles, iterations and rays so that it finishes in minutes on two cores.
+# On CPU the demo and localize use fewer particles, iterations and rays (the run reports print them) so that a
+# scene takes seconds to a minute on two cores; --particles, --iterations and --config override.
 CPU_DEFAULTS = {"n_particles": 150, "n_iterations": 60, "max_rays": 16}
 
 
@@ -30,9 +33,7 @@ def _config(args: argparse.Namespace | LocalizeJob, device: str) -> Config:
         base = dataclasses.replace(base, **CPU_DEFAULTS)
     if args.particles is not None:
         base = dataclasses.replace(base, n_particles=args.particles)
-    if args.iterations is not None:
-        base = dataclasses.replace(base, n_iterations=args.iterations)
-    return method_config(args.method, base).with_overrides(args.config)
+    return method_config(args.method, base, args.iterations).with_overrides(args.config)
 
 
 def _device(args: argparse.Namespace) -> str:
@@ -53,7 +54,8 @@ def _report(result, scene, models, config: Config, device: str, n_parts: int) ->
     graph = "CUDA graph" if result.graph else "eager launches"
     print(
         f"{len(scene.objects)} objects, {n_parts} parts x {config.n_particles} particles, "
-        f"{result.iterations} iterations on {device} ({graph}): {result.seconds:.2f} s, "
+        f"{result.iterations} iterations, {rays_label(config)} on {device} ({graph}): "
+        f"{result.seconds:.2f} s, "
         f"{per_it:.2f} ms/iteration; set-up {result.init_seconds:.2f} s"
         + (f", graph capture {result.capture_seconds * 1e3:.1f} ms" if result.capture_seconds else "")
     )
@@ -66,6 +68,12 @@ def _report(result, scene, models, config: Config, device: str, n_parts: int) ->
         )
     if result.profile:
         print(format_profile(result.profile, n_parts, config.n_particles, config.object_flip_every))
+
+
+def rays_label(config: Config) -> str:
+    """The unary's ray budget per particle and part, as the run reports print it."""
+    s = config.max_rays
+    return f"at most {s}x{s} rays" if s > 0 else "a ray per pixel"
 
 
 def _is_batch(folder: Path) -> bool:
@@ -118,6 +126,24 @@ def missing_part_heatmaps(scene, models) -> list[str]:
     return lines
 
 
+def weak_heatmaps(scene, config: Config) -> list[str]:
+    """One line per object whose heatmaps have no pixel above ``config.init_heat_threshold``: its initial
+    particles have no heat pixel to start from and start around the image centre (a 0/1 mask saved as a PNG
+    reads as at most 1/255: heatmaps are 255 = 1.0)."""
+    lines = []
+    for o in scene.objects:
+        maps = scene.frame.heatmaps.get(o.name)
+        if not maps:
+            continue
+        peak = max(float(np.max(h, initial=0.0)) for h in maps.values())
+        if peak <= config.init_heat_threshold:
+            lines.append(
+                f"heatmaps/{o.name}: no pixel above init_heat_threshold {config.init_heat_threshold} (peak "
+                f"{peak:.3g}); its particles start around the image centre"
+            )
+    return lines
+
+
 def localize_job(job: LocalizeJob, device: str) -> dict:
     """Localise one scene folder of a batch on ``device`` and write its estimate.json (worker side).
 
@@ -132,12 +158,16 @@ def localize_job(job: LocalizeJob, device: str) -> dict:
     Raises:
         SceneError: The scene folder is malformed, or it lacks heatmaps that the network cannot give.
     """
+    config = _config(job, device)
     scene = read_scene(job.scene)
     models = load_scene_models(scene)
     validate_scene(scene, models, job.scene)
     notes = missing_part_heatmaps(scene, models) if job.heatmaps == "auto" else []
+    learned = _needs_network(scene, job.heatmaps)
     scene = fill_heatmaps(scene, models, job.scene, job.heatmaps, job.seg_weights, device, quiet=True)
-    config = _config(job, device)
+    if learned:
+        notes.append(f"heatmaps of {', '.join(learned)} from the segmentation network")
+    notes += weak_heatmaps(scene, config)
     out = Path(job.out)
     out.mkdir(parents=True, exist_ok=True)
     trace = out / "trace.rrd" if job.trace else None
@@ -147,9 +177,18 @@ def localize_job(job: LocalizeJob, device: str) -> dict:
         "objects": len(scene.objects),
         "seconds": result.seconds,
         "iterations": result.iterations,
+        "particles": config.n_particles,
+        "rays": rays_label(config),
         "rows": error_rows(scene, models, result.estimates),
         "notes": notes,
     }
+
+
+def _needs_network(scene, heatmaps: str) -> list[str]:
+    """The objects ``fill_heatmaps`` gives learned heatmaps."""
+    if heatmaps == "learned":
+        return [o.name for o in scene.objects]
+    return [o.name for o in scene.objects if o.name not in scene.frame.heatmaps]
 
 
 def fill_heatmaps(
@@ -174,10 +213,7 @@ def fill_heatmaps(
         SceneError: Heatmaps are needed but there are no weights, or an object is a tool the network does not
             know.
     """
-    if heatmaps == "learned":
-        todo = [o.name for o in scene.objects]
-    else:
-        todo = [o.name for o in scene.objects if o.name not in scene.frame.heatmaps]
+    todo = _needs_network(scene, heatmaps)
     if not todo:
         return scene
     from wbp.seg import WEIGHTS_PATH, learned_heatmaps, torch_device
@@ -235,6 +271,13 @@ def run_localize_batch(args: argparse.Namespace) -> int:
     ray_address = getattr(args, "ray", None)
     if devices is None and ray_address is None:
         devices = [_device(args)]
+    if args.profile:
+        raise SceneError("--profile times one scene: give a scene folder, not a folder of scenes")
+    for d in devices or ["cpu"]:
+        _config(args, d)  # a bad --config fails here, before any scene loads
+    skipped = [p.name for p in sorted(folder.iterdir()) if p.is_dir() and not (p / "camera.json").exists()]
+    if skipped:
+        print(f"note: {folder}: skipped {len(skipped)} folder(s) without camera.json: {', '.join(skipped)}")
     out = Path(args.out)
     jobs = [
         LocalizeJob(
@@ -263,7 +306,8 @@ def run_localize_batch(args: argparse.Namespace) -> int:
                 mean = sum(x["add"] for x in v["rows"]) / len(v["rows"])
                 rate = sum(bool(x["pass"]) for x in v["rows"]) / len(v["rows"])
                 add = f", mean ADD {100 * mean:.2f} cm, pass {rate:.2f}"
-            print(f"{name}: ok, {v['objects']} objects on {r.device}, {r.seconds:.2f} s{add}")
+            run = f"{v['particles']} particles, {v['iterations']} iterations, {v['rays']}"
+            print(f"{name}: ok, {v['objects']} objects on {r.device} ({run}), {r.seconds:.2f} s{add}")
             for line in v["notes"]:
                 print(f"  note: {line}")
         else:
@@ -286,9 +330,14 @@ def run_localize(args: argparse.Namespace) -> int:
     if _is_batch(Path(args.scene)):
         return run_localize_batch(args)
     devices = _devices(args)
+    if getattr(args, "ray", None):
+        raise SceneError("--ray runs a folder of scenes; one scene runs here (give --device)")
     if devices:
+        if len(devices) > 1:
+            raise SceneError(f"--devices {','.join(devices)}: one scene runs on one device (give --device)")
         args.device = devices[0]
     device = _device(args)
+    config = _config(args, device)
     scene = read_scene(args.scene)
     models = load_scene_models(scene)
     validate_scene(scene, models, args.scene)
@@ -296,7 +345,8 @@ def run_localize(args: argparse.Namespace) -> int:
         for line in missing_part_heatmaps(scene, models):
             print(f"note: {Path(args.scene) / line}", file=sys.stderr)
     scene = fill_heatmaps(scene, models, args.scene, args.heatmaps, args.seg_weights, device)
-    config = _config(args, device)
+    for line in weak_heatmaps(scene, config):
+        print(f"note: {Path(args.scene) / line}", file=sys.stderr)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     trace = out / "trace.rrd" if args.trace else None

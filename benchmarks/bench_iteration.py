@@ -55,6 +55,7 @@ import time
 import numpy as np
 import warp as wp
 
+from wbp.geometry import pixel_intrinsics
 from wbp.types import Config
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -170,7 +171,7 @@ def ray_boxes(
         centers: Bounding-sphere centres in the part frames, shape (n_parts, 3).
         radii: Bounding-sphere radii [m], shape (n_parts,).
         bboxes: Part-frame axis-aligned boxes, rows (min, max), shape (n_parts, 2, 3).
-        K: Pinhole intrinsics (3, 3).
+        K: Pinhole intrinsics (3, 3), OpenCV's (``Frame.K``).
         width: Image width [px].
         height: Image height [px].
         max_rays: S (0: every pixel of the box).
@@ -179,7 +180,7 @@ def ray_boxes(
         Integer arrays of shape (n_parts, n): "u0", "v0" (box corner), "bw", "bh" (box size), "kx", "ky"
         (strides), "cols", "rows" (cells per box row / column) and "n_rays" (= cols * rows).
     """
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    fx, fy, cx, cy = pixel_intrinsics(K)  # the kernel's pixel-area coordinates
     rot, trans = poses[..., :3, :3], poses[..., :3, 3]
 
     def pixel_range(lo, hi, cc, size):  # the kernel's clamp, floor / ceil and clip to the image
@@ -369,6 +370,7 @@ class Open3DUnary:
             poses: Camera-from-part poses, shape (n_parts, n, 4, 4).
         """
         cfg, K = self.config, self.K
+        fx, fy, cx, cy = pixel_intrinsics(K)
         H, W = self.depth.shape
         n_parts, n = poses.shape[:2]
         boxes = ray_boxes(poses, self.centers, self.radii, self.bboxes, K, W, H, cfg.max_rays)
@@ -388,8 +390,8 @@ class Open3DUnary:
                 if not len(pid):
                     continue
                 # R^T d for d = (dx, dy, 1): dx R[0, :] + dy R[1, :] + R[2, :] (no per-ray 3x3 gather).
-                dx = ((u + 0.5 - K[0, 2]) / K[0, 0]).astype(np.float32)[:, None]
-                dy = ((v + 0.5 - K[1, 2]) / K[1, 1]).astype(np.float32)[:, None]
+                dx = ((u + 0.5 - cx) / fx).astype(np.float32)[:, None]
+                dy = ((v + 0.5 - cy) / fy).astype(np.float32)[:, None]
                 rays = np.empty((len(pid), 6), np.float32)
                 rays[:, :3] = origin32[pid]
                 rays[:, 3:] = dx * rows32[pid, 0] + dy * rows32[pid, 1] + rows32[pid, 2]

@@ -57,7 +57,8 @@ Design:
   particle slices draws what one launch would): every sum is then an unbiased estimate of its exact value
   (stratified sampling), and the error is noise that changes with the device seed, i.e. every iteration.
   Cells of one pixel are cast as without it, so the exact case stays exact.
-- Rays: the ray through pixel (u, v) has camera direction d = ((u + 0.5 - cx) / fx, (v + 0.5 - cy) / fy, 1).
+- Rays: the ray through pixel (u, v) has camera direction d = ((u + 0.5 - cx) / fx, (v + 0.5 - cy) / fy, 1),
+  with (cx, cy) in pixel-area coordinates (an OpenCV K's plus half a pixel, ``wbp.geometry``).
   Because d has unit z and rigid transforms keep the ray parameter, the hit parameter t of
   ``wp.mesh_query_ray`` in the part frame is the camera-frame depth z of the hit. Only the part's own mesh is
   cast (no occlusion between parts). In the part frame each ray is first clipped against the (padded)

@@ -9,7 +9,7 @@ from trimesh.ray.ray_triangle import RayMeshIntersector
 
 def pixel_rays(K: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
     """Unit ray directions (H*W, 3) through the pixel centres (camera frame, row-major) and their z."""
-    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    u, v = np.meshgrid(np.arange(width), np.arange(height))  # OpenCV: pixel (u, v) has its centre at (u, v)
     d = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1).reshape(-1, 3)
     n = np.linalg.norm(d, axis=1, keepdims=True)
     return d / n, (1.0 / n[:, 0])

@@ -290,8 +290,8 @@ def check_unary(poses, src, s: Setup, p: int, slot: int) -> None:
     c = x[:3, :3] @ s.center[p] + x[:3, 3]
     u = K[0, 0] * c[0] / c[2] + K[0, 2]
     v = K[1, 1] * c[1] / c[2] + K[1, 2]
-    iu, iv = int(np.floor(u)), int(np.floor(v))
-    np.testing.assert_allclose([u - iu, v - iv], [0.5, 0.5], atol=1e-3)
+    iu, iv = int(np.rint(u)), int(np.rint(v))  # OpenCV's K: the pixel centre projects to (iu, iv)
+    np.testing.assert_allclose([u - iu, v - iv], [0.0, 0.0], atol=1e-3)
     assert src[p, slot] == iv * W + iu
     assert s.heat[p, iv, iu] > THRESHOLD and s.depth[iv, iu] > 0
     np.testing.assert_allclose(c[2], s.depth[iv, iu], rtol=1e-5)

@@ -120,6 +120,62 @@ def test_localize_notes_parts_without_heatmap(scene_dir, tmp_path, capsys):
     assert "note:" not in capsys.readouterr().err
 
 
+def test_localize_notes_heatmaps_without_strong_heat(scene_dir, tmp_path, capsys):
+    """Heatmaps saved as 0/1 masks (no pixel above init_heat_threshold) get a note: their object starts around
+    the image centre; the run prints the settings it used (particles, iterations, rays)."""
+
+    def masks(d):
+        scene = read_scene(d)
+        obj = scene.objects[0].name
+        for part, h in scene.frame.heatmaps[obj].items():
+            scene.frame.heatmaps[obj][part] = (h > 0.5).astype(np.float32) / 255.0
+        write_scene(d, scene)
+        (d / "weak.txt").write_text(obj)
+
+    bad = _broken(scene_dir, tmp_path, masks)
+    obj = (bad / "weak.txt").read_text()
+    capsys.readouterr()
+    args = ["--out", str(tmp_path / "o"), "--device", "cpu", "--particles", "20", "--iterations", "2"]
+    assert main(["localize", str(bad), *args]) == 0
+    out, err = capsys.readouterr()
+    assert f"note: {bad / 'heatmaps' / obj}: no pixel above init_heat_threshold 0.5 (peak 0.00392)" in err
+    assert err.count("note:") == 1
+    assert "x 20 particles, 2 iterations, at most 16x16 rays on cpu" in out
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--devices", "cpu,cpu"], "one scene runs on one device"),
+        (["--ray", "local"], "--ray runs a folder of scenes"),
+        (["--config", "anneal=2"], "anneal must be in"),
+    ],
+)
+def test_localize_refuses_options_it_would_ignore(scene_dir, tmp_path, capsys, extra, message):
+    """Options one scene cannot honour, and a bad --config, stop `wbp localize` with one line and exit 2
+    before the scene loads (nothing is written)."""
+    out = tmp_path / "o"
+    code = main(["localize", str(scene_dir), "--out", str(out), *extra])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and message in err, err
+    assert not out.exists()
+
+
+def test_localize_batch_profile_and_skipped_folders(scene_dir, tmp_path, capsys):
+    """A batch refuses --profile (it times one scene), names the subfolders it skips, and prints each
+    scene's settings."""
+    batch = tmp_path / "batch"
+    shutil.copytree(scene_dir, batch / "s0")
+    (batch / "notes").mkdir()
+    args = ["localize", str(batch), "--out", str(tmp_path / "o"), "--device", "cpu"]
+    assert main([*args, "--profile"]) == 2
+    assert "--profile times one scene" in capsys.readouterr().err
+    assert main([*args, "--particles", "20", "--iterations", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "skipped 1 folder(s) without camera.json: notes" in out
+    assert "s0: ok, 2 objects on cpu (20 particles, 1 iterations, at most 16x16 rays)" in out
+
+
 def test_localize_trace_records_real_solver(scene_dir, tmp_path, capsys):
     """`wbp localize --trace` records the real solver: entities for every part, iterations 0..K-1; the
     summary says what share of the run the trace took, for the four iterations recorded."""
@@ -128,7 +184,7 @@ def test_localize_trace_records_real_solver(scene_dir, tmp_path, capsys):
     args = ["localize", str(scene_dir), "--out", str(out), "--device", "cpu", "--trace"]
     assert main([*args, "--particles", "30", "--iterations", "4"]) == 0
     text = capsys.readouterr().out
-    run_s = float(re.search(r"iterations on cpu \(eager launches\): ([0-9.]+) s", text).group(1))
+    run_s = float(re.search(r"rays on cpu \(eager launches\): ([0-9.]+) s", text).group(1))
     trace = re.search(
         r"of which the trace ([0-9.]+) s: 4 iterations recorded, ([0-9.]+) ms each \(([0-9.]+) ms", text
     )
@@ -167,9 +223,30 @@ def test_config_overrides_parse_and_refuse():
         ("object_flip_jitter=0", "object_flip_jitter must be >= 1, got 0"),
         ("object_flip_top=-2", r"object_flip_top must be >= 0 \(0: every turn\), got -2"),
         ("object_flip_refine=-1", "object_flip_every and object_flip_refine must be >= 0"),
+        ("depth_sigma=nan", "depth_sigma must be a finite number, got nan"),
+        ("anneal=inf", "anneal must be a finite number"),
+        ("anneal=1.5", r"anneal must be in \(0.0, 1.0\], got 1.5"),
+        ("message_particles=-3", r"message_particles must be in \[0, inf\], got -3"),
+        ("heat_threshold=7", r"heat_threshold must be in \[0.0, 1.0\]"),
+        ("diffuse_pos=-1", r"diffuse_pos must be in \[0.0, inf\]"),
     ]:
         with pytest.raises(WbpError, match=message):
             base.with_overrides([bad])
+
+
+def test_config_checks_types_of_direct_construction():
+    """Config built in Python refuses a float count, a bool number and NaN, which --config cannot give."""
+    from wbp.types import ConfigError
+
+    for kwargs, message in [
+        ({"n_particles": 300.0}, "n_particles must be an int, got 300.0"),
+        ({"rgb_weight": True}, "rgb_weight must be a finite number, got True"),
+        ({"use_depth": 1}, "use_depth must be a bool, got 1"),
+        ({"sigma_t": float("nan")}, "sigma_t must be a finite number, got nan"),
+    ]:
+        with pytest.raises(ConfigError, match=message):
+            Config(**kwargs)
+    assert Config(anneal=1, n_particles=np.int64(5)).n_particles == 5  # an int for a float, a NumPy int
 
 
 def test_eval_bad_config_stops_before_scenes(tmp_path, capsys):

@@ -309,7 +309,7 @@ def test_benchmark_scenes_cached_and_manifest_written_only_on_change(tmp_path):
 
 def test_part_clouds_back_project_heat_pixel_centres(rng):
     """Every ICP cloud point is a heat pixel (> threshold, with depth) back-projected through its centre: it
-    projects to (u + 0.5, v + 0.5) and keeps the pixel's depth; on noise-free synthetic depth it lies on the
+    projects to (u, v) (OpenCV's K) and keeps the pixel's depth; on noise-free synthetic depth it lies on the
     part's surface at the ground truth."""
     import trimesh
 
@@ -324,7 +324,7 @@ def test_part_clouds_back_project_heat_pixel_centres(rng):
     assert len(clouds) >= 2
     for (_, name), pts in clouds.items():
         assert settings.min_points <= len(pts) <= settings.icp_points
-        uv = pts[:, :2] / pts[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2] - 0.5
+        uv = pts[:, :2] / pts[:, 2:] * [K[0, 0], K[1, 1]] + K[:2, 2]
         np.testing.assert_allclose(uv, np.round(uv), atol=1e-6)
         u, v = np.round(uv).astype(int).T
         np.testing.assert_allclose(pts[:, 2], frame.depth[v, u], rtol=1e-6)

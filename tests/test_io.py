@@ -170,6 +170,27 @@ def test_collision_fallback_package_path_and_collada_units():
     np.testing.assert_allclose(cap.bbox, [[-0.01, -0.02, -0.03], [0.01, 0.02, 0.03]], atol=1e-12)
 
 
+def test_package_path_prefers_the_named_package(tmp_path, monkeypatch):
+    """package://pkg/meshes/m.stl resolves to the folder named pkg (an ancestor of the URDF, or on
+    $ROS_PACKAGE_PATH) before the package-less guess beside the URDF."""
+    monkeypatch.delenv("ROS_PACKAGE_PATH", raising=False)
+    for folder, size in (("pkg_a/meshes", 0.1), ("pkg_a/urdf/meshes", 0.3), ("ros/pkg_b/meshes", 0.2)):
+        (tmp_path / folder).mkdir(parents=True)
+        trimesh.creation.box([size] * 3).export(tmp_path / folder / "m.stl")
+    mesh = '<mesh filename="package://{}/meshes/m.stl"/>'
+    link = f'<link name="l"><visual><geometry>{mesh}</geometry></visual></link>'
+    a = _write_urdf(tmp_path / "pkg_a" / "urdf", link.format("pkg_a"))
+    extent = load_object(a, n_points=10).parts[0].bbox
+    np.testing.assert_allclose(extent[1] - extent[0], [0.1] * 3, atol=1e-9)
+    (tmp_path / "elsewhere").mkdir()
+    b = _write_urdf(tmp_path / "elsewhere", link.format("pkg_b"))
+    with pytest.raises(ModelError, match="package://pkg_b"):
+        load_object(b, n_points=10)
+    monkeypatch.setenv("ROS_PACKAGE_PATH", str(tmp_path / "ros"))
+    extent = load_object(b, n_points=10).parts[0].bbox
+    np.testing.assert_allclose(extent[1] - extent[0], [0.2] * 3, atol=1e-9)
+
+
 def test_samples_bounding_sphere_and_bbox():
     """Sample points lie on the surface, are seeded, and the sphere and AABB contain every vertex tightly."""
     a = load_object(ARTICULATED, n_points=200, seed=3)
@@ -345,7 +366,10 @@ def _random_scene(rng, folder, W=64, H=48):
     }
     heat["tool"]["base"][0, :2] = [0.0, 1.0]  # both ends of the range
     frame = Frame(rgb=rng.integers(0, 256, (H, W, 3), dtype=np.uint8), depth=depth, K=K, heatmaps=heat)
-    gt = {"tool": {"base": _random_pose(rng), "arm": _random_pose(rng)}, "clamp": {"jaw": _random_pose(rng)}}
+    gt = {
+        "tool": {p: _random_pose(rng) for p in ("base", "arm", "slider", "wheel", "cap")},
+        "clamp": {p: _random_pose(rng) for p in ("body", "jaw")},
+    }
     objects = [SceneObject("tool", str(ARTICULATED)), SceneObject("clamp", str(inside))]
     return Scene(frame=frame, objects=objects, gt=gt, depth_scale=0.0005)
 
@@ -420,6 +444,10 @@ def test_load_scene_models_and_validate(tmp_path, rng):
     del scene.frame.heatmaps["clamp"]["handle"]
     scene.gt["tool"]["blade"] = np.eye(4)
     with pytest.raises(SceneError, match=re.escape(str(tmp_path / "gt.json")) + ".*'blade'"):
+        validate_scene(scene, models, tmp_path)
+    del scene.gt["tool"]["blade"]
+    del scene.gt["clamp"]["body"]  # ADD runs over every part: a partial ground truth is refused
+    with pytest.raises(SceneError, match=re.escape(str(tmp_path / "gt.json")) + ".*'clamp'.*no pose.*body"):
         validate_scene(scene, models, tmp_path)
 
 
@@ -546,6 +574,45 @@ def test_read_heatmaps_of_unknown_object(scene_dir):
     shutil.copytree(scene_dir / "heatmaps" / "clamp", scene_dir / "heatmaps" / "stranger")
     with pytest.raises(SceneError, match=re.escape(str(scene_dir / "heatmaps" / "stranger"))):
         read_scene(scene_dir)
+
+
+def test_read_stray_heatmap_files(scene_dir):
+    """A file under heatmaps/ that is no heatmaps/<object>/<part>.png raises SceneError naming it (it would
+    otherwise be skipped and its part, or its object, left to the network); hidden files are ignored."""
+    (scene_dir / "heatmaps" / "clamp" / ".DS_Store").write_bytes(b"")
+    read_scene(scene_dir)
+    for stray in ("heatmaps/clamp/body.PNG", "heatmaps/tool/arm.jpg", "heatmaps/loose.png"):
+        (scene_dir / stray).write_bytes(b"")
+        with pytest.raises(SceneError, match=re.escape(str(scene_dir / stray)) + ".*expected only"):
+            read_scene(scene_dir)
+        (scene_dir / stray).unlink()
+
+
+def test_read_empty_objects_and_skewed_K(scene_dir):
+    """An empty objects.json and a K with skew (which the pinhole model would drop) raise SceneError."""
+    _edit_json(scene_dir / "camera.json", lambda c: c["K"][0].__setitem__(1, 0.5))
+    with pytest.raises(SceneError, match=re.escape(str(scene_dir / "camera.json")) + ".*no skew"):
+        read_scene(scene_dir)
+    _edit_json(scene_dir / "camera.json", lambda c: c["K"][0].__setitem__(1, 0.0))
+    (scene_dir / "objects.json").write_text("[]")
+    with pytest.raises(SceneError, match=re.escape(str(scene_dir / "objects.json")) + ".*non-empty"):
+        read_scene(scene_dir)
+
+
+def test_write_depth_scale_types(tmp_path, rng):
+    """write_scene takes any real depth_scale (a NumPy float too) and refuses a bool and a missing URDF."""
+    scene = _random_scene(rng, tmp_path / "src")
+    scene.depth_scale = np.float32(0.0005)
+    write_scene(tmp_path / "a", scene)
+    assert read_scene(tmp_path / "a").depth_scale == pytest.approx(0.0005)
+    scene.depth_scale = True
+    with pytest.raises(SceneError, match="depth_scale"):
+        write_scene(tmp_path / "b", scene)
+    scene.depth_scale = 0.0005
+    scene.objects[0] = SceneObject("tool", str(tmp_path / "lost.urdf"))
+    with pytest.raises(SceneError, match=re.escape(str(tmp_path / "c" / "objects.json")) + ".*'tool'.*lost"):
+        write_scene(tmp_path / "c", scene)
+    assert not (tmp_path / "b").exists() and not (tmp_path / "c").exists()
 
 
 def _bad_depth(value):

@@ -53,6 +53,48 @@ def test_localizes_two_part_tool(tool, device):
         assert abs(est.joints[name] - value) < 0.1
 
 
+def _spoil(frame, what):
+    f = dataclasses.replace(frame, heatmaps={k: dict(v) for k, v in frame.heatmaps.items()})
+    heat = f.heatmaps["boxcutter"]
+    part = next(iter(heat))
+    if what == "uint16 depth":
+        f.depth = (f.depth * 1000).astype(np.uint16)
+    elif what == "NaN depth":
+        f.depth = np.where(f.depth > 0, f.depth, np.nan).astype(np.float32)
+    elif what == "heat in 0..255":
+        heat[part] = heat[part] * 255.0
+    elif what == "heat of another size":
+        heat[part] = heat[part][:-1]
+    elif what == "skewed K":
+        f.K = K + [[0, 0.5, 0], [0, 0, 0], [0, 0, 0]]
+    elif what == "misspelled part":
+        heat[part + "_"] = heat.pop(part)
+    return f
+
+
+@pytest.mark.parametrize(
+    "what, message",
+    [
+        ("uint16 depth", "depth must be float metres, got uint16"),
+        ("NaN depth", "NaN/inf"),
+        ("heat in 0..255", r"must lie in \[0, 1\].*got \[0.0, 255.0\]"),
+        ("heat of another size", r"has shape \(119, 160\)"),
+        ("skewed K", "no skew"),
+        ("misspelled part", "that the model lacks"),
+    ],
+)
+def test_solver_refuses_a_frame_it_would_misread(what, message):
+    """The Python path checks the frame as the scene reader does: what would be used silently (depth in
+    sensor units, NaN, heat in 0..255, skew, a heatmap under a part name the model lacks) raises
+    SceneError."""
+    from wbp.types import SceneError
+
+    model, frame, _, _ = make_frame("boxcutter", seed=1, device="cpu")
+    Solver([model], frame, dataclasses.replace(CONFIG, n_particles=4), "cpu")  # the clean frame is taken
+    with pytest.raises(SceneError, match=message):
+        Solver([model], _spoil(frame, what), CONFIG, "cpu")
+
+
 def test_same_seed_same_estimate(device):
     """The same seed on the same device gives bit-identical estimates; another seed differs."""
     model, frame, _, _ = make_frame("longnose_pliers", seed=1, device=device)
@@ -167,5 +209,9 @@ def test_method_configs():
     pf = method_config("Parts-PF", base)
     assert not pf.use_messages and pf.n_iterations == 85
     assert method_config("Parts-PF", dataclasses.replace(base, n_iterations=20)).n_iterations == 20
+    # An explicit count holds for every method, the default one included (--iterations 100 for Parts-PF).
+    for method in ("Parts-PF", "MP+RGB-D"):
+        assert method_config(method, base, iterations=100).n_iterations == 100
+    assert method_config("Parts-PF", base, iterations=None).n_iterations == 85
     with pytest.raises(ValueError, match="unknown method"):
         method_config("MP+X", base)

@@ -225,7 +225,7 @@ def test_depth_goes_missing_at_edges_and_grazing_angles():
     normal = np.zeros((200, 200, 3), np.float32)
     normal[..., 2] = -1.0
     # Rows 150 on: a normal perpendicular to each pixel's ray.
-    u, v = np.meshgrid(np.arange(200) + 0.5, np.arange(150, 200) + 0.5)
+    u, v = np.meshgrid(np.arange(200), np.arange(150, 200))
     ray = np.stack([(u - 100.0) / 150.0, (v - 100.0) / 150.0, np.ones_like(u)], axis=-1)
     side = np.cross(ray, [1.0, 0.0, 0.0])
     normal[150:] = side / np.linalg.norm(side, axis=-1, keepdims=True)

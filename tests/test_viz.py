@@ -266,7 +266,8 @@ def test_logged_values_match_the_solver_state(tmp_path, rng):
         for g in range(len(PARTS)):
             c = best[g, :3, 3]
             u, v = K[0, 0] * c[0] / c[2] + K[0, 2], K[1, 1] * c[1] / c[2] + K[1, 2]
-            assert mask[int(v), int(u)] == g + 1, f"iteration {it}: part {g} missing at its centre pixel"
+            hit = mask[int(np.rint(v)), int(np.rint(u))]
+            assert hit == g + 1, f"iteration {it}: part {g} missing at its centre pixel"
         assert mask[0, 0] == 0 and set(np.unique(mask)) == {0, 1, 2, 3}
 
 

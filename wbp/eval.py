@@ -72,6 +72,10 @@ __all__ = [
 EVAL_METHODS = ("DRN+ICP", "Parts-PF", "MP+RGB", "MP+RGB+ICP", "MP+RGB-D+Aug", "MP+RGB-D")
 """Every method of the paper's Table 1, by name."""
 
+CACHE_FORMAT = 2
+"""Version of the cached scene folders: 2 = camera.json's K in OpenCV's pixel convention (1, before: the
+principal point in pixel-area coordinates). A cache of another version is regenerated."""
+
 BENCH_SEED = 2019
 """Data-set seed of the benchmark (fixed: every run evaluates the same scenes)."""
 
@@ -124,9 +128,7 @@ class EvalSettings:
     def solver_config(self, method: str) -> Config:
         """The solver configuration of a solver method under these settings."""
         base = Config(n_particles=self.particles, seed=self.seed, max_rays=self.max_rays)
-        if self.iterations is not None:
-            base = dataclasses.replace(base, n_iterations=self.iterations)
-        return method_config(method, base).with_overrides(self.config)
+        return method_config(method, base, self.iterations).with_overrides(self.config)
 
 
 @dataclasses.dataclass
@@ -206,7 +208,15 @@ def benchmark_scenes(
     todo += [("cluttered", "high", 8, i, scene_seed(BENCH_SEED, 1000 + i)) for i in range(n_cluttered)]
     manifest_file = root / "manifest.json"
     manifest = json.loads(manifest_file.read_text()) if manifest_file.exists() else {"scenes": {}}
-    header = {"bench_seed": BENCH_SEED, "quality": quality, "width": width, "height": height}
+    if manifest.get("format") != CACHE_FORMAT:
+        manifest["scenes"] = {}  # written by an older wbp: regenerate every scene
+    header = {
+        "format": CACHE_FORMAT,
+        "bench_seed": BENCH_SEED,
+        "quality": quality,
+        "width": width,
+        "height": height,
+    }
     changed = any(manifest.get(k) != v for k, v in header.items())
     manifest.update(header)
     out = []

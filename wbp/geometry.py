@@ -3,8 +3,13 @@
 A pose vector ``pq`` has 7 entries ``(px, py, pz, qx, qy, qz, qw)``, the layout of ``wp.transform``, so
 ``wp.array(pq.astype(np.float32), dtype=wp.transform)`` uploads poses for the kernels. Every function is
 vectorised over leading dimensions. Also the point-set helpers the loader, the unary and the proposals share:
-bounding box and sphere, principal axis, and the back-projection of a depth image through the pixel centres
-(the convention of the renderer and the unary's rays).
+bounding box and sphere, principal axis, the back-projection of a depth image through the pixel centres, and
+the intrinsics in the kernels' pixel coordinates (``pixel_intrinsics``).
+
+Pixel conventions: a K (``Frame.K``, camera.json) is OpenCV's, as ROS ``camera_info``, BOP and OpenCV
+calibration give it: pixel (u, v) has its centre at (u, v). The kernels work in pixel-area coordinates, where
+pixel (u, v) covers [u, u + 1) x [v, v + 1) and has its centre at (u + 0.5, v + 0.5) (so a projected point
+falls in pixel floor(x)); their principal point is OpenCV's plus half a pixel.
 """
 
 from __future__ import annotations
@@ -157,10 +162,18 @@ def principal_axis(
     return centroid, evecs[:, 2]
 
 
+def pixel_intrinsics(K: np.ndarray) -> tuple[float, float, float, float]:
+    """(fx, fy, cx, cy) of an OpenCV K with the principal point in pixel-area coordinates (the kernels'):
+    cx + 0.5, cy + 0.5 (module docstring)."""
+    K = np.asarray(K, dtype=np.float64)
+    return float(K[0, 0]), float(K[1, 1]), float(K[0, 2] + 0.5), float(K[1, 2] + 0.5)
+
+
 def back_project(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Camera-frame point of every pixel centre at its depth, (H, W, 3) float64 (missing depth: z = 0)."""
+    """Camera-frame point of every pixel centre at its depth, (H, W, 3) float64 (missing depth: z = 0);
+    K is OpenCV's (pixel (u, v) has its centre at (u, v))."""
     depth = np.nan_to_num(np.asarray(depth, dtype=np.float64), nan=0.0, posinf=0.0)
     v, u = np.mgrid[0 : depth.shape[0], 0 : depth.shape[1]]
-    x = (u + 0.5 - K[0, 2]) / K[0, 0] * depth
-    y = (v + 0.5 - K[1, 2]) / K[1, 1] * depth
+    x = (u - K[0, 2]) / K[0, 0] * depth
+    y = (v - K[1, 2]) / K[1, 1] * depth
     return np.stack([x, y, depth], axis=-1)

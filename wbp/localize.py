@@ -36,14 +36,17 @@ def default_device() -> str:
     return "cuda:0" if wp.is_cuda_available() else "cpu"
 
 
-def method_config(method: str, base: Config | None = None) -> Config:
+def method_config(method: str, base: Config | None = None, iterations: int | None = None) -> Config:
     """The configuration of one of the paper's variants (``METHODS``), built on ``base``.
 
     Parts-PF: independent particle filters (no messages), 85 iterations as in the paper unless ``base``
     sets another count; MP+RGB: no depth term, object flips every ``RGB_FLIP_EVERY`` iterations unless
-    ``base`` sets another period; MP+RGB-D+Aug: with augmentation.
+    ``base`` sets another period; MP+RGB-D+Aug: with augmentation. ``iterations``, when given, is the count
+    for every method (a ``base`` at the default count cannot say "100 for Parts-PF too").
     """
     base = base or Config()
+    if iterations is not None:
+        return dataclasses.replace(method_config(method, base), n_iterations=iterations)
     if method == "MP+RGB-D":
         return dataclasses.replace(base)
     if method == "MP+RGB":

@@ -17,7 +17,7 @@ import warp as wp
 
 from wbp.kernels.render import make_render_kernel, sphere_rects
 
-from .geometry import bounding_sphere, matrix_to_pq
+from .geometry import bounding_sphere, matrix_to_pq, pixel_intrinsics
 from .parallel import cpu_ranges, run_parallel
 
 
@@ -183,7 +183,7 @@ class Renderer:
         K = np.asarray(K, dtype=np.float64)
         if K.shape != (3, 3):
             raise ValueError(f"K must have shape (3, 3), got {K.shape}")
-        intrinsics = [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])]
+        intrinsics = list(pixel_intrinsics(K))
         spheres = [poses, self.sphere_centres, self.sphere_radii]
         if self.cull and self.n_meshes:
             wp.launch(

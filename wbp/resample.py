@@ -17,7 +17,7 @@ from typing import Protocol
 import numpy as np
 import warp as wp
 
-from .geometry import back_project, principal_axis
+from .geometry import back_project, pixel_intrinsics, principal_axis
 from .kernels import augment as aug_k
 from .kernels import resample as res_k
 from .types import Config
@@ -357,7 +357,7 @@ def fallback_point(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     valid = depth[np.isfinite(depth) & (depth > 0)]
     z = float(np.median(valid)) if valid.size else 1.0
     h, w = depth.shape
-    return np.array([(w / 2 - K[0, 2]) / K[0, 0] * z, (h / 2 - K[1, 2]) / K[1, 1] * z, z])
+    return np.array([((w - 1) / 2 - K[0, 2]) / K[0, 0] * z, ((h - 1) / 2 - K[1, 2]) / K[1, 1] * z, z])
 
 
 @dataclasses.dataclass
@@ -379,9 +379,9 @@ class PixelProposals:
     fy: float
     """Focal length y [px]."""
     cx: float
-    """Principal point x [px]."""
+    """Principal point x [px] in the kernels' pixel-area coordinates (``wbp.geometry.pixel_intrinsics``)."""
     cy: float
-    """Principal point y [px]."""
+    """Principal point y [px], likewise."""
     heat_centre: wp.array
     """Heat-weighted centroid of each part's heat pixels back-projected with their depth, (n_parts,) vec3."""
     heat_axis: wp.array
@@ -460,16 +460,17 @@ class PixelProposals:
         def vec3(a: np.ndarray) -> wp.array:
             return wp.array(a.astype(np.float32), dtype=wp.vec3, device=device)
 
+        fx, fy, cx, cy = pixel_intrinsics(K)
         return cls(
             cdf=wp.array(cdf, dtype=float, device=device),
             valid=wp.array(valid.astype(np.int32), dtype=int, device=device),
             has_heat=wp.array(has_heat.astype(np.int32), dtype=int, device=device),
             depth=wp.array(depth, dtype=float, device=device),
             part_center=wp.array(np.asarray(part_center, dtype=np.float32), dtype=wp.vec3, device=device),
-            fx=float(K[0, 0]),
-            fy=float(K[1, 1]),
-            cx=float(K[0, 2]),
-            cy=float(K[1, 2]),
+            fx=fx,
+            fy=fy,
+            cx=cx,
+            cy=cy,
             heat_centre=vec3(heat_centre),
             heat_axis=vec3(heat_axis),
             model_axis=vec3(model_axis),

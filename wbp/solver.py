@@ -22,7 +22,7 @@ import numpy as np
 import trimesh
 import warp as wp
 
-from .geometry import matrix_to_pq, pq_to_matrix
+from .geometry import matrix_to_pq, pixel_intrinsics, pq_to_matrix
 from .kernels.common import advance_seed
 from .messages import JointArrays, launch_joint_state, launch_messages, launch_reweight
 from .model import ObjectModel
@@ -43,7 +43,7 @@ from .resample import (
     resample,
     sample_senders,
 )
-from .types import Config, Frame
+from .types import Config, Frame, SceneError
 from .unary import launch_unary
 
 STAGES = ("augment", "unary", "messages", "resample")
@@ -99,6 +99,10 @@ class Solver:
         object_names: Name of each object instance (keys of heatmaps and estimates); default: model names.
         use_graph: Capture one iteration, and the object flips, as CUDA graphs and replay them (CUDA only;
             default True there).
+
+    Raises:
+        SceneError: The frame breaks its documented shapes, types or ranges (``Frame.check``), or a heatmap
+            names a part its object's model lacks.
     """
 
     def __init__(
@@ -118,6 +122,14 @@ class Solver:
             self.object_names
         ):
             raise ValueError(f"object_names must be unique, one per model: {self.object_names}")
+        frame.check()
+        for name, model in zip(self.object_names, self.models, strict=True):
+            unknown = sorted(set(frame.heatmaps.get(name, {})) - set(model.part_names))
+            if unknown:
+                raise SceneError(
+                    f"Frame.heatmaps[{name!r}] has part(s) {', '.join(unknown)} that the model lacks (parts: "
+                    f"{', '.join(model.part_names)})"
+                )
         self.frame = frame
         self.config = config or Config()
         self.device = str(wp.get_device(device))
@@ -165,7 +177,8 @@ class Solver:
         depth = np.asarray(frame.depth, dtype=np.float32)
         self.depth = wp.array(depth, dtype=float, device=dev)
         K = np.asarray(frame.K, dtype=np.float64)
-        self.intrinsics = (float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
+        self.intrinsics = pixel_intrinsics(K)
+        """(fx, fy, cx, cy) in the kernels' pixel-area coordinates (``wbp.geometry.pixel_intrinsics``)."""
         self.joints = JointArrays.from_models(self.models, dev)
 
         # Particle state and per-iteration buffers (nothing is allocated after this point).

@@ -42,6 +42,7 @@ import trimesh
 from tqdm import tqdm
 
 from .assets import TOOLS, tool_urdf
+from .geometry import pixel_intrinsics
 from .io import load_object, quantize_heatmap, write_scene
 from .model import ObjectModel, axis_angle_matrix
 from .render import Renderer
@@ -143,9 +144,11 @@ class SynthConfig:
 
     @property
     def K(self) -> np.ndarray:
-        """Pinhole intrinsics (3, 3): fx = fy = focal * width / 640, principal point at the image centre."""
+        """Pinhole intrinsics (3, 3), OpenCV's: fx = fy = focal * width / 640, principal point at the image
+        centre ((W - 1) / 2, (H - 1) / 2)."""
         f = self.focal * self.width / 640.0
-        return np.array([[f, 0.0, self.width / 2.0], [0.0, f, self.height / 2.0], [0.0, 0.0, 1.0]])
+        cx, cy = (self.width - 1) / 2.0, (self.height - 1) / 2.0
+        return np.array([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])
 
 
 @dataclasses.dataclass
@@ -297,11 +300,13 @@ def _look_at_camera(rng: np.random.Generator, cfg: SynthConfig, min_distance: fl
 
 
 def _project(points: np.ndarray, camera_from_world: np.ndarray, K: np.ndarray) -> np.ndarray | None:
-    """Pixel coordinates (n, 2) of world points; None when one lies behind (or nearly at) the camera."""
+    """Pixel-area coordinates (n, 2) of world points (``wbp.geometry``: pixel (u, v) covers [u, u + 1) x
+    [v, v + 1)); None when one lies behind (or nearly at) the camera."""
     p = points @ camera_from_world[:3, :3].T + camera_from_world[:3, 3]
     if np.any(p[:, 2] < 0.05):
         return None
-    return np.column_stack([K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2], K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]])
+    fx, fy, cx, cy = pixel_intrinsics(K)
+    return np.column_stack([fx * p[:, 0] / p[:, 2] + cx, fy * p[:, 1] / p[:, 2] + cy])
 
 
 def _inside(uv: np.ndarray | None, cfg: SynthConfig, margin: float) -> bool:
@@ -466,7 +471,8 @@ def _alone_pixels(
     p = corners @ poses[k][:3, :3].T + poses[k][:3, 3]
     u0, v0, u1, v1 = 0, 0, cfg.width, cfg.height
     if np.all(p[:, 2] > 1e-3):
-        u, v = K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2], K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]
+        fx, fy, cx, cy = pixel_intrinsics(K)
+        u, v = fx * p[:, 0] / p[:, 2] + cx, fy * p[:, 1] / p[:, 2] + cy
         u0, u1 = max(0, int(math.floor(u.min())) - 1), min(cfg.width, int(math.ceil(u.max())) + 1)
         v0, v1 = max(0, int(math.floor(v.min())) - 1), min(cfg.height, int(math.ceil(v.max())) + 1)
     if u1 <= u0 or v1 <= v0:

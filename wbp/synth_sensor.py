@@ -122,7 +122,7 @@ def shade_rgb(
     flat = render.label.reshape(-1)
     hit = np.flatnonzero(flat >= 0)
     ray = np.column_stack(
-        [((hit % W) + 0.5 - K[0, 2]) / K[0, 0], ((hit // W) + 0.5 - K[1, 2]) / K[1, 1], np.ones(len(hit))]
+        [((hit % W) - K[0, 2]) / K[0, 0], ((hit // W) - K[1, 2]) / K[1, 1], np.ones(len(hit))]
     )
     points = ray * render.depth.reshape(-1)[hit, None].astype(np.float64)
     ray /= np.linalg.norm(ray, axis=1, keepdims=True)
@@ -247,7 +247,7 @@ def simulate_depth(
     jump = cv2.dilate(jump.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
     drop = jump & (rng.random((H, W)) < cfg.edge_drop)
 
-    u, v = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    u, v = np.meshgrid(np.arange(W), np.arange(H))
     ray = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1)
     cos = np.abs(np.sum(normal * ray, axis=-1)) / np.linalg.norm(ray, axis=-1)
     p_graze = np.clip(

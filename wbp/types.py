@@ -211,6 +211,26 @@ class Config:
     """Elongation (ratio of the two largest principal spreads) a point set needs to have a long axis."""
 
     def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            value, kind = getattr(self, f.name), type(f.default)
+            if kind is bool:
+                ok = isinstance(value, bool | np.bool_)
+            elif kind is int:
+                ok = isinstance(value, int | np.integer) and not isinstance(value, bool | np.bool_)
+            else:
+                ok = isinstance(value, int | float | np.integer | np.floating) and not isinstance(
+                    value, bool | np.bool_
+                )
+                ok = ok and math.isfinite(value)
+            if not ok:
+                want = {bool: "a bool", int: "an int"}.get(kind, "a finite number")
+                raise ConfigError(f"{f.name} must be {want}, got {value!r}")
+        for names, lo, hi, lo_open in _RANGES:
+            for name in names:
+                v = getattr(self, name)
+                if v < lo or (lo_open and v == lo) or v > hi:
+                    left = "(" if lo_open else "["
+                    raise ConfigError(f"{name} must be in {left}{lo}, {hi}], got {v}")
         if self.n_particles < 1:
             raise ConfigError(f"n_particles must be >= 1, got {self.n_particles}")
         if self.n_iterations < 0:
@@ -299,6 +319,30 @@ class Config:
         return self.aug_unary, pair, max(0.0, 1.0 - self.aug_unary - pair)
 
 
+_RANGES: tuple[tuple[tuple[str, ...], float, float, bool], ...] = (
+    (
+        ("rgb_weight", "depth_weight", "iou_eps", "occlusion_margin", "diffuse_pos", "diffuse_rot"),
+        0.0,
+        math.inf,
+        False,
+    ),
+    (
+        ("object_flip_jitter_pos", "object_flip_jitter_rot", "aug_rand_pos", "aug_rand_rot"),
+        0.0,
+        math.inf,
+        False,
+    ),
+    (("depth_max_error",), 0.0, math.inf, True),
+    (("heat_threshold", "init_heat_threshold", "diffuse_min_scale", "flip_prob"), 0.0, 1.0, False),
+    (("aug_unary", "aug_pair_step", "aug_pair_max"), 0.0, 1.0, False),
+    (("iou_floor", "anneal"), 0.0, 1.0, True),
+    (("message_particles",), 0, math.inf, False),
+    (("aug_pair_every", "init_oversample", "init_max"), 1, math.inf, False),
+)
+"""(fields, low, high, low excluded): the ranges of the Config fields that ``Config.__post_init__`` does not
+check one by one."""
+
+
 @dataclasses.dataclass
 class Frame:
     """One RGB-D observation with the per-part heatmaps of every object to localise."""
@@ -308,7 +352,9 @@ class Frame:
     depth: np.ndarray
     """Depth image, shape (H, W), float32, metres; 0 marks a missing measurement."""
     K: np.ndarray
-    """Pinhole intrinsics, shape (3, 3), float64 (OpenCV convention)."""
+    """Pinhole intrinsics [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], shape (3, 3), float64, OpenCV's convention
+    (ROS ``camera_info``, BOP): pixel (u, v) has its centre at (u, v), so the image centre is ((W - 1) / 2,
+    (H - 1) / 2)."""
     heatmaps: dict[str, dict[str, np.ndarray]] = dataclasses.field(default_factory=dict)
     """Heatmap by object name and part name, each shape (H, W), float32 in [0, 1]."""
 
@@ -321,6 +367,62 @@ class Frame:
     def width(self) -> int:
         """Image width W in pixels."""
         return int(self.depth.shape[1])
+
+    def check(self) -> None:
+        """Raise ``SceneError`` naming the first field that breaks the documented shapes, types and ranges.
+
+        Catches what would otherwise be used silently: depth as integer units (millimetres) rather than
+        metres, NaN or negative depth, heatmaps of another size or in 0..255, a skewed or non-finite K.
+        """
+        depth = np.asarray(self.depth)
+        if depth.ndim != 2 or depth.size == 0:
+            raise SceneError(f"Frame.depth must be (H, W), got shape {depth.shape}")
+        if not np.issubdtype(depth.dtype, np.floating):
+            raise SceneError(
+                f"Frame.depth must be float metres, got {depth.dtype} (a depth image in sensor units needs "
+                "depth * depth_scale)"
+            )
+        bad = int(np.count_nonzero(~np.isfinite(depth)))
+        if bad:
+            raise SceneError(f"Frame.depth has {bad} NaN/inf values (use 0 for a missing measurement)")
+        if float(depth.min()) < 0.0:
+            raise SceneError(f"Frame.depth has {int(np.count_nonzero(depth < 0))} negative values")
+        H, W = depth.shape
+        rgb = np.asarray(self.rgb)
+        if rgb.shape != (H, W, 3) or rgb.dtype != np.uint8:
+            raise SceneError(
+                f"Frame.rgb must be ({H}, {W}, 3) uint8 like the depth, got {rgb.shape} {rgb.dtype}"
+            )
+        problem = pinhole_problem(self.K)
+        if problem:
+            raise SceneError(f"Frame.K: {problem}")
+        for obj, parts in self.heatmaps.items():
+            for part, h in parts.items():
+                h = np.asarray(h)
+                where = f"Frame.heatmaps[{obj!r}][{part!r}]"
+                if h.shape != (H, W):
+                    raise SceneError(f"{where} has shape {h.shape}, the depth is ({H}, {W})")
+                if h.size and not (
+                    np.all(np.isfinite(h)) and float(h.min()) >= 0.0 and float(h.max()) <= 1.0
+                ):
+                    lo, hi = float(np.nanmin(h)), float(np.nanmax(h))
+                    raise SceneError(f"{where} must lie in [0, 1] (255 = 1.0 in a PNG), got [{lo}, {hi}]")
+
+
+def pinhole_problem(K) -> str | None:
+    """What makes ``K`` no pinhole matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with finite entries and fx, fy
+    > 0 (skew is not modelled), or None."""
+    try:
+        K = np.asarray(K, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        return f"K must be a 3x3 matrix of numbers: {e}"
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+        return f"K must be a finite 3x3 matrix, got shape {K.shape}"
+    pinhole = K[0, 1] == 0 and K[1, 0] == 0 and np.array_equal(K[2], [0.0, 0.0, 1.0])
+    if not (K[0, 0] > 0 and K[1, 1] > 0 and pinhole):
+        want = "[[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0 (no skew)"
+        return f"K is not a pinhole matrix {want}: {K.tolist()}"
+    return None
 
 
 @dataclasses.dataclass

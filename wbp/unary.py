@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from wbp.geometry import bounding_box, bounding_sphere, matrix_to_pq
+from wbp.geometry import bounding_box, bounding_sphere, matrix_to_pq, pixel_intrinsics
 from wbp.kernels.unary import make_unary_kernel
 from wbp.parallel import cpu_ranges, cpu_threads, run_parallel
 from wbp.types import Config
@@ -74,8 +74,9 @@ def launch_unary(
             cell (read on the device, so a captured graph draws fresh pixels when the solver bumps it).
         fx: Focal length along x [px].
         fy: Focal length along y [px].
-        cx: Principal point x [px] (pixel (u, v) has its centre at (u + 0.5, v + 0.5)).
-        cy: Principal point y [px].
+        cx: Principal point x [px] in pixel-area coordinates (pixel (u, v) has its centre at (u + 0.5,
+            v + 0.5): an OpenCV cx + 0.5, ``wbp.geometry.pixel_intrinsics``).
+        cy: Principal point y [px], likewise.
         config: Supplies max_rays, heat_threshold, depth_max_error, depth_sigma, rgb_weight, depth_weight,
             iou_floor, iou_eps, occlusion_margin, ray_jitter and use_depth.
         log_unary_out: Log unary of each particle, shape (n_parts, n_cap), float.
@@ -212,10 +213,7 @@ def compute_unary(
         ),
         wp.array(np.asarray(depth, dtype=np.float32), dtype=float, device=device),
         wp.array([seed], dtype=int, device=device),
-        K[0, 0],
-        K[1, 1],
-        K[0, 2],
-        K[1, 2],
+        *pixel_intrinsics(K),
         config,
         log_unary,
         stats,

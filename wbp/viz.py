@@ -54,6 +54,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 from matplotlib import colormaps
 
+from .geometry import pixel_intrinsics
 from .metrics import add
 from .render import Renderer
 
@@ -118,6 +119,13 @@ def select_particles(log_w: np.ndarray, max_points: int) -> np.ndarray:
     else:
         idx = np.arange(n)
     return idx[np.argsort(-lw[idx], kind="stable")]
+
+
+def _pixel_area_K(K: np.ndarray) -> np.ndarray:
+    """Rerun's pinhole takes the principal point in pixel-area coordinates (the image spans [0, W] x [0, H]);
+    ``Frame.K`` is OpenCV's (``wbp.geometry``)."""
+    fx, fy, cx, cy = pixel_intrinsics(K)
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
 class RerunObserver:
@@ -262,7 +270,7 @@ class RerunObserver:
         rec.log(
             "world/camera",
             rr.Pinhole(
-                image_from_camera=np.asarray(frame.K, dtype=np.float64),
+                image_from_camera=_pixel_area_K(frame.K),
                 width=frame.width,
                 height=frame.height,
                 camera_xyz=rr.ViewCoordinates.RDF,

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import numbers
 import os
 from pathlib import Path
 
@@ -13,7 +14,7 @@ import cv2
 import numpy as np
 
 from ..model import ObjectModel
-from ..types import Frame, Scene, SceneError, SceneObject
+from ..types import Frame, Scene, SceneError, SceneObject, pinhole_problem
 from .urdf import load_object
 
 _UINT16_MAX = 65535
@@ -97,12 +98,18 @@ def read_scene(path: str | os.PathLike) -> Scene:
     heatmaps: dict[str, dict[str, np.ndarray]] = {}
     heat_dir = folder / "heatmaps"
     if heat_dir.is_dir():
-        for obj_dir in sorted(p for p in heat_dir.iterdir() if p.is_dir()):
+        for obj_dir in _listing(heat_dir):
+            if not obj_dir.is_dir():
+                raise SceneError(
+                    f"{obj_dir}: expected only folders heatmaps/<object>/ holding <part>.png files"
+                )
             if obj_dir.name not in names:
                 raise SceneError(
                     f"{obj_dir}: heatmaps of object {obj_dir.name!r}, which objects.json does not list"
                 )
-            for file in sorted(obj_dir.glob("*.png")):
+            for file in _listing(obj_dir):
+                if file.suffix != ".png" or not file.is_file():
+                    raise SceneError(f"{file}: expected only <part>.png files in {obj_dir}")
                 raw = _read_image(file, (height, width))
                 if raw.dtype != np.uint8 or raw.ndim != 2:
                     raise SceneError(
@@ -134,7 +141,7 @@ def write_scene(path: str | os.PathLike, scene: Scene) -> None:
     frame = scene.frame
     K = _check_K(frame.K, folder / "camera.json")
     depth_scale = scene.depth_scale
-    if not (isinstance(depth_scale, int | float) and math.isfinite(depth_scale) and depth_scale > 0):
+    if not (_is_number(depth_scale) and math.isfinite(depth_scale) and depth_scale > 0):
         raise SceneError(
             f"{folder / 'camera.json'}: depth_scale must be a positive number, got {depth_scale!r}"
         )
@@ -161,10 +168,16 @@ def write_scene(path: str | os.PathLike, scene: Scene) -> None:
         )
 
     names = [o.name for o in scene.objects]
+    if not names:
+        raise SceneError(f"{folder / 'objects.json'}: the scene has no objects")
     for o in scene.objects:
         _check_name(o.name, folder / "objects.json", "object")
     if len(set(names)) != len(names):
         raise SceneError(f"{folder / 'objects.json'}: object names are not unique: {names}")
+    for o in scene.objects:
+        urdf = Path(o.urdf) if Path(o.urdf).is_absolute() else folder / o.urdf
+        if not urdf.is_file():
+            raise SceneError(f"{folder / 'objects.json'}: URDF of object {o.name!r} not found: {urdf}")
     heat_files: dict[Path, np.ndarray] = {}
     for obj, parts in frame.heatmaps.items():
         if obj not in names:
@@ -220,7 +233,8 @@ def write_scene(path: str | os.PathLike, scene: Scene) -> None:
 def validate_scene(
     scene: Scene, models: dict[str, ObjectModel], path: str | os.PathLike | None = None
 ) -> None:
-    """Check a scene against its object models: every heatmap and ground-truth part must exist in the model.
+    """Check a scene against its object models: every heatmap and ground-truth part must exist in the model,
+    and an object with ground truth must have it for every part (ADD is over all of an object's parts).
 
     Args:
         scene: The scene.
@@ -228,7 +242,8 @@ def validate_scene(
         path: The scene folder, used only to name files in error messages.
 
     Raises:
-        SceneError: An object has no model, or a heatmap or gt.json names a part its object lacks.
+        SceneError: An object has no model, a heatmap or gt.json names a part its object lacks, or gt.json
+            lacks a part of an object it lists.
     """
     folder = Path(path).absolute() if path is not None else Path()
     for o in scene.objects:
@@ -253,6 +268,11 @@ def validate_scene(
                 raise SceneError(
                     f"{folder / 'gt.json'}: object {obj!r} has no part {part!r} (parts: {', '.join(known)})"
                 )
+        missing = [p for p in known if p not in parts]
+        if missing:
+            raise SceneError(
+                f"{folder / 'gt.json'}: object {obj!r} has no pose for part(s) {', '.join(missing)}"
+            )
 
 
 def load_scene_models(scene: Scene, n_points: int = 500, seed: int = 0) -> dict[str, ObjectModel]:
@@ -277,6 +297,15 @@ def load_scene_models(scene: Scene, n_points: int = 500, seed: int = 0) -> dict[
             cache[key] = load_object(key, n_points=n_points, seed=seed)
         out[o.name] = cache[key]
     return out
+
+
+def _is_number(x) -> bool:
+    return isinstance(x, numbers.Real) and not isinstance(x, bool | np.bool_)
+
+
+def _listing(folder: Path) -> list[Path]:
+    """The entries of a folder, sorted, without hidden ones (``.DS_Store``, editor files)."""
+    return sorted(p for p in folder.iterdir() if not p.name.startswith("."))
 
 
 def _describe(image: np.ndarray) -> str:
@@ -318,18 +347,10 @@ def _write_image(file: Path, image: np.ndarray) -> None:
 
 
 def _check_K(K, file: Path) -> np.ndarray:
-    try:
-        K = np.asarray(K, dtype=np.float64)
-    except (TypeError, ValueError) as e:
-        raise SceneError(f"{file}: K must be a 3x3 matrix of numbers: {e}") from e
-    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
-        raise SceneError(f"{file}: K must be a finite 3x3 matrix, got shape {K.shape}")
-    if not (K[0, 0] > 0 and K[1, 1] > 0) or K[1, 0] != 0 or not np.array_equal(K[2], [0.0, 0.0, 1.0]):
-        raise SceneError(
-            f"{file}: K is not a pinhole matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0: "
-            f"{K.tolist()}"
-        )
-    return K
+    problem = pinhole_problem(K)
+    if problem:
+        raise SceneError(f"{file}: {problem}")
+    return np.asarray(K, dtype=np.float64)
 
 
 def _read_camera(file: Path) -> tuple[np.ndarray, float, int, int]:
@@ -371,8 +392,8 @@ def _check_name(name, file: Path, what: str) -> None:
 
 def _read_objects(file: Path, folder: Path) -> list[SceneObject]:
     data = _read_json(file)
-    if not isinstance(data, list):
-        raise SceneError(f"{file}: expected a list of {{'name': ..., 'urdf': ...}}")
+    if not isinstance(data, list) or not data:
+        raise SceneError(f"{file}: expected a non-empty list of {{'name': ..., 'urdf': ...}}")
     objects = []
     for i, entry in enumerate(data):
         if not isinstance(entry, dict) or not isinstance(entry.get("urdf"), str) or not entry["urdf"]:

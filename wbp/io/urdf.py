@@ -306,12 +306,15 @@ def _resolve_mesh_path(filename: str, urdf_dir: Path) -> tuple[Path | None, list
     if filename.startswith("package://"):
         rest = Path(filename[len("package://") :])
         package, sub = rest.parts[0], Path(*rest.parts[1:]) if len(rest.parts) > 1 else Path()
-        # No ROS package index here: look for the package folder among the URDF's folder and its ancestors.
-        candidates = []
-        for folder in [urdf_dir, *urdf_dir.parents]:
-            if folder.name == package:
-                candidates.append(folder / sub)
-            candidates += [folder / rest, folder / sub]
+        # No ROS package index here. In order: a folder named after the package on $ROS_PACKAGE_PATH, or
+        # among the URDF's folder and its ancestors, or beside one of them; last, the path without the
+        # package name under each of them (a URDF copied out of its package with its mesh folders).
+        ups = [urdf_dir, *urdf_dir.parents]
+        roots = [Path(r) for r in os.environ.get("ROS_PACKAGE_PATH", "").split(os.pathsep) if r]
+        candidates = [r / rest for r in roots]
+        candidates += [f / sub for f in ups if f.name == package]
+        candidates += [f / rest for f in ups]
+        candidates += [f / sub for f in ups]
     else:
         p = Path(filename)
         candidates = [p if p.is_absolute() else urdf_dir / p]
