@@ -129,6 +129,15 @@ def run_eval_cmd(args: argparse.Namespace) -> int:
     if devices and args.device:
         raise WbpError("give --device or --devices, not both")
     device = args.device or (devices[0] if devices else default_device())
+    if args.width < 8 or args.height < 8:
+        raise WbpError(f"--width and --height must be at least 8, got {args.width} x {args.height}")
+    import warp as wp
+
+    for d in {device, *(devices or [])}:
+        try:
+            wp.get_device(d)
+        except (RuntimeError, ValueError) as e:
+            raise WbpError(f"device {d!r} is not available ({e})") from None
     cache = args.cache or os.environ.get("WBP_CACHE") or str(Path.home() / ".cache" / "wbp")
     progress = not args.quiet
     if args.heatmaps == "learned":

@@ -256,6 +256,14 @@ def test_eval_bad_config_stops_before_scenes(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "Config has no field 'occlusion_margn'" in err[0]
     assert not (tmp_path / "c").exists()
+    for extra, message in (
+        (["--device", "cuda:7"], "device 'cuda:7' is not available"),
+        (["--device", "cpu", "--width", "4"], "--width and --height must be at least 8"),
+    ):
+        assert main([*args, *extra]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and message in err[0], err
+        assert not (tmp_path / "c").exists()
 
 
 @pytest.mark.parametrize(

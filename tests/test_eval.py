@@ -305,6 +305,16 @@ def test_benchmark_scenes_cached_and_manifest_written_only_on_change(tmp_path):
     assert two[0].folder == one[0].folder
     assert sorted(json.loads(manifest.read_text())["scenes"]) == ["uncluttered_000", "uncluttered_001"]
     assert not list(manifest.parent.glob("*.tmp"))
+    # A cache an older wbp wrote (another format: its camera.json's K in another pixel convention) is
+    # regenerated, not read.
+    old = json.loads(manifest.read_text())
+    old["format"] = 1
+    manifest.write_text(json.dumps(old))
+    camera = two[0].folder / "camera.json"
+    camera.write_text(camera.read_text().replace("31.5", "32.0"))
+    benchmark_scenes(tmp_path, 2, 0, width=64, height=48, progress=False)
+    assert json.loads(camera.read_text())["K"][0][2] == 31.5
+    assert json.loads(manifest.read_text())["format"] == 2
 
 
 def test_part_clouds_back_project_heat_pixel_centres(rng):
