@@ -6,6 +6,7 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from wbp.apps.cli import main
 from wbp.eval import device_name, fill_missing_parts, table1, table2
@@ -249,6 +250,40 @@ def test_resume_runs_only_the_scenes_left(tmp_path, capsys):
     (cut / "run.json").write_text(json.dumps(made))
     assert main(["eval", "--out", str(cut), "--resume", *common]) == 2
     assert "solver default n_particles: 7 vs 300" in capsys.readouterr().err
+
+
+def test_eval_keeps_earlier_rows(tmp_path, capsys, monkeypatch):
+    """Nothing an earlier run measured is lost or mixed in: a run without --resume into a folder holding
+    rows is refused, a resume with fewer scenes is refused, and a resumed run keeps its rows in the partial
+    file alone until it ends (a stale results.jsonl cannot stand for it)."""
+    common = ["--methods", "Parts-PF", "--particles", "10", "--iterations", "2", "--width", "96"]
+    common += ["--height", "72", "--cache", str(tmp_path / "c"), "--device", "cpu", "--quiet"]
+    out = tmp_path / "run"
+    assert main(["eval", "--out", str(out), "--scenes", "2", *common]) == 0
+    rows = (out / "results.jsonl").read_bytes()
+    two = {r["scene"] for r in read_rows(out)}
+    capsys.readouterr()
+    assert main(["eval", "--out", str(out), "--scenes", "2", "--seed", "1", *common]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "holds the rows of an earlier run (results.jsonl): --resume continues it" in err, err
+    assert main(["eval", "--out", str(out), "--scenes", "1", "--resume", *common]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "with fewer scenes: it holds rows of 1 scene(s) not asked for now" in err, err
+    assert (out / "results.jsonl").read_bytes() == rows  # both refusals left the run as it was
+
+    def cut_short(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    with monkeypatch.context() as m:
+        m.setattr("wbp.distributed.map_scenes", cut_short)
+        assert main(["eval", "--out", str(out), "--scenes", "3", "--resume", *common]) == 130  # interrupted
+    assert not (out / "results.jsonl").exists()  # the 2-scene rows no longer pass for the 3-scene run
+    kept = [json.loads(x) for x in (out / "results.partial.jsonl").read_text().splitlines()]
+    assert {r["scene"] for r in kept} == two
+    assert main(["eval", "--out", str(out), "--scenes", "3", "--resume", *common]) == 0
+    assert "; 2 scenes kept from the run resumed" in capsys.readouterr().out
+    three = {r["scene"] for r in read_rows(out)}
+    assert len(three) == 3 and two < three
 
 
 def read_rows(folder: Path) -> list[dict]:

@@ -682,14 +682,17 @@ def run_eval(
         devices: Spread the scenes over these devices, one worker process each.
         ray_address: Run the scenes as Ray tasks on this cluster (``"local"`` starts one).
         resume: Continue a run of the same methods and settings cut short in ``out_dir``: the scenes in its
-            ``results.partial.jsonl`` are kept, not run again (a complete ``results.jsonl`` is kept whole).
+            ``results.partial.jsonl`` are kept, not run again (a complete ``results.jsonl`` is kept whole;
+            ``scenes`` may add scenes to it, not leave any out).
 
     Returns:
         ``{"table1": ..., "table2": ..., "rows": [...], "excluded": n, "resumed": scenes kept}``.
 
     Raises:
         RuntimeError: A scene failed (after all the others ran); the message lists each failure.
-        ConfigError: ``resume`` with a run of other methods or settings in ``out_dir``.
+        ConfigError: ``resume`` with a run of other methods or settings in ``out_dir``, or of scenes not in
+            ``scenes``; without ``resume``, an ``out_dir`` that holds the rows of an earlier run (nothing is
+            overwritten).
     """
     from .distributed import map_scenes
 
@@ -715,11 +718,22 @@ def run_eval(
         "solver_defaults": solver_defaults(),
         "solver_configs": solver_configs(settings),
     }
-    partial = out / "results.partial.jsonl"
-    kept = _resumable_rows(out, run, scenes) if resume else []
+    partial, complete = out / "results.partial.jsonl", out / "results.jsonl"
+    if resume:
+        kept = _resumable_rows(out, run, scenes)
+    else:
+        earlier = [f.name for f in (complete, partial) if f.is_file() and f.stat().st_size]
+        if earlier:
+            raise ConfigError(
+                f"{out} holds the rows of an earlier run ({', '.join(earlier)}): --resume continues it, "
+                "another --out starts afresh"
+            )
+        kept = []
     (out / RUN_FILE).write_text(json.dumps(run, indent=1))
     done = {r["scene"] for r in kept}
     partial.write_text("".join(json.dumps(row) + "\n" for row in kept))
+    # Until this run ends, its rows (the kept ones too) are in the partial file alone.
+    complete.unlink(missing_ok=True)
     jobs = [
         SceneJob(scene=bs, methods=list(methods), settings=settings) for bs in scenes if bs.name not in done
     ]
@@ -757,6 +771,10 @@ def _resumable_rows(out: Path, run: dict, scenes: Sequence[BenchScene]) -> list[
     with a row for every method and instance (a scene cut off in the middle of its rows runs again);
     [] when ``out`` holds no earlier run."""
     if not (out / RUN_FILE).is_file():
+        if any((out / f).is_file() for f in ("results.jsonl", "results.partial.jsonl")):
+            raise ConfigError(
+                f"cannot resume the run in {out}: it has rows but no {RUN_FILE} saying how they were made"
+            )
         return []
     prev = json.loads((out / RUN_FILE).read_text())
     diff = _run_diff(prev, run)
@@ -768,6 +786,12 @@ def _resumable_rows(out: Path, run: dict, scenes: Sequence[BenchScene]) -> list[
         if not (out / name).is_file():
             continue
         rows, _ = _read_rows(out / name)  # a scene cut off mid-rows fails the count below
+        extra = sorted({r["scene"] for r in rows} - {bs.name for bs in scenes})
+        if extra:
+            raise ConfigError(
+                f"cannot resume the run in {out} with fewer scenes: it holds rows of {len(extra)} scene(s) "
+                f"not asked for now ({', '.join(extra[:3])}{', ...' if len(extra) > 3 else ''})"
+            )
         counts: dict[tuple[str, str], int] = {}
         for r in rows:
             counts[r["scene"], r["method"]] = counts.get((r["scene"], r["method"]), 0) + 1
