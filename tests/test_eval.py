@@ -6,7 +6,6 @@ import shutil
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from wbp.apps.cli import main
 from wbp.eval import device_name, fill_missing_parts, table1, table2
