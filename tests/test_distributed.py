@@ -31,6 +31,24 @@ def _probe(item, device):
     }
 
 
+def _crashy(item, device):
+    """Worker-side: item 2 kills its worker process (as a crash in native code would), the others take a
+    moment and report themselves."""
+    if item == 2:
+        time.sleep(0.2)  # its neighbour is running when it dies
+        os._exit(3)
+    time.sleep(0.3)
+    return item * 10
+
+
+def _marking(item, device):
+    """Worker-side: leaves a file per item started (item = (folder, i)), then takes a while."""
+    folder, i = item
+    (folder / f"started_{i}").write_text("")
+    time.sleep(1.0)
+    return i
+
+
 @pytest.fixture(scope="module")
 def scenes(tmp_path_factory):
     """Three small synthetic scene folders (160x120, two tools each) under one batch folder."""
@@ -86,6 +104,32 @@ def test_two_workers_order_and_failure_capture():
         from wbp.parallel import cpu_threads
 
         assert all(r.value["threads"] == max(1, cpu_threads() // 2) for r in good)
+
+
+def test_dead_worker_fails_its_item_alone():
+    """A worker process that dies breaks the pool; the item it ran fails alone (WorkerDied, run again by
+    itself to tell it from the one beside it), and every other item completes."""
+    items = list(range(6))
+    seen = []
+    results = map_scenes(_crashy, items, ["cpu", "cpu"], progress=False, on_result=seen.append)
+    assert sorted(r.index for r in seen) == items  # each once
+    assert [r.ok for r in results] == [True, True, False, True, True, True]
+    assert results[2].error_type == "WorkerDied" and "died while running it" in results[2].error
+    assert [r.value for r in results if r.ok] == [0, 10, 30, 40, 50]
+
+
+def test_interrupt_stops_the_workers(tmp_path):
+    """An exception in the parent (Ctrl-C, here raised by on_result at the first result) propagates at once
+    and the workers are stopped: the queued items never start."""
+
+    def stop(result):
+        raise KeyboardInterrupt
+
+    items = [(tmp_path, i) for i in range(8)]
+    with pytest.raises(KeyboardInterrupt):
+        map_scenes(_marking, items, ["cpu", "cpu"], progress=False, on_result=stop)
+    time.sleep(1.5)  # a worker left running would start another item by now
+    assert len(list(tmp_path.glob("started_*"))) <= 3  # two running and at most one handed on
 
 
 def test_batch_two_workers_identical(scenes, single, tmp_path, capsys):

@@ -22,7 +22,10 @@ folder paths plus settings), so every worker reads its scene itself. With Ray on
 paths must therefore name a shared file system.
 
 An exception in one item is caught where it ran and becomes an error ``Result`` (exception type, message,
-traceback); it is logged on the ``wbp.distributed`` logger and the other items complete.
+traceback); it is logged on the ``wbp.distributed`` logger and the other items complete. A worker process
+that dies (a crash in native code, an out-of-memory kill) fails only the item it ran (``WorkerDied``: the
+items that had started run again one at a time to tell which), and the rest go on in a new pool. Ctrl-C
+(or any exception in the parent, ``on_result``'s included) stops the worker processes and propagates.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ import argparse
 import dataclasses
 import logging
 import os
+import signal
 import time
 import traceback
 from collections.abc import Callable, Sequence
@@ -161,9 +165,11 @@ def _pin_cuda(device: str) -> str:
 _WORKER: dict[str, Any] = {}
 
 
-def _pool_init(device_queue, cpu_threads: int | None = None) -> None:
+def _pool_init(device_queue, cpu_threads: int | None = None, started=None) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's: it stops the workers itself
     device = device_queue.get()
     _WORKER["label"] = device
+    _WORKER["started"] = started
     if device == "cpu" and cpu_threads and "WBP_CPU_THREADS" not in os.environ:
         os.environ["WBP_CPU_THREADS"] = str(cpu_threads)  # CPU workers share the cores (wbp.parallel)
     try:
@@ -174,6 +180,8 @@ def _pool_init(device_queue, cpu_threads: int | None = None) -> None:
 
 
 def _pool_run(fn: Callable, index: int, item: Any) -> Result:
+    if _WORKER.get("started") is not None:
+        _WORKER["started"].put(index)  # a SimpleQueue writes at once: the parent sees it if this process dies
     if "init_error" in _WORKER:
         kind, msg = _WORKER["init_error"]
         return Result(index=index, item=item, device=_WORKER["label"], error_type=kind, error=msg)
@@ -215,35 +223,90 @@ def _in_process(fn, items, device, progress, on_result) -> list[Result]:
 
 
 def _process_pool(fn, items, devices, progress, on_result) -> list[Result]:
+    """The items over one worker process per device. A worker process that dies (a crash in native code, an
+    out-of-memory kill) breaks the executor; the items that had started then run again one at a time, so
+    that the one whose worker dies again fails alone (``WorkerDied``), and the others go on in a new pool."""
+    out: list[Result | None] = [None] * len(items)
+    with _bar(len(items), progress, f"scenes on {len(devices)} workers") as bar:
+
+        def finish(i: int, result: Result) -> None:
+            out[i] = result
+            on_result(result)
+            bar.update()
+
+        todo = list(range(len(items)))
+        while todo:
+            started, broken = _pool_round(fn, items, todo, devices, finish)
+            todo = [i for i in todo if out[i] is None]
+            if not broken:
+                break
+            suspects = [i for i in todo if i in started]
+            log.warning(
+                "a worker process died (%s); rerunning %d started item(s) alone", broken, len(suspects)
+            )
+            for i in suspects:
+                _, again = _pool_round(fn, items, [i], devices[:1], finish)
+                if again and out[i] is None:
+                    error = f"its worker process died while running it ({again})"
+                    finish(
+                        i,
+                        Result(
+                            index=i, item=items[i], device=devices[0], error_type="WorkerDied", error=error
+                        ),
+                    )
+            if not suspects:  # the workers died before they ran anything: no new pool would do better
+                for i in todo:
+                    error = f"the worker processes died before running it ({broken})"
+                    finish(
+                        i, Result(index=i, item=items[i], device="?", error_type="WorkerDied", error=error)
+                    )
+            todo = [i for i in todo if out[i] is None]
+    return out  # type: ignore[return-value]
+
+
+def _pool_round(fn, items, indices, devices, finish) -> tuple[set[int], str | None]:
+    """Run ``items[indices]`` on a fresh pool of one worker per device; ``finish(i, result)`` for every item
+    that completed. Returns the indices whose run started and, when a worker process died, why (else None).
+    Any exception here (Ctrl-C) cancels what is queued and terminates the workers before it propagates."""
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures.process import BrokenProcessPool
 
     from .parallel import cpu_threads
 
     ctx = mp.get_context("spawn")
-    queue = ctx.Queue()
+    queue, started_q = ctx.Queue(), ctx.SimpleQueue()
     for d in devices:
         queue.put(d)
     n_cpu = sum(d == "cpu" for d in devices)
     threads = max(1, cpu_threads() // n_cpu) if n_cpu else None
-    out: list[Result | None] = [None] * len(items)
-    desc = f"scenes on {len(devices)} workers"
-    with (
-        ProcessPoolExecutor(
-            len(devices), mp_context=ctx, initializer=_pool_init, initargs=(queue, threads)
-        ) as pool,
-        _bar(len(items), progress, desc) as bar,
-    ):
-        futures = {pool.submit(_pool_run, fn, i, item): i for i, item in enumerate(items)}
+    pool = ProcessPoolExecutor(
+        len(devices), mp_context=ctx, initializer=_pool_init, initargs=(queue, threads, started_q)
+    )
+    broken = None
+    try:
+        futures = {pool.submit(_pool_run, fn, i, items[i]): i for i in indices}
         for fut in as_completed(futures):
             i = futures[fut]
             try:
-                out[i] = fut.result()
-            except Exception as e:  # a worker died (e.g. a crash in native code) or a result did not pickle
-                out[i] = Result(index=i, item=items[i], device="?", error_type=type(e).__name__, error=str(e))
-            on_result(out[i])
-            bar.update()
-    return out  # type: ignore[return-value]
+                result = fut.result()
+            except BrokenProcessPool as e:
+                broken = str(e) or "BrokenProcessPool"
+                continue
+            except Exception as e:  # a result that did not pickle
+                result = Result(index=i, item=items[i], device="?", error_type=type(e).__name__, error=str(e))
+            finish(i, result)
+    except BaseException:
+        procs = list((getattr(pool, "_processes", None) or {}).values())  # shutdown() forgets them
+        pool.shutdown(wait=False, cancel_futures=True)
+        for proc in procs:
+            proc.terminate()
+        raise
+    pool.shutdown(wait=True)
+    started = set()
+    while not started_q.empty():
+        started.add(started_q.get())
+    return started, broken
 
 
 def _ray(fn, items, devices, ray_address, progress, on_result) -> list[Result]:
