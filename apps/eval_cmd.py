@@ -6,6 +6,7 @@ import argparse
 import json
 import math
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -146,6 +147,13 @@ def run_eval_cmd(args: argparse.Namespace) -> int:
         weights = Path(args.seg_weights) if args.seg_weights else WEIGHTS_PATH
         if not weights.is_file():
             raise WbpError(f"--heatmaps learned: no segmentation weights at {weights} (see `wbp train-seg`)")
+        from wbp.seg import torch_device
+
+        if any(d.startswith("cuda") and torch_device(d) == "cpu" for d in {device, *(devices or [])}):
+            print(
+                "note: this torch build has no CUDA: the segmentation network runs on the CPU",
+                file=sys.stderr,
+            )
     settings = EvalSettings(
         particles=args.particles,
         iterations=args.iterations,

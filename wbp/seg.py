@@ -23,6 +23,7 @@ import functools
 import json
 import math
 import multiprocessing
+import os
 import sys
 import time
 from collections.abc import Mapping
@@ -517,6 +518,8 @@ def train_seg(cfg: TrainConfig, out: str | Path, command: str = "", progress: bo
     start = time.perf_counter()
     fw, fh = _frame_size(cfg.res, cfg.frame_scale)
     train_seeds, val_seeds = split_seeds(cfg.scenes, cfg.seed)
+    if not val_seeds:
+        raise ValueError(f"train_seg needs at least 10 scenes (one in ten validates), got {cfg.scenes}")
     frames = make_scenes(train_seeds + val_seeds, fw, fh, cfg.synth_device, progress, cfg.workers)
     train, val = frames.subset(set(train_seeds)), frames.subset(set(val_seeds))
     synth_s = time.perf_counter() - start
@@ -646,8 +649,13 @@ def save_weights(model: DRNSeg, path: str | Path, record: dict) -> None:
         "frame_res": list(record["frame_res"]),
         "state_dict": {k: v.cpu() for k, v in state.items()},
     }
-    torch.save(payload, path)
-    path.with_suffix(".json").write_text(json.dumps(record, indent=1))
+    # Each file replaced whole: a run killed mid-save keeps the previous epoch's weights and record.
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+    record_tmp = path.with_name(f"{path.stem}.json.{os.getpid()}.tmp")
+    record_tmp.write_text(json.dumps(record, indent=1))
+    os.replace(record_tmp, path.with_suffix(".json"))
 
 
 # ---------------------------------------------------------------------------------------------------------

@@ -193,7 +193,11 @@ class RerunObserver:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.rec = rr.RecordingStream(application_id, recording_id=uuid.uuid4())
         self.rec.save(self.path, default_blueprint=self.blueprint())
-        self.log_static()
+        try:
+            self.log_static()
+        except BaseException:
+            self.close()  # the .rrd holds what was logged, complete, rather than a recording left open
+            raise
 
     # Layout.
 
