@@ -327,3 +327,13 @@ def test_train_seg_budget_and_record(tmp_path):
     assert saved["history"] == record["history"] and saved["command"] == "test"
     model, classes, frame = load_weights(tmp_path / "w.pt")
     assert frame == (96, 72) and len(classes) == len(seg_classes()) and model.width_mult == 0.125
+
+
+def test_train_seg_needs_validation_scenes(tmp_path):
+    """Fewer than 10 scenes leave none to validate on: train_seg refuses, before generating any, rather
+    than record a validation IoU it never measured."""
+    from wbp.seg import TrainConfig, train_seg
+
+    with pytest.raises(ValueError, match="at least 10 scenes"):
+        train_seg(TrainConfig(scenes=9), tmp_path / "w.pt", progress=False)
+    assert not list(tmp_path.iterdir())
