@@ -243,7 +243,8 @@ def test_capped_sums_match_cell_reference(device, rng, jitter):
 
 def test_ray_box_known_cases():
     """A centred sphere gets half-width f r / sqrt(z^2 - r^2); a camera-facing cube its front face's box."""
-    K = np.array([[100.0, 0.0, 50.0], [0.0, 100.0, 40.0], [0.0, 0.0, 1.0]])
+    # OpenCV's K: the optical axis meets the image at (50, 40) in the boxes' pixel-area coordinates.
+    K = np.array([[100.0, 0.0, 49.5], [0.0, 100.0, 39.5], [0.0, 0.0, 1.0]])
     pose = np.eye(4)[None, None].copy()
     pose[..., 2, 3] = 0.5
     pad = 1 + 1e-4
