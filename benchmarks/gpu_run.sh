@@ -5,7 +5,7 @@
 #   export PYTHONPATH=/tmp/site && bash benchmarks/gpu_run.sh eval-seg   # full eval + seg training, together
 #   export PYTHONPATH=/tmp/site && bash benchmarks/gpu_run.sh eval       # the scenes eval-seg did not finish
 #   export PYTHONPATH=/tmp/site && bash benchmarks/gpu_run.sh eval-learned   # the tables on learned heatmaps
-#   export PYTHONPATH=/tmp/site && bash benchmarks/gpu_run.sh ablation       # paper vs default, three seeds
+#   export PYTHONPATH=/tmp/site && bash benchmarks/gpu_run.sh ablation       # paper, x30 vs default, 3 seeds
 #   export PYTHONPATH=/tmp/site && bash benchmarks/gpu_run.sh particles      # MP+RGB-D at N = 1000, 3000
 # Installs the checkout into /tmp/site (no index) and packs logs and results into $OUT/<stage>.tgz (a device
 # call returns at most 8 files); the seg weights come back beside it. Unpack here with
@@ -86,11 +86,12 @@ eval-learned)
   ;;
 ablation)
   # MP+RGB-D on the full benchmark, three solver seeds: the paper's method (uniform init, the paper's unary,
-  # no flips), the default without the axis proposals, and the default (benchmarks/ACCURACY.md: CPU figures).
-  # ABLATION_SEEDS="0" / "1 2" splits the nine runs over two device calls (10 minutes each at most).
+  # no flips), the default without the axis proposals, the default with the initial draw oversampled x30
+  # (session 15: the class target at both CPU seeds), and the default (benchmarks/ACCURACY.md: CPU figures).
+  # ABLATION_SEEDS="0" / "1" / "2" splits the twelve runs over device calls (10 minutes each at most).
   paper="occlusion_margin=0 object_flip_every=0 init_axis_frac=0 init_oversample=1 flip_prob=0 depth_sigma=0.01"
   for seed in ${ABLATION_SEEDS:-0 1 2}; do
-    for v in "paper:$paper" "noaxis:init_axis_frac=0" "default:init_axis_frac=0.8"; do
+    for v in "paper:$paper" "noaxis:init_axis_frac=0" "os30:init_oversample=30" "default:init_axis_frac=0.8"; do
       name="${v%%:*}"; cfgs=""; for c in ${v#*:}; do cfgs="$cfgs --config $c"; done
       t 170 python3 -P -m wbp.apps.cli eval --out "$res/ablation_${name}_s$seed" --methods MP+RGB-D \
         --device $DEV --cache /tmp/wbp-cache --seed "$seed" --quiet $cfgs 2>&1 | tail -3
