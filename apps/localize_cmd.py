@@ -36,10 +36,11 @@ def _config(args: argparse.Namespace | LocalizeJob, device: str) -> Config:
     return method_config(args.method, base, args.iterations).with_overrides(args.config)
 
 
-def _device(args: argparse.Namespace) -> str:
+def _device(args: argparse.Namespace, device: str | None = None) -> str:
+    """``device`` (default: ``--device``, else ``default_device()``) as Warp names it, if it is there."""
     import warp as wp
 
-    device = args.device or default_device()
+    device = device or args.device or default_device()
     try:
         return str(wp.get_device(device))
     except (RuntimeError, ValueError) as e:
@@ -271,6 +272,8 @@ def run_localize_batch(args: argparse.Namespace) -> int:
     ray_address = getattr(args, "ray", None)
     if devices is None and ray_address is None:
         devices = [_device(args)]
+    for d in devices or []:
+        _device(args, d)  # an absent device fails here, not in every worker's item
     if args.profile:
         raise SceneError("--profile times one scene: give a scene folder, not a folder of scenes")
     for d in devices or ["cpu"]:

@@ -170,6 +170,9 @@ def test_localize_batch_profile_and_skipped_folders(scene_dir, tmp_path, capsys)
     args = ["localize", str(batch), "--out", str(tmp_path / "o"), "--device", "cpu"]
     assert main([*args, "--profile"]) == 2
     assert "--profile times one scene" in capsys.readouterr().err
+    bad_devices = ["localize", str(batch), "--out", str(tmp_path / "o"), "--devices", "cpu,cuda:7"]
+    assert main(bad_devices) == 2
+    assert "device 'cuda:7' is not available" in capsys.readouterr().err
     assert main([*args, "--particles", "20", "--iterations", "1"]) == 0
     out = capsys.readouterr().out
     assert "skipped 1 folder(s) without camera.json: notes" in out
