@@ -302,8 +302,12 @@ def test_fixed_joint_any_perturbation_lowers_score(device, rng):
     delta = np.zeros((n, 4, 4))
     delta[:] = np.eye(4)
     kind = np.arange(n) % 3  # translation only, rotation only, both
-    delta[:, :3, 3] = np.where((kind != 1)[:, None], rng.normal(size=(n, 3)) * scale[:, None], 0.0)
-    rotvec = np.where((kind != 0)[:, None], rng.normal(size=(n, 3)) * scale[:, None], 0.0)
+    # Unit directions times the scale: every perturbation is at least 0.1 mm or 0.1 mrad, ten times the
+    # kernel's round-off dead zone (EPS_T = 1e-5 m, EPS_R = 1e-5 rad); a bare normal draw could fall in it.
+    unit = rng.normal(size=(2, n, 3))
+    unit /= np.linalg.norm(unit, axis=-1, keepdims=True)
+    delta[:, :3, 3] = np.where((kind != 1)[:, None], unit[0] * scale[:, None], 0.0)
+    rotvec = np.where((kind != 0)[:, None], unit[1] * scale[:, None], 0.0)
     delta[:, :3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
     X_child = X_valid @ delta
     joints = Joints(jtype, axis, np.zeros(n), np.zeros(n), origin, child_offset, device)
