@@ -346,3 +346,24 @@ def test_heat_axes_logged_where_found(tmp_path, rng):
         radius = solver.models[0].parts[g].radius
         expect = solver.heat_centre[g] + np.outer([-radius, radius], solver.heat_axis[g])
         np.testing.assert_allclose(got, expect, atol=1e-6)
+
+
+def test_failed_start_closes_the_recording(tmp_path, rng, monkeypatch):
+    """An observer whose static logging fails closes its recording (the .rrd complete, with what was logged)
+    before the error propagates, rather than leaving it open."""
+    closed = []
+    real_close = RerunObserver.close
+
+    def close(self):
+        closed.append(self.path)
+        real_close(self)
+
+    def broken(self):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(RerunObserver, "close", close)
+    monkeypatch.setattr(RerunObserver, "log_static", broken)
+    with pytest.raises(OSError, match="disk full"):
+        RerunObserver(tmp_path / "fail.rrd", FakeSolver(10, rng), every=1)
+    assert closed == [tmp_path / "fail.rrd"]
+    assert (tmp_path / "fail.rrd").stat().st_size > 0
