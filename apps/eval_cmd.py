@@ -109,7 +109,7 @@ def run_eval_cmd(args: argparse.Namespace) -> int:
     """
     from wbp.distributed import parse_devices
     from wbp.eval import EVAL_METHODS, EvalSettings, benchmark_scenes, run_eval
-    from wbp.localize import default_device
+    from wbp.localize import available_device, default_device
 
     if args.merge:
         return _merge(args)
@@ -132,13 +132,8 @@ def run_eval_cmd(args: argparse.Namespace) -> int:
     device = args.device or (devices[0] if devices else default_device())
     if args.width < 8 or args.height < 8:
         raise WbpError(f"--width and --height must be at least 8, got {args.width} x {args.height}")
-    import warp as wp
-
     for d in {device, *(devices or [])}:
-        try:
-            wp.get_device(d)
-        except (RuntimeError, ValueError) as e:
-            raise WbpError(f"device {d!r} is not available ({e})") from None
+        available_device(d)
     cache = args.cache or os.environ.get("WBP_CACHE") or str(Path.home() / ".cache" / "wbp")
     progress = not args.quiet
     if args.heatmaps == "learned":

@@ -13,6 +13,7 @@ import numpy as np
 
 from wbp.io import load_scene_models, read_scene, validate_scene, write_estimate
 from wbp.localize import (
+    available_device,
     default_device,
     error_rows,
     format_error_table,
@@ -36,15 +37,8 @@ def _config(args: argparse.Namespace | LocalizeJob, device: str) -> Config:
     return method_config(args.method, base, args.iterations).with_overrides(args.config)
 
 
-def _device(args: argparse.Namespace, device: str | None = None) -> str:
-    """``device`` (default: ``--device``, else ``default_device()``) as Warp names it, if it is there."""
-    import warp as wp
-
-    device = device or args.device or default_device()
-    try:
-        return str(wp.get_device(device))
-    except (RuntimeError, ValueError) as e:
-        raise SceneError(f"device {device!r} is not available ({e})") from None
+def _device(args: argparse.Namespace) -> str:
+    return available_device(args.device or default_device())
 
 
 def _report(result, scene, models, config: Config, device: str, n_parts: int) -> None:
@@ -273,7 +267,7 @@ def run_localize_batch(args: argparse.Namespace) -> int:
     if devices is None and ray_address is None:
         devices = [_device(args)]
     for d in devices or []:
-        _device(args, d)  # an absent device fails here, not in every worker's item
+        available_device(d)  # an absent device fails here, not in every worker's item
     if args.profile:
         raise SceneError("--profile times one scene: give a scene folder, not a folder of scenes")
     for d in devices or ["cpu"]:
