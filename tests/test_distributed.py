@@ -118,6 +118,22 @@ def test_dead_worker_fails_its_item_alone():
     assert [r.value for r in results if r.ok] == [0, 10, 30, 40, 50]
 
 
+def test_worker_that_fails_to_start_hands_its_items_on(caplog):
+    """A worker whose device cannot be opened (an absent GPU, cuda:63) runs nothing: every item runs on the
+    worker that started, and the failed start is logged once. With no worker started, each item fails with
+    the reason."""
+    items = list(range(5))
+    with caplog.at_level("WARNING", logger="wbp.distributed"):
+        results = map_scenes(_probe, items, ["cuda:63", "cpu"], progress=False)
+    assert all(r.ok for r in results), [r.one_line() for r in results]
+    assert [r.value["square"] for r in results] == [i * i for i in items]
+    assert {r.device for r in results} == {"cpu"} and os.getpid() not in {r.value["pid"] for r in results}
+    starts = [m for m in caplog.messages if "worker for cuda:63 failed to start" in m]
+    assert len(starts) == 1 and "other worker" in starts[0]
+    results = map_scenes(_probe, [1, 2], ["cuda:63", "cuda:62"], progress=False)
+    assert all(not r.ok and "failed to start" in r.error for r in results)
+
+
 def test_interrupt_stops_the_workers(tmp_path):
     """An exception in the parent (Ctrl-C, here raised by on_result at the first result) propagates at once
     and the workers are stopped: the queued items never start."""

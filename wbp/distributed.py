@@ -24,7 +24,8 @@ paths must therefore name a shared file system.
 An exception in one item is caught where it ran and becomes an error ``Result`` (exception type, message,
 traceback); it is logged on the ``wbp.distributed`` logger and the other items complete. A worker process
 that dies (a crash in native code, an out-of-memory kill) fails only the item it ran (``WorkerDied``: the
-items that had started run again one at a time to tell which), and the rest go on in a new pool. Ctrl-C
+items that had started run again one at a time to tell which), and the rest go on in a new pool. A worker
+that fails to start (Warp cannot open its device) hands its items to the workers that did start. Ctrl-C
 (or any exception in the parent, ``on_result``'s included) stops the worker processes and propagates.
 """
 
@@ -176,15 +177,27 @@ def _pool_init(device_queue, cpu_threads: int | None = None, started=None) -> No
         _WORKER["device"] = _pin_cuda(device)
         _init_warp(_WORKER["device"])
     except Exception as e:  # reported with every item this worker takes, instead of breaking the pool
-        _WORKER["init_error"] = (type(e).__name__, f"worker for {device} failed to start: {e}")
+        pinned = (
+            f" (CUDA_VISIBLE_DEVICES={os.environ.get('CUDA_VISIBLE_DEVICES')})" if device != "cpu" else ""
+        )
+        _WORKER["init_error"] = (type(e).__name__, f"worker for {device} failed to start{pinned}: {e}")
 
 
-def _pool_run(fn: Callable, index: int, item: Any) -> Result:
+@dataclasses.dataclass
+class _NotRun:
+    """What a worker that failed to start hands back for an item: the item goes to the other workers."""
+
+    pid: int
+    device: str
+    error_type: str
+    error: str
+
+
+def _pool_run(fn: Callable, index: int, item: Any) -> Result | _NotRun:
+    if "init_error" in _WORKER:
+        return _NotRun(os.getpid(), _WORKER["label"], *_WORKER["init_error"])
     if _WORKER.get("started") is not None:
         _WORKER["started"].put(index)  # a SimpleQueue writes at once: the parent sees it if this process dies
-    if "init_error" in _WORKER:
-        kind, msg = _WORKER["init_error"]
-        return Result(index=index, item=item, device=_WORKER["label"], error_type=kind, error=msg)
     return _call(fn, index, item, _WORKER["device"], _WORKER["label"])
 
 
@@ -225,7 +238,9 @@ def _in_process(fn, items, device, progress, on_result) -> list[Result]:
 def _process_pool(fn, items, devices, progress, on_result) -> list[Result]:
     """The items over one worker process per device. A worker process that dies (a crash in native code, an
     out-of-memory kill) breaks the executor; the items that had started then run again one at a time, so
-    that the one whose worker dies again fails alone (``WorkerDied``), and the others go on in a new pool."""
+    that the one whose worker dies again fails alone (``WorkerDied``), and the others go on in a new pool.
+    A worker that fails to start (its GPU is absent or taken) hands back every item it takes; those run in a
+    new pool without its device, and fail with its reason only when no worker started."""
     out: list[Result | None] = [None] * len(items)
     with _bar(len(items), progress, f"scenes on {len(devices)} workers") as bar:
 
@@ -234,18 +249,29 @@ def _process_pool(fn, items, devices, progress, on_result) -> list[Result]:
             on_result(result)
             bar.update()
 
+        devices = list(devices)
         todo = list(range(len(items)))
         while todo:
-            started, broken = _pool_round(fn, items, todo, devices, finish)
+            started, broken, dead = _pool_round(fn, items, todo, devices, finish)
             todo = [i for i in todo if out[i] is None]
-            if not broken:
+            for failed in dead:  # its items were handed back: they go to the workers that did start
+                devices.remove(failed.device)
+                log.warning("%s; its items go to the %d other worker(s)", failed.error, len(devices))
+            if dead and not devices:  # no worker started: each item fails with the last worker's reason
+                for i in todo:
+                    kind, error = failed.error_type, failed.error
+                    finish(
+                        i, Result(index=i, item=items[i], device=failed.device, error_type=kind, error=error)
+                    )
                 break
+            if not broken:
+                continue  # the items handed back (if any) run in a new pool of the workers that started
             suspects = [i for i in todo if i in started]
             log.warning(
                 "a worker process died (%s); rerunning %d started item(s) alone", broken, len(suspects)
             )
             for i in suspects:
-                _, again = _pool_round(fn, items, [i], devices[:1], finish)
+                _, again, _ = _pool_round(fn, items, [i], devices[:1], finish)
                 if again and out[i] is None:
                     error = f"its worker process died while running it ({again})"
                     finish(
@@ -264,10 +290,11 @@ def _process_pool(fn, items, devices, progress, on_result) -> list[Result]:
     return out  # type: ignore[return-value]
 
 
-def _pool_round(fn, items, indices, devices, finish) -> tuple[set[int], str | None]:
+def _pool_round(fn, items, indices, devices, finish) -> tuple[set[int], str | None, list[_NotRun]]:
     """Run ``items[indices]`` on a fresh pool of one worker per device; ``finish(i, result)`` for every item
-    that completed. Returns the indices whose run started and, when a worker process died, why (else None).
-    Any exception here (Ctrl-C) cancels what is queued and terminates the workers before it propagates."""
+    that completed. Returns the indices whose run started, why a worker process died (else None), and one
+    ``_NotRun`` per worker that failed to start (the items it took are left unfinished). Any exception here
+    (Ctrl-C) cancels what is queued and terminates the workers before it propagates."""
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
     from concurrent.futures.process import BrokenProcessPool
@@ -283,7 +310,7 @@ def _pool_round(fn, items, indices, devices, finish) -> tuple[set[int], str | No
     pool = ProcessPoolExecutor(
         len(devices), mp_context=ctx, initializer=_pool_init, initargs=(queue, threads, started_q)
     )
-    broken = None
+    broken, dead = None, {}
     try:
         futures = {pool.submit(_pool_run, fn, i, items[i]): i for i in indices}
         for fut in as_completed(futures):
@@ -295,6 +322,9 @@ def _pool_round(fn, items, indices, devices, finish) -> tuple[set[int], str | No
                 continue
             except Exception as e:  # a result that did not pickle
                 result = Result(index=i, item=items[i], device="?", error_type=type(e).__name__, error=str(e))
+            if isinstance(result, _NotRun):
+                dead[result.pid] = result
+                continue
             finish(i, result)
     except BaseException:
         procs = list((getattr(pool, "_processes", None) or {}).values())  # shutdown() forgets them
@@ -306,7 +336,7 @@ def _pool_round(fn, items, indices, devices, finish) -> tuple[set[int], str | No
     started = set()
     while not started_q.empty():
         started.add(started_q.get())
-    return started, broken
+    return started, broken, list(dead.values())
 
 
 def _ray(fn, items, devices, ray_address, progress, on_result) -> list[Result]:
