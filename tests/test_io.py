@@ -656,3 +656,32 @@ def test_write_rejects_invalid_scene(tmp_path, rng, edit, file, pattern):
     with pytest.raises(SceneError, match=re.escape(str(folder / file)) + ".*" + pattern):
         write_scene(folder, scene)
     assert not folder.exists()
+
+
+def test_estimate_round_trip_strict_json(tmp_path, rng):
+    """estimate.json is strict JSON (a non-finite pose entry, joint or score is null, not a bare NaN token)
+    and reads back to the values written, null as NaN; an entry that is not a number is refused."""
+    from wbp.io import read_estimate, write_estimate
+    from wbp.solver import Estimate
+
+    T = np.eye(4)
+    T[:3] = rng.normal(size=(3, 4))
+    bad = T.copy()
+    bad[1, 3] = np.nan
+    est = {"pliers": Estimate(parts={"a": T, "b": bad}, joints={"j": -0.25, "k": np.inf}, score=-3.5)}
+    path = tmp_path / "out" / "estimate.json"
+    write_estimate(path, est)
+
+    def refuse(token):
+        raise AssertionError(f"non-JSON token {token}")
+
+    raw = json.loads(path.read_text(), parse_constant=refuse)
+    assert raw["pliers"]["parts"]["b"][1][3] is None and raw["pliers"]["joints"]["k"] is None
+    back = read_estimate(path)["pliers"]
+    np.testing.assert_array_equal(back["parts"]["a"], T)  # bitwise: floats round-trip through repr
+    np.testing.assert_array_equal(back["parts"]["b"], bad)  # NaN where NaN was
+    assert back["joints"]["j"] == -0.25 and np.isnan(back["joints"]["k"]) and back["score"] == -3.5
+    raw["pliers"]["joints"]["j"] = "open"
+    path.write_text(json.dumps(raw))
+    with pytest.raises(SceneError, match="joint 'j' is not a number"):
+        read_estimate(path)

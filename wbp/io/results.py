@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import math
 import os
 from pathlib import Path
 
@@ -21,17 +20,31 @@ def write_estimate(path: str | os.PathLike, estimates: dict) -> None:
     """
     data = {
         name: {
-            "parts": {part: np.asarray(T, dtype=np.float64).tolist() for part, T in e.parts.items()},
-            "joints": {joint: float(q) for joint, q in e.joints.items()},
-            "score": float(e.score) if math.isfinite(e.score) else None,
+            "parts": {part: _json_numbers(np.asarray(T, dtype=np.float64)) for part, T in e.parts.items()},
+            "joints": {joint: _json_numbers(np.float64(q)) for joint, q in e.joints.items()},
+            "score": _json_numbers(np.float64(e.score)),
         }
         for name, e in estimates.items()
     }
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(data, indent=1))
+    tmp.write_text(json.dumps(data, indent=1, allow_nan=False))
     tmp.replace(path)
+
+
+def _json_numbers(a: np.ndarray):
+    """``a`` as nested lists of floats with every non-finite value as None (JSON null; strict JSON has no
+    NaN or Infinity, which Python's json would write as bare tokens other readers refuse)."""
+    return np.where(np.isfinite(a), a, None).tolist() if a.ndim else (float(a) if np.isfinite(a) else None)
+
+
+def _from_json(v, path: Path, what: str) -> np.ndarray:
+    """A number or nested lists of numbers from estimate.json, None read back as NaN."""
+    try:
+        return np.asarray(np.where(np.equal(v, None), np.nan, v), dtype=np.float64)
+    except (TypeError, ValueError):
+        raise SceneError(f"{path}: {what} is not a number or an array of numbers: {v!r}") from None
 
 
 def read_estimate(path: str | os.PathLike) -> dict[str, dict]:
@@ -49,11 +62,13 @@ def read_estimate(path: str | os.PathLike) -> dict[str, dict]:
         raise SceneError(f"{path}: not valid JSON ({e})") from None
     out = {}
     for name, e in data.items():
-        parts = {p: np.asarray(T, dtype=np.float64) for p, T in e["parts"].items()}
+        parts = {p: _from_json(T, path, f"object {name!r} part {p!r}") for p, T in e["parts"].items()}
         bad = [p for p, T in parts.items() if T.shape != (4, 4)]
         if bad:
             raise SceneError(f"{path}: object {name!r}: part poses {bad} are not 4x4")
-        score = e.get("score")
-        score = float("nan") if score is None else float(score)
-        out[name] = {"parts": parts, "joints": dict(e["joints"]), "score": score}
+        joints = {
+            j: float(_from_json(q, path, f"object {name!r} joint {j!r}")) for j, q in e["joints"].items()
+        }
+        score = float(_from_json(e.get("score"), path, f"object {name!r} score"))
+        out[name] = {"parts": parts, "joints": joints, "score": score}
     return out
