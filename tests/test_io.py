@@ -640,7 +640,7 @@ def _edit_heat(value):
         (_edit_heat(np.nan), "heatmaps/tool/arm.png", r"\[0, 1\]"),
         (lambda s: setattr(s, "depth_scale", 0.0), "camera.json", "depth_scale"),
         (lambda s: setattr(s.frame, "K", np.eye(4)), "camera.json", "K"),
-        (lambda s: setattr(s.frame, "rgb", s.frame.rgb[:, :-1]), "depth.png", "shape"),
+        (lambda s: setattr(s.frame, "rgb", s.frame.rgb[:, :-1]), "rgb.png", "uint8 like the depth"),
         (lambda s: setattr(s.frame, "rgb", s.frame.rgb.astype(np.float32)), "rgb.png", "uint8"),
         (lambda s: s.frame.heatmaps["tool"].update(arm=np.zeros((4, 4))), "heatmaps/tool/arm.png", "shape"),
         (lambda s: s.gt["tool"].update(arm=np.eye(3)), "gt.json", "4x4"),

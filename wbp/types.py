@@ -374,39 +374,50 @@ class Frame:
         Catches what would otherwise be used silently: depth as integer units (millimetres) rather than
         metres, NaN or negative depth, heatmaps of another size or in 0..255, a skewed or non-finite K.
         """
+        found = self.problem()
+        if found:
+            field, what = found
+            raise SceneError(f"Frame.{field[0]}{''.join(f'[{k!r}]' for k in field[1:])} {what}")
+
+    def problem(self) -> tuple[tuple[str, ...], str] | None:
+        """The first field that breaks the documented shapes, types and ranges, and what is wrong with it, or
+        None. The field is ``("depth",)``, ``("rgb",)``, ``("K",)`` or ``("heatmaps", object, part)``; what
+        is wrong reads after the field's name ("must be float metres, got uint16 ...")."""
         depth = np.asarray(self.depth)
         if depth.ndim != 2 or depth.size == 0:
-            raise SceneError(f"Frame.depth must be (H, W), got shape {depth.shape}")
+            return ("depth",), f"must be (H, W), got shape {depth.shape}"
         if not np.issubdtype(depth.dtype, np.floating):
-            raise SceneError(
-                f"Frame.depth must be float metres, got {depth.dtype} (a depth image in sensor units needs "
+            return ("depth",), (
+                f"must be float metres, got {depth.dtype} (a depth image in sensor units needs "
                 "depth * depth_scale)"
             )
         bad = int(np.count_nonzero(~np.isfinite(depth)))
         if bad:
-            raise SceneError(f"Frame.depth has {bad} NaN/inf values (use 0 for a missing measurement)")
+            return ("depth",), f"has {bad} NaN/inf values (use 0 for a missing measurement)"
         if float(depth.min()) < 0.0:
-            raise SceneError(f"Frame.depth has {int(np.count_nonzero(depth < 0))} negative values")
+            return ("depth",), f"has {int(np.count_nonzero(depth < 0))} negative values"
         H, W = depth.shape
         rgb = np.asarray(self.rgb)
         if rgb.shape != (H, W, 3) or rgb.dtype != np.uint8:
-            raise SceneError(
-                f"Frame.rgb must be ({H}, {W}, 3) uint8 like the depth, got {rgb.shape} {rgb.dtype}"
-            )
+            return ("rgb",), f"must be ({H}, {W}, 3) uint8 like the depth, got {rgb.shape} {rgb.dtype}"
         problem = pinhole_problem(self.K)
         if problem:
-            raise SceneError(f"Frame.K: {problem}")
+            return ("K",), f"is no pinhole matrix: {problem}"
         for obj, parts in self.heatmaps.items():
             for part, h in parts.items():
                 h = np.asarray(h)
-                where = f"Frame.heatmaps[{obj!r}][{part!r}]"
                 if h.shape != (H, W):
-                    raise SceneError(f"{where} has shape {h.shape}, the depth is ({H}, {W})")
+                    return ("heatmaps", obj, part), f"has shape {h.shape}, the depth is ({H}, {W})"
                 if h.size and not (
                     np.all(np.isfinite(h)) and float(h.min()) >= 0.0 and float(h.max()) <= 1.0
                 ):
                     lo, hi = float(np.nanmin(h)), float(np.nanmax(h))
-                    raise SceneError(f"{where} must lie in [0, 1] (255 = 1.0 in a PNG), got [{lo}, {hi}]")
+                    return (
+                        "heatmaps",
+                        obj,
+                        part,
+                    ), f"must lie in [0, 1] (255 = 1.0 in a PNG), got [{lo}, {hi}]"
+        return None
 
 
 def pinhole_problem(K) -> str | None:

@@ -146,21 +146,14 @@ def write_scene(path: str | os.PathLike, scene: Scene) -> None:
             f"{folder / 'camera.json'}: depth_scale must be a positive number, got {depth_scale!r}"
         )
 
-    rgb = np.asarray(frame.rgb)
-    if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
-        raise SceneError(f"{folder / 'rgb.png'}: rgb must be (H, W, 3) uint8, got {_describe(rgb)}")
-    height, width = rgb.shape[:2]
+    found = frame.problem()
+    if found:
+        field, what = found
+        file = {"depth": "depth.png", "rgb": "rgb.png", "K": "camera.json"}.get(field[0])
+        where = folder / file if file else folder / "heatmaps" / str(field[1]) / f"{field[2]}.png"
+        raise SceneError(f"{where}: {'heatmap' if file is None else field[0]} {what}")
     depth = np.asarray(frame.depth)
-    if depth.shape != (height, width):
-        raise SceneError(f"{folder / 'depth.png'}: depth has shape {depth.shape}, rgb is {height}x{width}")
-    if not np.issubdtype(depth.dtype, np.floating):
-        raise SceneError(f"{folder / 'depth.png'}: depth must be a float array in metres, got {depth.dtype}")
-    if not np.all(np.isfinite(depth)):
-        raise SceneError(
-            f"{folder / 'depth.png'}: depth has {int(np.sum(~np.isfinite(depth)))} NaN/inf values"
-        )
-    if np.any(depth < 0):
-        raise SceneError(f"{folder / 'depth.png'}: depth has {int(np.sum(depth < 0))} negative values")
+    height, width = depth.shape
     if depth.size and float(depth.max()) / depth_scale >= _UINT16_MAX + 0.5:
         raise SceneError(
             f"{folder / 'depth.png'}: depth {float(depth.max())} m exceeds the uint16 range at "
@@ -187,12 +180,7 @@ def write_scene(path: str | os.PathLike, scene: Scene) -> None:
         for part, h in parts.items():
             file = folder / "heatmaps" / obj / f"{part}.png"
             _check_name(part, file, "part")
-            h = np.asarray(h)
-            if h.shape != (height, width):
-                raise SceneError(f"{file}: heatmap has shape {h.shape}, rgb is {height}x{width}")
-            if not np.all(np.isfinite(h)) or h.min(initial=0.0) < 0.0 or h.max(initial=0.0) > 1.0:
-                raise SceneError(f"{file}: heatmap values must lie in [0, 1]")
-            heat_files[file] = _heat_to_uint8(h)
+            heat_files[file] = _heat_to_uint8(np.asarray(h))
     gt_json = None
     if scene.gt is not None:
         gt_json = {}
@@ -208,7 +196,7 @@ def write_scene(path: str | os.PathLike, scene: Scene) -> None:
     folder.mkdir(parents=True, exist_ok=True)
     camera = {"K": K.tolist(), "depth_scale": float(depth_scale), "width": int(width), "height": int(height)}
     _write_json(folder / "camera.json", camera)
-    _write_image(folder / "rgb.png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    _write_image(folder / "rgb.png", cv2.cvtColor(np.asarray(frame.rgb), cv2.COLOR_RGB2BGR))
     _write_image(folder / "depth.png", _depth_to_units(depth, depth_scale))
     objects_json = [{"name": o.name, "urdf": _urdf_for_json(o.urdf, folder)} for o in scene.objects]
     _write_json(folder / "objects.json", objects_json)
