@@ -95,6 +95,41 @@ def test_solver_refuses_a_frame_it_would_misread(what, message):
         Solver([model], _spoil(frame, what), CONFIG, "cpu")
 
 
+def test_part_without_heat_starts_from_its_neighbours_kept_particles(device):
+    """With the initial draw oversampled (the default), every initial particle of a part without heat is a
+    particle its neighbour kept, pushed through the joint at a value within the limits (float64 check), and
+    its provenance says so. (Placed from the whole oversampled draw, nine in ten hung from a neighbour
+    particle the resampling then dropped.)"""
+    from test_augment import joint_value_from_relative
+
+    from wbp.geometry import pq_to_matrix
+    from wbp.kernels import augment as aug_k
+
+    model, frame, _, _ = make_frame("longnose_pliers", seed=2, device=device)
+    joint = model.joints[0]
+    child = model.parts[joint.child].name
+    frame.heatmaps[model.name][child] = np.zeros_like(frame.heatmaps[model.name][child])
+    cfg = dataclasses.replace(CONFIG, n_particles=60, object_flip_every=0)
+    assert cfg.init_oversample > 1 and joint.upper > joint.lower
+    solver = Solver([model], frame, cfg, device)
+    poses = solver.poses.numpy().astype(np.float64)
+    kind, src = solver.aug_buffers.kind.numpy(), solver.aug_buffers.src.numpy()
+    n = solver.n_cap
+    assert (kind[joint.child, :n] == int(aug_k.AUG_PAIR)).all()
+    assert (kind[joint.parent, :n] == int(aug_k.AUG_UNARY)).all()  # the kept draws' own provenance
+    qs = []
+    for slot in range(n):
+        assert 0 <= src[joint.child, slot] < n
+        x_parent = pq_to_matrix(poses[joint.parent, src[joint.child, slot]])
+        x_child = pq_to_matrix(poses[joint.child, slot])
+        t = np.linalg.inv(x_parent @ joint.origin) @ x_child @ np.linalg.inv(joint.child_offset)
+        q = joint_value_from_relative(t, joint.type, joint.axis)
+        assert joint.lower - 1e-5 <= q <= joint.upper + 1e-5
+        np.testing.assert_allclose(joint.child_from_parent(x_parent, q), x_child, atol=2e-5)
+        qs.append(q)
+    assert np.ptp(qs) > 0.3 * (joint.upper - joint.lower)  # joint values drawn over the limits
+
+
 def test_same_seed_same_estimate(device):
     """The same seed on the same device gives bit-identical estimates; another seed differs."""
     model, frame, _, _ = make_frame("longnose_pliers", seed=1, device=device)

@@ -39,7 +39,9 @@ from .resample import (
     diffuse,
     fallback_point,
     flip,
+    init_from_neighbours,
     init_particles,
+    init_unary,
     resample,
     sample_senders,
 )
@@ -266,7 +268,10 @@ class Solver:
     def _initialise(self, pixels: PixelProposals, fallback: np.ndarray) -> None:
         """Draw the initial particles; with ``init_oversample`` > 1, draw that many times more (at most
         ``init_max``), score them by the unary and keep n_cap of them by systematic resampling (a wider first
-        look at SO(3), where N uniform orientations are sparse). Runs once; its buffers are then freed.
+        look at SO(3), where N uniform orientations are sparse). A part without heat then takes its poses
+        through a joint from the particles its neighbour kept (placed from the whole oversampled draw, nine in
+        ten would hang from a neighbour particle the resampling dropped). Runs once; its buffers are then
+        freed.
         """
         cfg, dev, P = self.config, self.device, self.n_parts
         n_init = max(self.n_cap, min(max(1, int(cfg.init_oversample)) * self.n_cap, int(cfg.init_max)))
@@ -280,11 +285,17 @@ class Solver:
         log_unary = wp.zeros((P, n_init), dtype=float, device=dev)
         stats = wp.zeros((P, n_init), dtype=wp.vec4, device=dev)
         provenance = AugmentBuffers.allocate(P, n_init, dev)
-        init_particles(poses, self.seed, pixels, self.joints, fallback, 0.05, provenance, dev, axis)
+        init_unary(poses, self.seed, pixels, fallback, 0.05, provenance, dev, axis)
         coarse = coarse_cap(cfg.init_coarse_rays, cfg)
         self._unary(poses, log_unary, stats, dataclasses.replace(cfg, max_rays=coarse) if coarse > 0 else cfg)
         res = ResampleBuffers.allocate(P, n_init, self.n_cap, dev)
         resample(poses, log_unary, self.seed, res, self.poses, dev)
+        kept = res.idx.numpy()
+        for name in ("kind", "src", "joint"):  # the kept slots' provenance
+            getattr(self.aug_buffers, name).assign(
+                np.take_along_axis(getattr(provenance, name).numpy(), kept, 1)
+            )
+        init_from_neighbours(self.poses, self.seed, pixels.has_heat, self.joints, self.aug_buffers, dev)
 
     # ------------------------------------------------------------------ iteration
     def _stage_augment(self) -> None:
