@@ -25,7 +25,8 @@ AUG_UNARY = wp.constant(0)
 AUG_PAIR = wp.constant(1)
 AUG_RANDOM = wp.constant(2)
 
-# Distinct random stages (kernels/common.py stage_rng); kernels/resample.py uses 11..13.
+# Distinct random stages (kernels/common.py stage_rng): kernels/resample.py uses 11..14,
+# kernels/object_flip.py 15..16, this module 21..23.
 STAGE_AUGMENT = wp.constant(21)
 STAGE_INIT_UNARY = wp.constant(22)
 STAGE_INIT_NEIGHBOURS = wp.constant(23)

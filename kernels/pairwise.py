@@ -142,44 +142,6 @@ def log_psi_from_error(d_t: float, d_r: float, sigma_t: float, sigma_r: float) -
     return -(d_t / sigma_t + d_r / sigma_r)
 
 
-@wp.func
-def joint_log_psi(
-    joint_type: int,
-    axis: wp.vec3,
-    lower: float,
-    upper: float,
-    origin: wp.transform,
-    child_offset: wp.transform,
-    X_parent: wp.transform,
-    X_child: wp.transform,
-    sigma_t: float,
-    sigma_r: float,
-) -> float:
-    """log psi of a (parent, child) pose pair: 0 when valid, -(d_t / sigma_t + d_r / sigma_r) otherwise."""
-    q_star, d_t, d_r = joint_projection(
-        joint_type, axis, lower, upper, origin, child_offset, X_parent, X_child
-    )
-    return log_psi_from_error(d_t, d_r, sigma_t, sigma_r)
-
-
-@wp.func
-def joint_value(
-    joint_type: int,
-    axis: wp.vec3,
-    lower: float,
-    upper: float,
-    origin: wp.transform,
-    child_offset: wp.transform,
-    X_parent: wp.transform,
-    X_child: wp.transform,
-) -> float:
-    """The joint value q* of the valid configuration nearest to a (parent, child) pose pair [rad or m]."""
-    q_star, d_t, d_r = joint_projection(
-        joint_type, axis, lower, upper, origin, child_offset, X_parent, X_child
-    )
-    return q_star
-
-
 @wp.kernel(enable_backward=False)
 def pairwise_kernel(
     # Model:

@@ -246,6 +246,8 @@ def test_config_checks_types_of_direct_construction():
         ({"rgb_weight": True}, "rgb_weight must be a finite number, got True"),
         ({"use_depth": 1}, "use_depth must be a bool, got 1"),
         ({"sigma_t": float("nan")}, "sigma_t must be a finite number, got nan"),
+        ({"seed": 2**31}, r"seed must be in \[0, 1073741824\], got 2147483648"),  # the device seed is int32
+        ({"seed": -1}, r"seed must be in \[0, "),
     ]:
         with pytest.raises(ConfigError, match=message):
             Config(**kwargs)

@@ -54,7 +54,7 @@ class Config:
     n_iterations: int = 100
     """NBP iterations run by ``Solver.run()`` when no count is given."""
     seed: int = 0
-    """Seed of every random number the solver draws."""
+    """Seed of every random number the solver draws, in [0, 2**30]."""
 
     # Ablation switches.
     use_messages: bool = True
@@ -338,6 +338,7 @@ _RANGES: tuple[tuple[tuple[str, ...], float, float, bool], ...] = (
     (("iou_floor", "anneal"), 0.0, 1.0, True),
     (("message_particles",), 0, math.inf, False),
     (("aug_pair_every", "init_oversample", "init_max"), 1, math.inf, False),
+    (("seed",), 0, 2**30, False),  # the device seed is int32 and moves on by one per iteration
 )
 """(fields, low, high, low excluded): the ranges of the Config fields that ``Config.__post_init__`` does not
 check one by one."""
