@@ -257,11 +257,12 @@ def _process_pool(fn, items, devices, progress, on_result) -> list[Result]:
             for failed in dead:  # its items were handed back: they go to the workers that did start
                 devices.remove(failed.device)
                 log.warning("%s; its items go to the %d other worker(s)", failed.error, len(devices))
-            if dead and not devices:  # no worker started: each item fails with the last worker's reason
+            if dead and not devices:  # no worker started: each item fails with the last one's reason
+                last = dead[-1]
                 for i in todo:
-                    kind, error = failed.error_type, failed.error
+                    kind, error = last.error_type, last.error
                     finish(
-                        i, Result(index=i, item=items[i], device=failed.device, error_type=kind, error=error)
+                        i, Result(index=i, item=items[i], device=last.device, error_type=kind, error=error)
                     )
                 break
             if not broken:

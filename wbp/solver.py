@@ -40,7 +40,6 @@ from .resample import (
     fallback_point,
     flip,
     init_from_neighbours,
-    init_particles,
     init_unary,
     resample,
     sample_senders,
@@ -277,24 +276,23 @@ class Solver:
         n_init = max(self.n_cap, min(max(1, int(cfg.init_oversample)) * self.n_cap, int(cfg.init_max)))
         axis = cfg.init_axis_frac
         if n_init == self.n_cap:
-            init_particles(
-                self.poses, self.seed, pixels, self.joints, fallback, 0.05, self.aug_buffers, dev, axis
-            )
-            return
-        poses = wp.zeros((P, n_init), dtype=wp.transform, device=dev)
-        log_unary = wp.zeros((P, n_init), dtype=float, device=dev)
-        stats = wp.zeros((P, n_init), dtype=wp.vec4, device=dev)
-        provenance = AugmentBuffers.allocate(P, n_init, dev)
-        init_unary(poses, self.seed, pixels, fallback, 0.05, provenance, dev, axis)
-        coarse = coarse_cap(cfg.init_coarse_rays, cfg)
-        self._unary(poses, log_unary, stats, dataclasses.replace(cfg, max_rays=coarse) if coarse > 0 else cfg)
-        res = ResampleBuffers.allocate(P, n_init, self.n_cap, dev)
-        resample(poses, log_unary, self.seed, res, self.poses, dev)
-        kept = res.idx.numpy()
-        for name in ("kind", "src", "joint"):  # the kept slots' provenance
-            getattr(self.aug_buffers, name).assign(
-                np.take_along_axis(getattr(provenance, name).numpy(), kept, 1)
-            )
+            init_unary(self.poses, self.seed, pixels, fallback, 0.05, self.aug_buffers, dev, axis)
+        else:
+            poses = wp.zeros((P, n_init), dtype=wp.transform, device=dev)
+            log_unary = wp.zeros((P, n_init), dtype=float, device=dev)
+            stats = wp.zeros((P, n_init), dtype=wp.vec4, device=dev)
+            provenance = AugmentBuffers.allocate(P, n_init, dev)
+            init_unary(poses, self.seed, pixels, fallback, 0.05, provenance, dev, axis)
+            coarse = coarse_cap(cfg.init_coarse_rays, cfg)
+            look = dataclasses.replace(cfg, max_rays=coarse) if coarse > 0 else cfg
+            self._unary(poses, log_unary, stats, look)
+            res = ResampleBuffers.allocate(P, n_init, self.n_cap, dev)
+            resample(poses, log_unary, self.seed, res, self.poses, dev)
+            kept = res.idx.numpy()
+            for name in ("kind", "src", "joint"):  # the kept slots' provenance
+                kinds = np.take_along_axis(getattr(provenance, name).numpy(), kept, 1)
+                getattr(self.aug_buffers, name).assign(kinds)
+        # The paper's second pass, on the particles kept: parts without heat through a joint from a neighbour.
         init_from_neighbours(self.poses, self.seed, pixels.has_heat, self.joints, self.aug_buffers, dev)
 
     # ------------------------------------------------------------------ iteration
