@@ -407,8 +407,8 @@ def init_from_neighbours(
 
     Every slot of such a part picks one of its joints whose other part has heat (uniformly), one of that
     neighbour's n_cap particles (uniformly) and a joint value within the limits. Parts with heat, and parts
-    none of whose neighbours has heat, are left as they are (see wbp.resample.init_particles). Reads only
-    parts with heat and writes only parts without, so there is no race. Launch (n_parts, n_cap).
+    none of whose neighbours has heat, are left as they are (see wbp.resample.init_from_neighbours). Reads
+    only parts with heat and writes only parts without, so there is no race. Launch (n_parts, n_cap).
     """
     p, i = wp.tid()
     if has_heat[p] != 0:

@@ -361,7 +361,7 @@ def test_random_proposals_near_existing(device, rng):
     np.testing.assert_allclose(np.linalg.norm(poses[:, N_KEEP:, 3:], axis=-1), 1.0, atol=1e-5)
 
 
-def test_init_particles(device, rng):
+def test_init_unary_then_neighbours(device, rng):
     """Init: own heat -> unary; else a heated neighbour -> pairwise; else object union heat; else fallback."""
     # Object A: parts 0 (heat) - 1 (no heat) - 2 (no heat); object B: part 3 (no heat, alone).
     graph = make_graph(
@@ -380,7 +380,8 @@ def test_init_particles(device, rng):
     buf = R.AugmentBuffers.allocate(4, n_cap, device)
     seed = wp.array([9], dtype=int, device=device)
     fallback = R.fallback_point(depth, K)
-    R.init_particles(poses_w, seed, pixels, graph, fallback, 0.03, buf, device)
+    R.init_unary(poses_w, seed, pixels, fallback, 0.03, buf, device)
+    R.init_from_neighbours(poses_w, seed, pixels.has_heat, graph, buf, device)
     poses, kind, src, joint = (a.numpy() for a in (poses_w, buf.kind, buf.src, buf.joint))
     poses = poses.astype(np.float64)
     # Part 2 draws from the union of object A's heat, i.e. part 0's pixels.

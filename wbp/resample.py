@@ -651,7 +651,10 @@ def init_from_neighbours(
 ) -> None:
     """Second init pass: each part without heat takes pairwise proposals from its neighbours with heat.
 
-    Parts with heat and parts without a heated neighbour keep what ``init_unary`` gave them.
+    Parts with heat and parts without a heated neighbour keep what ``init_unary`` gave them, so a part's
+    initial poses come from its own heat; else pairwise from a neighbour with heat; else the union of its
+    object's heat (when pixels was built with part_object); else around the fallback point. The solver runs
+    it on the particles the (oversampled) first pass kept (``Solver._initialise``).
 
     Args:
         poses: Particles, (n_parts, n_cap), modified in place.
@@ -668,24 +671,3 @@ def init_from_neighbours(
         outputs=[poses, buffers.kind, buffers.src, buffers.joint],
         device=device,
     )
-
-
-def init_particles(
-    poses_out: wp.array2d,
-    seed: wp.array,
-    pixels: PixelProposals,
-    joints: JointLayout,
-    fallback: np.ndarray,
-    fallback_std: float,
-    buffers: AugmentBuffers,
-    device: str,
-    axis_frac: float = 0.0,
-) -> None:
-    """Full initialisation: ``init_unary`` (with ``axis_frac``) then ``init_from_neighbours`` (see their
-    docstrings).
-
-    Order of preference for a part: its own heat; else pairwise from a neighbour with heat; else the union of
-    its object's heat (when pixels was built with part_object); else around the fallback point.
-    """
-    init_unary(poses_out, seed, pixels, fallback, fallback_std, buffers, device, axis_frac)
-    init_from_neighbours(poses_out, seed, pixels.has_heat, joints, buffers, device)
