@@ -60,9 +60,11 @@ def stage_rng(seed: int, stage: int, tid: int) -> wp.uint32:
     """RNG state for thread ``tid`` of a random stage: distinct streams per (device seed, stage, thread).
 
     ``seed`` is read from a device array that ``advance_seed`` bumps once per iteration, so a captured CUDA
-    graph draws fresh numbers on every replay.
+    graph draws fresh numbers on every replay. The mix is computed in uint32, where wrapping is defined (in
+    int32 it overflowed past seed ~271,000, undefined in the generated C++); the bits are the same.
     """
-    return wp.rand_init(seed * 7919 + stage * 104729, tid)
+    mix = wp.uint32(seed) * wp.uint32(7919) + wp.uint32(stage) * wp.uint32(104729)
+    return wp.rand_init(wp.int32(mix), tid)
 
 
 _MURMUR_C1 = wp.constant(wp.uint32(0x85EBCA6B))
