@@ -30,9 +30,11 @@ A shared-memory tile of pre-transformed sender poses (the n-body pattern) would 
 rotation per pair and needs several receivers per block, which brings back the small-N occupancy problem;
 it is not done.
 
-Empty senders: a sender particle with log phi <= ``LOG_ZERO`` (e.g. -inf) contributes nothing; when every
-sender of a message is empty, the message is 0 (uninformative) rather than -inf, so the receiver keeps its
-unary weights instead of losing every particle. log psi itself is always finite.
+Empty senders: a sender particle with log phi <= ``LOG_ZERO`` (e.g. -inf, or NaN) contributes nothing, in
+both modes; when every sender of a message is empty, the message is 0 (uninformative) rather than -inf, so
+the receiver keeps its unary weights instead of losing every particle. (A draw by weight picks an empty
+sender only where the whole part is empty, drawn uniformly then: ``resample.normalize_weights``; skipping it
+keeps the subsampled message equal to the full one there, 0.) log psi itself is always finite.
 """
 
 import functools
@@ -189,9 +191,12 @@ def make_message_kernel(subsampled: bool, tiled: bool) -> wp.Kernel:
         s = float(0.0)
         if wp.static(subsampled):
             for k in range(lane, sender_idx.shape[1], stride):
-                X_t = part_pose[sender, sender_idx[sender, k]]
-                v = pair_log_psi(d, jtype, axis_g, lim[0], lim[1], qa, pa, pb, X_t, sigma_t, sigma_r)
-                mx, s = lse_push(mx, s, v)
+                kk = sender_idx[sender, k]
+                # A draw by weight never picks an empty sender but where all are (drawn uniformly then).
+                if log_unary[sender, kk] > LOG_ZERO:
+                    X_t = part_pose[sender, kk]
+                    v = pair_log_psi(d, jtype, axis_g, lim[0], lim[1], qa, pa, pb, X_t, sigma_t, sigma_r)
+                    mx, s = lse_push(mx, s, v)
         else:
             for k in range(lane, part_pose.shape[1], stride):
                 log_phi = log_unary[sender, k]

@@ -112,8 +112,10 @@ def dense_reference(models, poses, log_unary, sender_idx=None):
             _, d_t, d_r = ref_project(np.full(m, joint.type), np.tile(joint.axis, (m, 1)),
                                       np.full(m, joint.lower), np.full(m, joint.upper), T)  # fmt: skip
             L = ref_log_psi(d_t, d_r).reshape(n, len(cols))
-            if sender_idx is None:
-                L = L + log_unary[sender][None, :]
+            phi = log_unary[sender][cols]
+            # Full: log psi + log phi_t. Subsampled: log psi alone (the draw weighed phi_t), empty senders
+            # left out (drawn only where every sender is empty).
+            L = L + (phi if sender_idx is None else np.where(phi > -1e30, 0.0, -np.inf))[None, :]
             lse = logsumexp(L, axis=1)
             out[2 * j + d] = np.where(np.isfinite(lse), lse, 0.0)
     return out
@@ -205,15 +207,19 @@ def test_tiled_lanes_combine_on_cpu_blocks(problem):
 
 @pytest.mark.parametrize("tiled", [False, True])
 def test_subsampled_messages_match_chosen_columns(device, problem, rng, tiled):
-    """With sender_idx, a message is the dense log-sum-exp of log psi alone over the chosen sender columns."""
+    """With sender_idx, a message is the dense log-sum-exp of log psi alone over the chosen sender columns
+    that are not empty; where every sender is empty (part 4, drawn uniformly) it is 0, as the full message."""
     models, poses, log_unary = problem
     joints = JointArrays.from_models(models, device=device)
     sender_idx = rng.integers(0, poses.shape[1], size=(5, 24))  # with repeats, as a draw by weight has
     msg = run_messages(joints, poses, log_unary, device, sender_idx=sender_idx, tiled=tiled)
     ref = dense_reference(models, poses, log_unary, sender_idx=sender_idx)
     np.testing.assert_allclose(msg, ref, rtol=1e-4, atol=1e-4)
-    # log phi is ignored: the all-empty part's message is informative here.
-    assert np.all(msg[5] != 0.0) and msg[5].std() > 0.1
+    # The weight is in the draw, not the sum: informative messages with equal-weight senders ...
+    assert np.all(ref[:5].std(axis=1) > 0.1)
+    # ... and the all-empty part's message is 0 in both modes.
+    assert np.all(msg[5] == 0.0)
+    np.testing.assert_array_equal(msg[5], run_messages(joints, poses, log_unary, device, tiled=tiled)[5])
 
 
 def test_cpu_threads_match_one_launch(problem, rng):
