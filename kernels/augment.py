@@ -387,6 +387,7 @@ def init_from_neighbours(
     # Data in:
     seed: wp.array(dtype=int),
     has_heat: wp.array(dtype=int),
+    n_src: int,
     # Joints in:
     joint_parent: wp.array(dtype=int),
     joint_child: wp.array(dtype=int),
@@ -406,7 +407,8 @@ def init_from_neighbours(
     """Second init pass: a part without heat takes pairwise proposals from its neighbours with heat.
 
     Every slot of such a part picks one of its joints whose other part has heat (uniformly), one of that
-    neighbour's n_cap particles (uniformly) and a joint value within the limits. Parts with heat, and parts
+    neighbour's first ``n_src`` particles (uniformly; the solver passes n_keep, the slots the first
+    augmentation keeps) and a joint value within the limits. Parts with heat, and parts
     none of whose neighbours has heat, are left as they are (see wbp.resample.init_from_neighbours). Reads
     only parts with heat and writes only parts without, so there is no race. Launch (n_parts, n_cap).
     """
@@ -443,7 +445,7 @@ def init_from_neighbours(
     other = joint_parent[joint]
     if not is_child:
         other = joint_child[joint]
-    src = wp.randi(state, 0, n_cap)
+    src = wp.randi(state, 0, n_src)
     q, state = sample_joint_value(joint_type[joint], joint_limits[joint], state)
     poses_out[p, i] = through_joint(
         poses_out[other, src],

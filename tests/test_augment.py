@@ -398,6 +398,15 @@ def test_init_unary_then_neighbours(device, rng):
     np.testing.assert_allclose(c3.std(axis=0), 0.03, rtol=0.35)
     valid = depth[depth > 0]
     np.testing.assert_allclose(fallback[2], np.median(valid), rtol=1e-6)
+    # n_src: part 1 hangs from part 0's first 10 slots only, still through the joint; out of range refused.
+    R.init_from_neighbours(poses_w, seed, pixels.has_heat, graph, buf, device, n_src=10)
+    poses, src, joint = poses_w.numpy().astype(np.float64), buf.src.numpy(), buf.joint.numpy()
+    assert src[1].max() < 10 and len(np.unique(src[1])) == 10
+    for slot in range(n_cap):
+        check_pairwise(poses, src, joint, graph, 1, slot, 10)
+    for bad in (0, n_cap + 1):
+        with pytest.raises(ValueError, match="n_src"):
+            R.init_from_neighbours(poses_w, seed, pixels.has_heat, graph, buf, device, n_src=bad)
 
 
 def test_same_seed_same_proposals(device, rng):

@@ -95,11 +95,13 @@ def test_solver_refuses_a_frame_it_would_misread(what, message):
         Solver([model], _spoil(frame, what), CONFIG, "cpu")
 
 
-def test_part_without_heat_starts_from_its_neighbours_kept_particles(device):
+@pytest.mark.parametrize("augmentation", [False, True])
+def test_part_without_heat_starts_from_its_neighbours_kept_particles(device, augmentation):
     """With the initial draw oversampled (the default), every initial particle of a part without heat is a
     particle its neighbour kept, pushed through the joint at a value within the limits (float64 check), and
     its provenance says so. (Placed from the whole oversampled draw, nine in ten hung from a neighbour
-    particle the resampling then dropped.)"""
+    particle the resampling then dropped.) With augmentation, the neighbour particle is one of the n_keep
+    the first augmentation keeps, so the pair still holds after it (from all n_cap, one in three did not)."""
     from test_augment import joint_value_from_relative
 
     from wbp.geometry import pq_to_matrix
@@ -109,17 +111,21 @@ def test_part_without_heat_starts_from_its_neighbours_kept_particles(device):
     joint = model.joints[0]
     child = model.parts[joint.child].name
     frame.heatmaps[model.name][child] = np.zeros_like(frame.heatmaps[model.name][child])
-    cfg = dataclasses.replace(CONFIG, n_particles=60, object_flip_every=0)
+    cfg = dataclasses.replace(CONFIG, n_particles=60, object_flip_every=0, use_augmentation=augmentation)
     assert cfg.init_oversample > 1 and joint.upper > joint.lower
     solver = Solver([model], frame, cfg, device)
-    poses = solver.poses.numpy().astype(np.float64)
+    assert (solver.n_cap > solver.n_keep) == augmentation
     kind, src = solver.aug_buffers.kind.numpy(), solver.aug_buffers.src.numpy()
     n = solver.n_cap
     assert (kind[joint.child, :n] == int(aug_k.AUG_PAIR)).all()
     assert (kind[joint.parent, :n] == int(aug_k.AUG_UNARY)).all()  # the kept draws' own provenance
+    if augmentation:
+        solver._stage_augment()  # what the first step does before it scores anything
+        n = solver.n_keep  # the slots it left
+    poses = solver.poses.numpy().astype(np.float64)
     qs = []
     for slot in range(n):
-        assert 0 <= src[joint.child, slot] < n
+        assert 0 <= src[joint.child, slot] < solver.n_keep
         x_parent = pq_to_matrix(poses[joint.parent, src[joint.child, slot]])
         x_child = pq_to_matrix(poses[joint.child, slot])
         t = np.linalg.inv(x_parent @ joint.origin) @ x_child @ np.linalg.inv(joint.child_offset)

@@ -648,6 +648,7 @@ def init_from_neighbours(
     joints: JointLayout,
     buffers: AugmentBuffers,
     device: str,
+    n_src: int | None = None,
 ) -> None:
     """Second init pass: each part without heat takes pairwise proposals from its neighbours with heat.
 
@@ -663,11 +664,18 @@ def init_from_neighbours(
         joints: Device joint arrays and per-part CSR adjacency.
         buffers: Provenance outputs (updated for the rewritten parts).
         device: Warp device.
+        n_src: Neighbour particles to hang from: slots 0..n_src-1 (default all n_cap). With augmentation the
+            solver passes n_keep: the first iteration's augmentation rewrites the slots past it before they
+            are scored, so a particle hung from one would lose its partner.
     """
+    n_cap = poses.shape[1]
+    n_src = n_cap if n_src is None else int(n_src)
+    if not 1 <= n_src <= n_cap:
+        raise ValueError(f"n_src must be in [1, {n_cap}] (the particles per part), got {n_src}")
     wp.launch(
         aug_k.init_from_neighbours,
         dim=poses.shape,
-        inputs=[seed, has_heat, *_joint_inputs(joints)],
+        inputs=[seed, has_heat, n_src, *_joint_inputs(joints)],
         outputs=[poses, buffers.kind, buffers.src, buffers.joint],
         device=device,
     )

@@ -292,8 +292,11 @@ class Solver:
             for name in ("kind", "src", "joint"):  # the kept slots' provenance
                 kinds = np.take_along_axis(getattr(provenance, name).numpy(), kept, 1)
                 getattr(self.aug_buffers, name).assign(kinds)
-        # The paper's second pass, on the particles kept: parts without heat through a joint from a neighbour.
-        init_from_neighbours(self.poses, self.seed, pixels.has_heat, self.joints, self.aug_buffers, dev)
+        # The paper's second pass, on the particles kept: parts without heat through a joint from one of a
+        # neighbour's first n_keep slots (with augmentation the first step rewrites the others unscored).
+        init_from_neighbours(
+            self.poses, self.seed, pixels.has_heat, self.joints, self.aug_buffers, dev, n_src=self.n_keep
+        )
 
     # ------------------------------------------------------------------ iteration
     def _stage_augment(self) -> None:
