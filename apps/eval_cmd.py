@@ -118,6 +118,9 @@ def run_eval_cmd(args: argparse.Namespace) -> int:
     unknown = [m for m in methods if m not in EVAL_METHODS]
     if unknown or not methods:
         raise WbpError(f"unknown method(s) {unknown}; choose from {', '.join(EVAL_METHODS)}")
+    twice = sorted({m for m in methods if methods.count(m) > 1})
+    if twice:
+        raise WbpError(f"--methods names {', '.join(twice)} more than once")
     if not 0.0 <= args.quality <= 1.0:
         raise WbpError(f"--quality must lie in [0, 1], got {args.quality}")
     if args.particles < 1 or (args.iterations is not None and args.iterations < 0):

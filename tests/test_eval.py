@@ -6,9 +6,10 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from wbp.apps.cli import main
-from wbp.eval import device_name, fill_missing_parts, table1, table2
+from wbp.eval import EvalSettings, device_name, fill_missing_parts, run_eval, table1, table2
 from wbp.model import axis_angle_matrix
 from wbp.synth import tool_model
 from wbp.types import Config
@@ -244,11 +245,23 @@ def test_resume_runs_only_the_scenes_left(tmp_path, capsys):
     err = capsys.readouterr().err
     assert f"solver object_flip_roll: {Config.object_flip_roll!r} vs 0.25 (all solver methods)" in err
     made = json.loads((cut / "run.json").read_text())
-    made["solver_defaults"]["n_particles"] = 7
-    del made["solver_configs"]  # a run that did not record its solvers: the defaults must agree
+    del made["solver_configs"]  # a run that did not record its solvers: refused, its defaults the same or not
     (cut / "run.json").write_text(json.dumps(made))
-    assert main(["eval", "--out", str(cut), "--resume", *common]) == 2
-    assert "solver default n_particles: 7 vs 300" in capsys.readouterr().err
+    kept_before = (cut / "results.jsonl").read_text()
+    for n in (7, 300):
+        made["solver_defaults"]["n_particles"] = n
+        (cut / "run.json").write_text(json.dumps(made))
+        assert main(["eval", "--out", str(cut), "--resume", *common]) == 2
+        assert "predates the solver configurations on record" in capsys.readouterr().err
+        assert "solver_configs" not in json.loads((cut / "run.json").read_text())  # its record left as it was
+    assert (cut / "results.jsonl").read_text() == kept_before
+    # a method named twice would give each instance two rows: refused before anything runs
+    assert main(["eval", "--out", str(tmp_path / "twice"), *common, "--methods", "Parts-PF,Parts-PF"]) == 2
+    assert "names Parts-PF more than once" in capsys.readouterr().err
+    assert not (tmp_path / "twice").exists()
+    with pytest.raises(ValueError, match="more than once: Parts-PF"):
+        run_eval(["Parts-PF", "MP+RGB", "Parts-PF"], [], "cpu", EvalSettings(), tmp_path / "twice")
+    assert not (tmp_path / "twice").exists()
 
 
 def test_eval_keeps_earlier_rows(tmp_path, capsys, monkeypatch):

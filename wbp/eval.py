@@ -689,16 +689,20 @@ def run_eval(
         ``{"table1": ..., "table2": ..., "rows": [...], "excluded": n, "resumed": scenes kept}``.
 
     Raises:
+        ValueError: A method is unknown or given twice.
         RuntimeError: A scene failed (after all the others ran); the message lists each failure.
-        ConfigError: ``resume`` with a run of other methods or settings in ``out_dir``, or of scenes not in
-            ``scenes``; without ``resume``, an ``out_dir`` that holds the rows of an earlier run (nothing is
-            overwritten).
+        ConfigError: ``resume`` with a run in ``out_dir`` of other methods or settings, of scenes not in
+            ``scenes``, or whose ``RUN_FILE`` has no solver configurations on record; without ``resume``,
+            an ``out_dir`` that holds the rows of an earlier run (nothing is overwritten).
     """
     from .distributed import map_scenes
 
     unknown = [m for m in methods if m not in EVAL_METHODS]
     if unknown:
         raise ValueError(f"unknown method(s) {unknown}; choose from {', '.join(EVAL_METHODS)}")
+    twice = sorted({m for m in methods if list(methods).count(m) > 1})
+    if twice:  # each instance would get a row per mention: the tables' n counts it twice
+        raise ValueError(f"method(s) given more than once: {', '.join(twice)}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if ray_address is not None:
@@ -777,6 +781,13 @@ def _resumable_rows(out: Path, run: dict, scenes: Sequence[BenchScene]) -> list[
             )
         return []
     prev = json.loads((out / RUN_FILE).read_text())
+    if "solver_configs" not in prev:
+        # Resuming would write this code's configurations over the record of rows made under unknown ones.
+        raise ConfigError(
+            f"cannot resume the run in {out}: its {RUN_FILE} predates the solver configurations on record, "
+            "so its rows may have been made with other ones (wbp eval --merge can still put its tables "
+            "beside a new run's)"
+        )
     diff = _run_diff(prev, run)
     if prev["methods"] != run["methods"]:
         diff.insert(0, f"methods: {prev['methods']} vs {run['methods']}")
