@@ -311,6 +311,45 @@ def test_two_moving_joints_through_geometryless_link(tmp_path):
         load_object(path)
 
 
+def test_one_moving_joint_to_two_parts_through_geometryless_link(tmp_path):
+    """A moving joint into a link without geometry that branches by fixed joints to two parts would fold into
+    two independent joints: ModelError naming the joint and both links (the parts must move together)."""
+    path = _write_urdf(
+        tmp_path,
+        BOX_LINK.format("a")
+        + '<link name="hub"/>'
+        + BOX_LINK.format("b")
+        + BOX_LINK.format("c")
+        + '<joint name="j" type="continuous"><parent link="a"/><child link="hub"/></joint>'
+        '<joint name="f1" type="fixed"><parent link="hub"/><child link="b"/><origin xyz="0.1 0 0"/></joint>'
+        '<joint name="f2" type="fixed"><parent link="hub"/><child link="c"/><origin xyz="0 0.1 0"/></joint>',
+    )
+    with pytest.raises(ModelError, match=re.escape(str(path)) + ".*'j' moves links 'b' and 'c'"):
+        load_object(path)
+    # The same tree with fixed joints only is one rigid object of three parts.
+    rigid = path.read_text().replace('type="continuous"', 'type="fixed"')
+    path.write_text(rigid)
+    model = load_object(path)
+    assert model.part_names == ["a", "b", "c"] and all(j.type == JointType.FIXED for j in model.joints)
+
+
+def test_mimic_joint_refused(tmp_path):
+    """A <mimic> joint (coupled to another) raises ModelError naming both joints rather than loading as a free
+    joint."""
+    limit = '<axis xyz="0 0 1"/><limit lower="-1" upper="1" effort="1" velocity="1"/>'
+    path = _write_urdf(
+        tmp_path,
+        BOX_LINK.format("a")
+        + BOX_LINK.format("b")
+        + BOX_LINK.format("c")
+        + f'<joint name="j1" type="revolute"><parent link="a"/><child link="b"/>{limit}</joint>'
+        f'<joint name="j2" type="revolute"><parent link="a"/><child link="c"/>{limit}'
+        '<mimic joint="j1" multiplier="-1"/></joint>',
+    )
+    with pytest.raises(ModelError, match=re.escape(str(path)) + ".*'j2' mimics joint 'j1'"):
+        load_object(path)
+
+
 @pytest.mark.parametrize(
     ("body", "pattern"),
     [
@@ -567,6 +606,25 @@ def test_read_gt_not_4x4(scene_dir, T):
     _edit_json(scene_dir / "gt.json", lambda g: g["tool"].update(arm=T))
     with pytest.raises(SceneError, match=re.escape(str(scene_dir / "gt.json")) + ".*tool/arm"):
         read_scene(scene_dir)
+
+
+@pytest.mark.parametrize(
+    "R", [np.diag([1.0, 1.0, -1.0]), np.diag([1.0, 1.1, 1.0]), [[1, 0.01, 0], [0, 1, 0], [0, 0, 1]]]
+)
+def test_read_gt_not_a_rotation(scene_dir, R):
+    """A gt.json pose whose rotation block is mirrored, scaled or sheared raises SceneError naming gt.json and
+    the part (it would skew every ADD against it); one orthonormal to float32 precision is read."""
+    T = np.eye(4)
+    T[:3, :3] = R
+    _edit_json(scene_dir / "gt.json", lambda g: g["tool"].update(arm=T.tolist()))
+    with pytest.raises(
+        SceneError, match=re.escape(str(scene_dir / "gt.json")) + ".*tool/arm.*not a rotation"
+    ):
+        read_scene(scene_dir)
+    c, s = np.cos(0.3), np.sin(0.3)
+    T[:3, :3] = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], dtype=np.float32)
+    _edit_json(scene_dir / "gt.json", lambda g: g["tool"].update(arm=T.tolist()))
+    np.testing.assert_allclose(read_scene(scene_dir).gt["tool"]["arm"], T)
 
 
 def test_read_heatmaps_of_unknown_object(scene_dir):

@@ -415,6 +415,14 @@ def _check_pose(T, file: Path, obj: str, part: str) -> np.ndarray:
         raise SceneError(f"{file}: pose of {obj}/{part} must be a finite 4x4 matrix, got shape {T.shape}")
     if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9):
         raise SceneError(f"{file}: pose of {obj}/{part} has last row {T[3].tolist()}, expected [0, 0, 0, 1]")
+    # A skewed or mirrored "rotation" would skew every ADD against it.
+    R = T[:3, :3]
+    off, det = float(np.abs(R @ R.T - np.eye(3)).max()), float(np.linalg.det(R))
+    if off > 1e-5 or det < 0.0:
+        raise SceneError(
+            f"{file}: pose of {obj}/{part} has a rotation block that is not a rotation (|R R^T - I| = "
+            f"{off:.2g}, det {det:.3g}); expected orthonormal with det +1 to 1e-5"
+        )
     return T
 
 

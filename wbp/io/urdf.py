@@ -82,6 +82,7 @@ def load_object(urdf_path: str | os.PathLike, n_points: int = 500, seed: int = 0
     index = {name: i for i, name in enumerate(part_order)}
 
     joints: dict[str, Joint] = {}
+    moved_by: dict[str, str] = {}  # moving URDF joint -> the part it moves
     for name in part_order[1:]:
         parent = ancestors[name]
         if parent is not None:
@@ -90,6 +91,16 @@ def load_object(urdf_path: str | os.PathLike, n_points: int = 500, seed: int = 0
         else:
             # A second part hanging from the geometry-less base: reach it from the root part through the base.
             parent, between, pre = root, chain[name], np.linalg.inv(root_offset)
+        for jn in between:
+            if steps[jn].type == JointType.FIXED:
+                continue
+            if jn in moved_by:
+                # Folded into both parts' joints it would become two independent joints.
+                raise ModelError(
+                    f"{path}: joint {jn!r} moves links {moved_by[jn]!r} and {name!r} through a link without "
+                    "geometry; give that link the geometry (a part), or join the two by fixed joints"
+                )
+            moved_by[jn] = name
         joints[name] = _fold_chain([steps[jn] for jn in between], index[parent], index[name], pre, path)
 
     # Breadth-first over the part tree so that every joint's parent part is placed before its child.
@@ -178,6 +189,12 @@ class _JointStep:
                 f"(supported: {', '.join(_JOINT_TYPES)})"
             )
         type_ = _JOINT_TYPES[j.type]
+        if getattr(j, "mimic", None) is not None and type_ != JointType.FIXED:
+            # Loaded as a free joint it would lose the coupling: the solver has no coupled joints.
+            raise ModelError(
+                f"{path}: joint {j.name!r} mimics joint {j.mimic.joint!r}; coupled (<mimic>) joints are not "
+                "supported"
+            )
         origin = np.eye(4) if j.origin is None else np.asarray(j.origin, dtype=np.float64)
         axis = np.asarray(j.axis if j.axis is not None else [1.0, 0.0, 0.0], dtype=np.float64).reshape(-1)
         norm = float(np.linalg.norm(axis)) if axis.shape == (3,) else 0.0
