@@ -76,6 +76,33 @@ def test_tables_equal_hand_aggregation(rng):
         np.testing.assert_allclose(t2["screwdriver_adds_cm"][m], 100 * sd.mean())
 
 
+@pytest.mark.parametrize("order", [("MP+RGB", "MP+RGB+ICP"), ("MP+RGB+ICP", "MP+RGB")])
+def test_method_seconds_do_not_depend_on_order(monkeypatch, order):
+    """A method's time on a scene is the same whichever method ran first: MP+RGB+ICP's holds the MP+RGB solve
+    it refines, cached or not (on a fake clock: the solve takes 5 s, the ICP 2 s)."""
+    import types
+
+    import wbp.eval as ev
+
+    clock = [0.0]
+
+    def solve(*args):
+        clock[0] += 5.0
+        return types.SimpleNamespace(estimates={})
+
+    def refine(*args):
+        clock[0] += 2.0
+        return {}
+
+    monkeypatch.setattr(ev.time, "perf_counter", lambda: clock[0])
+    monkeypatch.setattr(ev, "localize", solve)
+    monkeypatch.setattr(ev, "icp_refine", refine)
+    cache: dict = {}
+    for m in order:
+        ev.run_method(m, None, {}, EvalSettings(), "cpu", cache)
+    assert cache["_seconds"] == {"MP+RGB": 5.0, "MP+RGB+ICP": 7.0}
+
+
 def test_cli_smoke_eval(tmp_path):
     """`wbp eval` on 2 small scenes with 2 methods writes every file; the JSON shapes follow the spec."""
     out = tmp_path / "out"

@@ -456,22 +456,31 @@ def run_method(
     device: str,
     cache: dict | None = None,
 ) -> dict[str, dict[str, np.ndarray]]:
-    """Part poses by object for one method on one scene (``cache`` shares MP+RGB with MP+RGB+ICP)."""
+    """Part poses by object for one method on one scene (``cache`` shares MP+RGB with MP+RGB+ICP).
+
+    ``cache["_seconds"][method]`` gets the method's time on the scene, the same whichever ran first: that of
+    MP+RGB+ICP holds the MP+RGB solve it refines (run then, or earlier and cached).
+    """
     cache = {} if cache is None else cache
     if method in cache:
         return cache[method]
     meshes = cache.setdefault("_meshes", _MeshCache(device))
+    seconds = cache.setdefault("_seconds", {})
+    t0 = time.perf_counter()
     if method == "DRN+ICP":
         out = drn_icp(scene, models, settings, device, meshes)
     elif method == "MP+RGB+ICP":
         base = run_method("MP+RGB", scene, models, settings, device, cache)
+        t0 = time.perf_counter()
         out = icp_refine(scene, models, base, settings, device, meshes)
+        t0 -= seconds["MP+RGB"]
     elif method in METHODS:
         res = localize(scene, models, settings.solver_config(method), device)
         out = {o: e.parts for o, e in res.estimates.items()}
     else:
         raise ValueError(f"unknown method {method!r}; choose from {', '.join(EVAL_METHODS)}")
     cache[method] = out
+    seconds[method] = time.perf_counter() - t0
     return out
 
 
@@ -627,9 +636,8 @@ def eval_scene(job: SceneJob, device: str) -> list[dict]:
     cache: dict = {}
     rows = []
     for m in job.methods:
-        t0 = time.perf_counter()
         est = run_method(m, scene, models, job.settings, device, cache)
-        seconds = time.perf_counter() - t0
+        seconds = cache["_seconds"][m]
         for obj in scene.objects:
             err = object_errors(models[obj.name], scene.gt[obj.name], est[obj.name])
             rows.append(
