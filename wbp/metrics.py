@@ -36,6 +36,10 @@ def object_errors(
 ) -> dict[str, dict[str, float]]:
     """ADD and ADD-S of every part and of the whole object (over all of its parts' points pooled).
 
+    Every part carries the same number of surface points (``load_object``'s ``n_points``), so each part
+    weighs alike in the object's figures whatever its area: the object's ADD is the mean of its parts' ADDs
+    (a small blade counts as much as its handle; an area-weighted pool would let the larger part dominate).
+
     Returns:
         ``{"parts": {part: {"add": m, "add_s": m}}, "object": {"add": m, "add_s": m}}`` in metres.
     """
