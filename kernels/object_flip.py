@@ -14,8 +14,8 @@ local part v - n, v = 2 n the object centre. With a roll angle r > 0 (``Config.o
 turns follow: v = 2 n + 1 turns by +r, v = 2 n + 2 by -r, about axis k of the root part through the object
 centre (a tool lying rolled about its long axis, which turns by pi do not reach), each only where bit k of
 the object's ``roll_axes`` is set (an axis the object is nearly symmetric about is left out: a roll about
-it cannot be told apart in the image, and taken on noise it moves the ADD); a left-out turn holds the
-estimate and takes no part in the choice.
+it cannot be told apart in the image, and taken on noise it moves the ADD); a left-out turn holds
+``unscored_pose`` and takes no part in the choice.
 
 The search has two stages. First every exact turn is scored (``flip_exact``, one column per turn, column
 0 the estimate) and ``flip_top`` keeps each object's K best (``Config.object_flip_top``; 0, the default,

@@ -40,9 +40,9 @@ Design:
   pixel box: a thin part lying diagonally fills a few percent of its pixel box, and a cap on the box's cells
   left it only a few dozen rays). With A the image area [px²] of the bounding box (its orthographic shadow
   along the ray to its centre, ``box_image_area``) and k = ceil(sqrt(A) / S):
-  kx = min(k, ceil(box_w / S)) and ky = min(k, ceil(box_h / S)) (never fewer than S rays along an axis that
-  is long enough, so a thin axis is sampled at every pixel); when one of them is cut below k the other grows
-  to ceil(A / (S² k_cut)) so that kx ky >= A / S² still holds. Each stride is at least
+  kx = min(k, ceil(box_w / S)) and ky = min(k, ceil(box_h / S)) (box_w / kx >= S / 2 cells along x where
+  box_w > S, likewise y; an axis of at most S pixels is sampled at every pixel); when one of them is cut
+  below k the other grows to ceil(A / (S² k_cut)) so that kx ky >= A / S² still holds. Each stride is at least
   ceil(extent / (4 S)), which bounds the cells scanned per particle by (4 S)². A box within S x S pixels, or
   S = 0, has kx = ky = 1. One ray per cell goes through the centre pixel of the part of the cell inside the
   box (pixel ``start + extent // 2`` along each axis; border cells are cut by the box), and weighs as many

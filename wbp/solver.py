@@ -55,11 +55,14 @@ class Estimate:
     """The estimate of one object."""
 
     parts: dict[str, np.ndarray]
-    """Camera-from-part pose (4x4) by part name: each part's maximum-weight particle."""
+    """Camera-from-part pose (4x4) by part name: each part's maximum-weight particle (moved with its object
+    by an object flip that followed the last reweight)."""
     joints: dict[str, float]
     """Joint value [rad or m] by joint name, implied by the part estimates (projected into the limits)."""
     score: float
-    """Sum over the object's parts of the best particle's log weight."""
+    """Sum over the object's parts of the best particle's log weight, as of the last reweight: where an
+    object flip follows the last iteration (``n_iterations`` a multiple of ``object_flip_every``) and moves
+    the object, it is the score of the poses before the flip."""
 
 
 @dataclasses.dataclass
