@@ -134,6 +134,11 @@ def main(argv: list[str] | None = None) -> int:
     except WbpError as e:
         print(f"wbp {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:
+        if e.filename is None:  # not about a path the user gave: a defect, keep its traceback
+            raise
+        print(f"wbp {args.command}: error: {e.filename}: {e.strerror or e}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print(f"wbp {args.command}: interrupted", file=sys.stderr)
         return 130

@@ -133,6 +133,8 @@ def run_eval_cmd(args: argparse.Namespace) -> int:
     if devices and args.device:
         raise WbpError("give --device or --devices, not both")
     device = args.device or (devices[0] if devices else default_device())
+    if args.ray and args.device:
+        devices = [args.device]  # the Ray tasks' kind of device (else the cluster's GPUs when it has any)
     if args.width < 8 or args.height < 8:
         raise WbpError(f"--width and --height must be at least 8, got {args.width} x {args.height}")
     for d in {device, *(devices or [])}:
@@ -205,8 +207,14 @@ def _print_table1(t1: dict, out: str) -> None:
 
 def _merge(args: argparse.Namespace) -> int:
     """``wbp eval --merge DIR ... --out OUT``: the tables of earlier runs together."""
+    from wbp.apps.cli import build_parser
     from wbp.eval import merge_runs
 
+    defaults = vars(build_parser().parse_args(["eval", "--merge", "DIR", "--out", "OUT"]))
+    given = [k for k, v in vars(args).items() if k not in ("merge", "out", "quiet") and v != defaults.get(k)]
+    if given:  # each would be taken without effect: the merged runs' own settings hold
+        flags = ", ".join("--" + k.replace("_", "-") for k in given)
+        raise WbpError(f"--merge runs nothing, so {flags} would have no effect: leave them out")
     missing = [d for d in args.merge if not Path(d).is_dir()]
     if missing:
         raise WbpError(f"--merge: no such folder: {', '.join(missing)}")

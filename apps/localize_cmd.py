@@ -139,6 +139,28 @@ def weak_heatmaps(scene, config: Config) -> list[str]:
     return lines
 
 
+DEPTH_RANGE_M = (0.05, 20.0)
+"""Median depths outside this range [m] get a note: likely a wrong ``depth_scale`` (mm read as m or back)."""
+
+
+def depth_notes(scene) -> list[str]:
+    """One line when the frame has no depth reading, or when its median reading lies outside
+    ``DEPTH_RANGE_M`` (a tabletop RGB-D camera sees 0.2 to 5 m; depth in millimetres read with
+    ``depth_scale`` 1 puts the table hundreds of metres away, and every estimate with it)."""
+    depth = scene.frame.depth
+    valid = depth[np.isfinite(depth) & (depth > 0)]
+    if valid.size == 0:
+        return ["depth.png: no depth reading (all 0): the depth terms and the pixel proposals have nothing"]
+    median = float(np.median(valid))
+    lo, hi = DEPTH_RANGE_M
+    if not lo <= median <= hi:
+        return [
+            f"depth.png: median depth {median:.3g} m, outside {lo}-{hi} m: check depth_scale in camera.json "
+            "(metres per depth.png unit; 0.001 for millimetres)"
+        ]
+    return []
+
+
 def localize_job(job: LocalizeJob, device: str) -> dict:
     """Localise one scene folder of a batch on ``device`` and write its estimate.json (worker side).
 
@@ -157,7 +179,8 @@ def localize_job(job: LocalizeJob, device: str) -> dict:
     scene = read_scene(job.scene)
     models = load_scene_models(scene)
     validate_scene(scene, models, job.scene)
-    notes = missing_part_heatmaps(scene, models) if job.heatmaps == "auto" else []
+    notes = depth_notes(scene)
+    notes += missing_part_heatmaps(scene, models) if job.heatmaps == "auto" else []
     learned = _needs_network(scene, job.heatmaps)
     scene = fill_heatmaps(scene, models, job.scene, job.heatmaps, job.seg_weights, device, quiet=True)
     if learned:
@@ -264,7 +287,9 @@ def run_localize_batch(args: argparse.Namespace) -> int:
     folder = Path(args.scene)
     devices = _devices(args)
     ray_address = getattr(args, "ray", None)
-    if devices is None and ray_address is None:
+    if devices is None and (ray_address is None or getattr(args, "device", None)):
+        # In process on --device; with --ray, --device gives the tasks' kind of device (else the cluster's
+        # GPUs when it has any).
         devices = [_device(args)]
     for d in devices or []:
         available_device(d)  # an absent device fails here, not in every worker's item
@@ -338,9 +363,14 @@ def run_localize(args: argparse.Namespace) -> int:
     scene = read_scene(args.scene)
     models = load_scene_models(scene)
     validate_scene(scene, models, args.scene)
+    for line in depth_notes(scene):
+        print(f"note: {Path(args.scene) / line}", file=sys.stderr)
     if args.heatmaps == "auto":
         for line in missing_part_heatmaps(scene, models):
             print(f"note: {Path(args.scene) / line}", file=sys.stderr)
+    if args.seg_weights and not _needs_network(scene, args.heatmaps):
+        unused = f"--seg-weights {args.seg_weights} unused: every object has heatmaps of its own"
+        print(f"note: {unused} (give --heatmaps learned to replace them)", file=sys.stderr)
     scene = fill_heatmaps(scene, models, args.scene, args.heatmaps, args.seg_weights, device)
     for line in weak_heatmaps(scene, config):
         print(f"note: {Path(args.scene) / line}", file=sys.stderr)
@@ -364,6 +394,11 @@ def run_demo(args: argparse.Namespace) -> int:
 
     device = _device(args)
     config = _config(args, device)
+    if args.no_trace and args.out != "demo.rrd":
+        raise SceneError(f"--out {args.out} names the trace, and --no-trace writes none: give one of them")
+    # Checked before the solve, which a path that cannot be written would otherwise waste.
+    trace = None if args.no_trace else _output_file(args.out, "the trace")
+    json_file = _output_file(args.json, "the error rows") if getattr(args, "json", None) else None
     t0 = time.perf_counter()
     synth = generate_scene(seed=args.seed, config=SynthConfig(tools=TOOLS, clutter="high"), device=device)
     scene = synth.scene
@@ -371,7 +406,6 @@ def run_demo(args: argparse.Namespace) -> int:
     models = {o.name: tool_model(o.name) for o in scene.objects}
     if args.heatmaps == "learned":
         scene = fill_heatmaps(scene, models, "the demo scene", "learned", args.seg_weights, device)
-    trace = None if args.no_trace else Path(args.out)
     result = localize(
         scene,
         models,
@@ -386,8 +420,21 @@ def run_demo(args: argparse.Namespace) -> int:
     _report(result, scene, models, config, device, n_parts)
     if trace is not None:
         print(f"wrote {trace}; open it with: rerun {trace}")
-    if getattr(args, "json", None):
+    if json_file is not None:
         rows = error_rows(scene, models, result.estimates)
         data = {"device": device, "rows": rows, "seconds": result.seconds}
-        Path(args.json).write_text(json.dumps(data, indent=1))
+        json_file.write_text(json.dumps(data, indent=1))
     return 0
+
+
+def _output_file(path: str, what: str) -> Path:
+    """``path`` as a file to write ``what`` to, its folder created.
+
+    Raises:
+        OSError: ``path`` is a folder, or its folder cannot be made (with the path: ``wbp`` prints one line).
+    """
+    p = Path(path)
+    if p.is_dir():
+        raise IsADirectoryError(21, f"is a folder, not a file to write {what} to", str(p))
+    p.parent.mkdir(parents=True, exist_ok=True)
+    return p

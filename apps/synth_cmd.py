@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import time
+from pathlib import Path
 
 from wbp.types import WbpError
 
@@ -49,7 +50,7 @@ def run_synth(args: argparse.Namespace) -> int:
         The exit code (0).
 
     Raises:
-        WbpError: An argument is out of range.
+        WbpError: An argument is out of range, or ``--out`` already holds scene folders.
     """
     from wbp.synth import SynthConfig, generate_dataset
 
@@ -61,6 +62,13 @@ def run_synth(args: argparse.Namespace) -> int:
         raise WbpError(f"--quality must lie in [0, 1], got {args.quality}")
     if args.width < 8 or args.height < 8:
         raise WbpError(f"--width and --height must be >= 8, got {args.width} x {args.height}")
+    earlier = sorted(p.name for p in Path(args.out).glob("scene_*") if p.is_dir())
+    if earlier:  # new scenes would replace some of them and leave the others: a mixed data set
+        more = ", ..." if len(earlier) > 3 else ""
+        raise WbpError(
+            f"--out {args.out} already holds {len(earlier)} scene folder(s) ({', '.join(earlier[:3])}{more})"
+            ": give a new or empty folder"
+        )
     device = args.device
     if device is None:
         import warp as wp

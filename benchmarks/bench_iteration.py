@@ -527,7 +527,9 @@ def bench_wbp(
         config: Solver settings (N, M, method).
         device: Warp device.
         iterations: Timed steps, and as many profiled steps.
-        warmup: Steps after the first one before timing.
+        warmup: Steps after the first one before timing; at least one object-flip period
+            (``Config.object_flip_every``), so that the flips' first call (compile, graph capture) is not
+            timed.
         budget_s: Skip the timing when the warm-up step time predicts more than this [s]; 0: no limit.
 
     Returns:
@@ -558,7 +560,7 @@ def bench_wbp(
     solver, setup_s = build()
     first_s = first_step(solver)
     capture_s = solver.capture_s or 0.0
-    warm_ms = time_steps(solver, device, max(1, warmup))
+    warm_ms = time_steps(solver, device, max(1, warmup, config.object_flip_every))
     compile_s = max(0.0, cold_setup + cold_first - setup_s - (first_s - capture_s))
     n_cap = solver.n_cap
     m_eff = config.message_particles if solver.sender_idx is not None else n_cap

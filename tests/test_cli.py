@@ -22,6 +22,17 @@ def scene_dir(tmp_path_factory):
     return folder
 
 
+def test_synth_refuses_a_folder_of_earlier_scenes(scene_dir, capsys):
+    """`wbp synth` into a folder that holds scene folders stops with one line (new scenes would replace some
+    and leave the others: a data set of two sizes), and writes nothing."""
+    before = sorted(p.name for p in scene_dir.parent.rglob("*"))
+    args = ["synth", "--out", str(scene_dir.parent), "--scenes", "2", "--width", "64", "--height", "48"]
+    assert main([*args, "--device", "cpu"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and f"already holds 1 scene folder(s) ({scene_dir.name})" in err
+    assert sorted(p.name for p in scene_dir.parent.rglob("*")) == before
+
+
 def test_help_lists_subcommands(capsys):
     """`wbp --help` lists every subcommand."""
     with pytest.raises(SystemExit) as e:
@@ -143,6 +154,29 @@ def test_localize_notes_heatmaps_without_strong_heat(scene_dir, tmp_path, capsys
     assert "x 20 particles, 2 iterations, at most 16x16 rays on cpu" in out
 
 
+def test_localize_notes_a_depth_scale_off_by_a_thousand(scene_dir, tmp_path, capsys):
+    """depth.png in millimetres read with depth_scale 1 (the table ~700 m away) gets a note naming
+    camera.json's depth_scale; the right scale gets none."""
+
+    def metres_per_unit_one(d):
+        camera = json.loads((d / "camera.json").read_text())
+        assert camera["depth_scale"] == 0.001
+        camera["depth_scale"] = 1.0
+        (d / "camera.json").write_text(json.dumps(camera))
+
+    bad = _broken(scene_dir, tmp_path, metres_per_unit_one)
+    args = ["--out", str(tmp_path / "o"), "--device", "cpu", "--particles", "10", "--iterations", "1"]
+    capsys.readouterr()
+    assert main(["localize", str(bad), *args]) == 0
+    err = capsys.readouterr().err
+    assert re.search(
+        rf"note: {re.escape(str(bad / 'depth.png'))}: median depth [0-9.]+ m, outside 0.05-20", err
+    )
+    assert "check depth_scale in camera.json" in err
+    assert main(["localize", str(scene_dir), *args]) == 0
+    assert "depth.png" not in capsys.readouterr().err
+
+
 @pytest.mark.parametrize(
     "extra, message",
     [
@@ -161,6 +195,32 @@ def test_localize_refuses_options_it_would_ignore(scene_dir, tmp_path, capsys, e
     assert not out.exists()
 
 
+def test_outputs_that_cannot_be_written_are_one_line(scene_dir, tmp_path, capsys):
+    """An output path that is a file's child or a folder stops `wbp localize` and `wbp demo` with one line
+    naming it and exit 2, the demo before it solves anything; an estimate.json in the way leaves no .tmp."""
+    afile = tmp_path / "afile"
+    afile.write_text("")
+    runs = [
+        (["localize", str(scene_dir), "--out", str(afile / "o")], str(afile / "o")),
+        (["demo", "--out", str(afile / "x.rrd")], str(afile)),
+        (["demo", "--no-trace", "--json", str(afile / "x.json")], str(afile)),
+        (["demo", "--out", str(tmp_path)], f"{tmp_path}: is a folder, not a file to write the trace to"),
+        (["demo", "--out", str(tmp_path / "t.rrd"), "--no-trace"], "--no-trace writes none"),
+    ]
+    for argv, message in runs:
+        assert main([*argv, "--device", "cpu"]) == 2, argv
+        captured = capsys.readouterr()
+        err = captured.err.strip()
+        assert len(err.splitlines()) == 1 and message in err, err
+        assert "synthesised" not in captured.out, argv  # refused before the demo's scene is made
+    out = tmp_path / "est"
+    (out / "estimate.json").mkdir(parents=True)
+    args = ["localize", str(scene_dir), "--out", str(out), "--device", "cpu", "--particles", "10"]
+    assert main([*args, "--iterations", "1"]) == 2
+    assert "estimate.json: is a folder, not a file to write the estimate to" in capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == ["estimate.json"]
+
+
 def test_localize_batch_profile_and_skipped_folders(scene_dir, tmp_path, capsys):
     """A batch refuses --profile (it times one scene), names the subfolders it skips, and prints each
     scene's settings."""
@@ -172,6 +232,12 @@ def test_localize_batch_profile_and_skipped_folders(scene_dir, tmp_path, capsys)
     assert "--profile times one scene" in capsys.readouterr().err
     bad_devices = ["localize", str(batch), "--out", str(tmp_path / "o"), "--devices", "cpu,cuda:7"]
     assert main(bad_devices) == 2
+    assert "device 'cuda:7' is not available" in capsys.readouterr().err
+    # with --ray, --device names the tasks' device: checked, not ignored (it ran on the CPU before)
+    assert (
+        main(["localize", str(batch), "--out", str(tmp_path / "o"), "--ray", "local", "--device", "cuda:7"])
+        == 2
+    )
     assert "device 'cuda:7' is not available" in capsys.readouterr().err
     assert main([*args, "--particles", "20", "--iterations", "1"]) == 0
     out = capsys.readouterr().out

@@ -209,13 +209,25 @@ def test_merge_of_runs_apart_equals_one_run(tmp_path, capsys):
     del made["solver_defaults"]  # as a run made before they were recorded: merged, and the tables say so
     made["settings"]["config"] = [roll]
     run_file.write_text(json.dumps(made))
-    assert main(["eval", "--merge", str(cut), str(first), "--out", str(tmp_path / "z")]) == 0
-    assert "pf0 (complete, " in (tmp_path / "z" / "table1.md").read_text()
-    assert (
-        f"Parts-PF 1; --config {roll}; solver defaults not on record"
-        in (tmp_path / "z" / "table1.md").read_text()
-    )
-    assert "solver_defaults" not in json.loads((tmp_path / "z" / "run.json").read_text())
+    z2 = tmp_path / "z2"
+    assert main(["eval", "--merge", str(cut), str(first), "--out", str(z2)]) == 0
+    assert "pf0 (complete, " in (z2 / "table1.md").read_text()
+    assert f"Parts-PF 1; --config {roll}; solver defaults not on record" in (z2 / "table1.md").read_text()
+    assert "solver_defaults" not in json.loads((z2 / "run.json").read_text())
+    # Nothing is written over: not a folder that holds rows, not one of the runs merged.
+    capsys.readouterr()
+    before = {(d, f): (d / f).read_bytes() for d in (z2, first) for f in ("results.jsonl", "run.json")}
+    for out in (z2, first):
+        assert main(["eval", "--merge", str(cut), str(first), "--out", str(out)]) == 2
+        assert "holds the rows of an earlier run" in capsys.readouterr().err
+    assert before == {
+        (d, f): (d / f).read_bytes() for d in (z2, first) for f in ("results.jsonl", "run.json")
+    }
+    # Run options would have no effect with --merge: refused, not ignored.
+    args = ["eval", "--merge", str(cut), str(first), "--out", str(tmp_path / "z3"), "--methods", "DRN+ICP"]
+    assert main([*args, "--config", "bogus=1"]) == 2
+    assert "--methods, --config would have no effect" in capsys.readouterr().err
+    assert not (tmp_path / "z3").exists()
 
 
 def test_resume_runs_only_the_scenes_left(tmp_path, capsys):

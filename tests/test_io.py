@@ -743,3 +743,8 @@ def test_estimate_round_trip_strict_json(tmp_path, rng):
     path.write_text(json.dumps(raw))
     with pytest.raises(SceneError, match="joint 'j' is not a number"):
         read_estimate(path)
+    # Another shape: a SceneError naming the file (a bare KeyError or AttributeError before).
+    for other in ([raw], {"pliers": {"parts": raw["pliers"]["parts"]}}, {"pliers": [1, 2]}):
+        path.write_text(json.dumps(other))
+        with pytest.raises(SceneError, match=re.escape(str(path)) + ".*expected"):
+            read_estimate(path)

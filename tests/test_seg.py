@@ -313,6 +313,17 @@ def test_fill_heatmaps_modes(scene_without_heatmaps, tiny_weights):
         for part, h in net[obj].items():
             np.testing.assert_array_equal(learned[obj][part], h)
     assert scene.frame.heatmaps == {first: own}  # the input scene is not changed
+    # A file that is no checkpoint (text, JSON, a torch file of something else): a SceneError naming it,
+    # which `wbp localize` prints as one line (it was a pickle traceback).
+    from wbp.types import SceneError
+
+    bad = tiny_weights.parent / "camera.json"
+    bad.write_text('{"K": [[1, 0, 0], [0, 1, 0], [0, 0, 1]]}')
+    other = tiny_weights.parent / "other.pt"
+    torch.save({"arch": "resnet"}, other)
+    for path in (bad, other):
+        with pytest.raises(SceneError, match=f"{path} is not a wbp DRN-D-22 checkpoint"):
+            fill_heatmaps(scene, models, "f", "learned", str(path), "cpu", quiet=True)
 
 
 def test_train_seg_budget_and_record(tmp_path):

@@ -993,6 +993,7 @@ def merge_runs(folders: Sequence[str | Path], out_dir: str | Path) -> dict:
 
     Raises:
         ValueError: A folder is not an eval output, the settings differ or rows overlap.
+        ConfigError: ``out_dir`` holds the rows of a run (one of ``folders`` included): nothing is written.
     """
     if not folders:
         raise ValueError("nothing to merge")
@@ -1038,6 +1039,11 @@ def merge_runs(folders: Sequence[str | Path], out_dir: str | Path) -> dict:
     )
     sett = {**base, "scenes": len(scenes), "excluded_instances": n_excluded}
     out = Path(out_dir)
+    earlier = [f.name for f in (out / "results.jsonl", out / "results.partial.jsonl") if f.is_file()]
+    if earlier:  # an input folder too: its own record would be written over by the union's
+        raise ConfigError(
+            f"{out} holds the rows of an earlier run ({', '.join(earlier)}): merge into another --out"
+        )
     out.mkdir(parents=True, exist_ok=True)
     order = {m: i for i, m in enumerate(EVAL_METHODS)}
     # A run's order: its scenes as benchmark_scenes lists them (uncluttered first), each scene's methods.

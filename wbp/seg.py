@@ -507,7 +507,14 @@ def train_seg(cfg: TrainConfig, out: str | Path, command: str = "", progress: bo
 
     Returns:
         The training record (also written as JSON).
+
+    Raises:
+        OSError: ``out`` is a folder or its folder cannot be made (checked before the scenes are made).
     """
+    out = Path(out)
+    if out.is_dir():
+        raise IsADirectoryError(21, "is a folder, not a file to write the weights to", str(out))
+    out.parent.mkdir(parents=True, exist_ok=True)
     if cfg.device == "cpu":
         if cfg.threads > 0:
             torch.set_num_threads(cfg.threads)
@@ -683,7 +690,10 @@ def load_weights(
     path = Path(path) if path is not None else WEIGHTS_PATH
     if not path.is_file():
         raise FileNotFoundError(f"no segmentation weights at {path} (train them with `wbp train-seg`)")
-    payload = torch.load(path, map_location="cpu", weights_only=True)
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # torch raises pickle, zip and runtime errors for a file that is no checkpoint
+        raise ValueError(f"{path} is not a wbp DRN-D-22 checkpoint ({type(e).__name__})") from e
     if not isinstance(payload, dict) or payload.get("arch") != "drn_d_22":
         raise ValueError(f"{path} is not a wbp DRN-D-22 checkpoint")
     classes = [tuple(c.split("/", 1)) for c in payload["classes"][1:]]

@@ -190,6 +190,8 @@ class RerunObserver:
         self._part_colors = _palette(_PART_PALETTE, max(1, len(self._keys)))
         self._renderer = Renderer(solver.part_meshes, solver.device)
 
+        if self.path.is_dir():  # rerun's own error would not name it
+            raise IsADirectoryError(21, "is a folder, not a file to write the trace to", str(self.path))
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.rec = rr.RecordingStream(application_id, recording_id=uuid.uuid4())
         self.rec.save(self.path, default_blueprint=self.blueprint())

@@ -27,10 +27,15 @@ def write_estimate(path: str | os.PathLike, estimates: dict) -> None:
         for name, e in estimates.items()
     }
     path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(21, "is a folder, not a file to write the estimate to", str(path))
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
     tmp.write_text(json.dumps(data, indent=1, allow_nan=False))
-    tmp.replace(path)
+    try:
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def _json_numbers(a: np.ndarray):
@@ -60,6 +65,11 @@ def read_estimate(path: str | os.PathLike) -> dict[str, dict]:
         raise SceneError(f"{path}: no such file") from None
     except json.JSONDecodeError as e:
         raise SceneError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(data, dict) or not all(
+        isinstance(e, dict) and isinstance(e.get("parts"), dict) and isinstance(e.get("joints"), dict)
+        for e in data.values()
+    ):
+        raise SceneError(f'{path}: expected {{object: {{"parts": {{...}}, "joints": {{...}}, "score": x}}}}')
     out = {}
     for name, e in data.items():
         parts = {p: _from_json(T, path, f"object {name!r} part {p!r}") for p, T in e["parts"].items()}
