@@ -4,11 +4,15 @@ Objects: "clamp" (a synthetic scene of the clamp alone, clutter "none") and "sce
 up among distractors, clutter "high"), both 640x480 from ``wbp.synth`` (heatmaps included). For each
 (object, N particles per part) the benchmark
 
-1. builds a throw-away solver and runs one eager step (on a fresh private kernel cache unless
-   --warm-cache, so module compilation happens here), then the measured solver; compile_s is the cold
-   (set-up + first step) minus the warm one;
-2. times the measured solver's set-up (setup_s), first step (first_step_s; on CUDA it captures the CUDA
-   graph, capture_s = ``Solver.capture_s``) and --warmup further steps;
+1. builds a throw-away solver and runs its first object-flip period of eager steps (``object_flip_every``,
+   at least one; on a fresh private kernel cache unless --warm-cache, so module compilation happens here),
+   then the measured solver; compile_s is the cold (set-up + those steps) minus the warm one without its
+   graph captures. Warp keeps the modules it loaded, so only the first (object, N) of a run compiles every
+   module ("compile_scope": "every module"); later rows hold what they add ("modules left by earlier
+   rows of this run");
+2. times the measured solver's set-up (setup_s), the same first steps (first_step_s the first; on CUDA it
+   captures the CUDA graph, capture_s = ``Solver.capture_s``; the flips' graph is captured at their first
+   call, flip_capture_s) and --warmup further steps;
 3. times --iterations full steps (graph replays between wp.Event pairs on CUDA; synchronised perf_counter
    on CPU), alternating with as many ``Solver.step_profiled()`` calls (stages run eagerly);
 4. for the clamp, times the peer: the same unary computed the way a Python user without wbp would, with
@@ -28,9 +32,11 @@ which the median leaves out) and "object_flip_ms" (median of one call, eager, fr
 rows also hold setup_s, compile_s, first_step_s, capture_s, flip_capture_s (the object flips' own graph,
 captured at their first call in the warm-up), mem_mb (CUDA: the delta of the mempool in use,
 or of used device memory, over the measured solver's life; CPU: the process RSS after the timing),
-buffers_mb (the solver's Warp arrays), rays_per_iter and pairs_per_iter. Peer rows: "peer", "ratio"
-(peer ms / wbp unary ms), "wbp_unary_ms", "agree", "max_iou_diff", "max_depth_err_diff_mm", or
-"skipped": "over budget" once an N exceeded --peer-budget.
+buffers_mb (the solver's Warp arrays), rays_per_iter and pairs_per_iter. Peer rows: "peer", "wbp_unary_ms"
+(wbp's unary stage timed on the particles the peer scored), "wbp_over_peer" (wbp ms / peer ms) and "ratio"
+(its inverse, the speed-up), "rays_per_iter" (of those particles), "wbp_unary_run_ms" (the run's profiled
+unary median), "agree", "max_iou_diff", "max_depth_err_diff_mm", or "skipped": "over budget" once an N
+exceeded --peer-budget.
 The log-log plot (ms per iteration against N per stage, a panel per object) goes next to it as .png.
 
 Usage: python benchmarks/bench_iteration.py [--device cpu|cuda:0] [--particles 300,1000]
@@ -480,6 +486,33 @@ def wbp_unary_of(solver, pq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 # ------------------------------------------------------------------------------------------ wbp timing
+_COMPILED_BEFORE = False
+"""Whether a bench_wbp call of this process compiled (or loaded) the solver's modules already: Warp keeps
+them, so the compile_s of later rows holds only what they add."""
+
+
+def time_calls(fn, device: wp.context.Device, n: int) -> list[float]:
+    """Milliseconds of n calls of ``fn`` (launches on ``device``): events on its stream on CUDA, else
+    synchronised wall time."""
+    out = []
+    if device.is_cuda:
+        start, end = wp.Event(device, enable_timing=True), wp.Event(device, enable_timing=True)
+        stream = wp.get_stream(device)
+        for _ in range(n):
+            stream.record_event(start)
+            fn()
+            stream.record_event(end)
+            wp.synchronize_event(end)
+            out.append(wp.get_event_elapsed_time(start, end))
+    else:
+        for _ in range(n):
+            t0 = time.perf_counter()
+            fn()
+            wp.synchronize_device(device)
+            out.append(1e3 * (time.perf_counter() - t0))
+    return out
+
+
 def time_steps(solver, device: wp.context.Device, n: int) -> list[float]:
     """Milliseconds of n full steps: wp.Event pairs around each step on CUDA, else synchronised wall time."""
     out = []
@@ -527,9 +560,8 @@ def bench_wbp(
         config: Solver settings (N, M, method).
         device: Warp device.
         iterations: Timed steps, and as many profiled steps.
-        warmup: Steps after the first one before timing; at least one object-flip period
-            (``Config.object_flip_every``), so that the flips' first call (compile, graph capture) is not
-            timed.
+        warmup: Steps before timing, after the first object-flip period (``Config.object_flip_every``
+            steps, at least one: the step's and the flips' compile and graph capture fall there).
         budget_s: Skip the timing when the warm-up step time predicts more than this [s]; 0: no limit.
 
     Returns:
@@ -544,24 +576,34 @@ def bench_wbp(
         wp.synchronize_device(device)
         return s, time.perf_counter() - t0
 
-    def first_step(s: Solver) -> float:
-        t0 = time.perf_counter()
-        s.step()
-        wp.synchronize_device(device)
-        return time.perf_counter() - t0
+    def wall_steps(s: Solver, n: int) -> list[float]:
+        out = []
+        for _ in range(n):
+            t0 = time.perf_counter()
+            s.step()
+            wp.synchronize_device(device)
+            out.append(time.perf_counter() - t0)
+        return out
 
-    cold, cold_setup = build(use_graph=False)  # compiles (or loads) every module set-up and step launch
-    cold_first = first_step(cold)
+    # The first k steps reach the first object flips, whose module loads at their first call.
+    k = max(1, config.object_flip_every)
+    cold, cold_setup = build(use_graph=False)  # compiles (or loads) every module set-up and the steps launch
+    cold_steps = wall_steps(cold, k)
     del cold
     gc.collect()
     # CUDA: the mempool delta over the solver's life; CPU: the process RSS (a delta would show the freed
     # cold solver's memory being reused, not the solver's footprint).
     mem0, mem_kind = memory_in_use(device) if device.is_cuda else (0, "")
     solver, setup_s = build()
-    first_s = first_step(solver)
+    warm_steps = wall_steps(solver, k)  # the first captures the step's graph, the k-th the flips'
+    first_s = warm_steps[0]
     capture_s = solver.capture_s or 0.0
-    warm_ms = time_steps(solver, device, max(1, warmup, config.object_flip_every))
-    compile_s = max(0.0, cold_setup + cold_first - setup_s - (first_s - capture_s))
+    captures = capture_s + (solver.flip_capture_s or 0.0)
+    warm_ms = time_steps(solver, device, max(1, warmup))
+    compile_s = max(0.0, cold_setup + sum(cold_steps) - setup_s - (sum(warm_steps) - captures))
+    global _COMPILED_BEFORE
+    scope = "modules left by earlier rows of this run" if _COMPILED_BEFORE else "every module"
+    _COMPILED_BEFORE = True
     n_cap = solver.n_cap
     m_eff = config.message_particles if solver.sender_idx is not None else n_cap
     K = np.asarray(frame.K, np.float64)
@@ -585,9 +627,11 @@ def bench_wbp(
         "graph": bool(solver.use_graph),
         "setup_s": round(setup_s, 4),
         "compile_s": round(compile_s, 4),
+        "compile_scope": scope,
         "first_step_s": round(first_s, 4),
         "cold_setup_s": round(cold_setup, 4),
-        "cold_first_step_s": round(cold_first, 4),
+        "cold_first_step_s": round(cold_steps[0], 4),
+        "cold_steps": k,
         "capture_s": round(capture_s, 4) if solver.use_graph else None,
         "flip_capture_s": round(solver.flip_capture_s, 4) if solver.flip_capture_s is not None else None,
         "rays_per_iter": int(boxes["n_rays"].sum()),
@@ -654,8 +698,27 @@ def bench_peer(solver, cache: dict, budget_s: float, repeats: int) -> dict:
     check = compare_unary(wbp_unary_of(solver, solver.poses.numpy()), out, peer.heat_total, solver.config)
     check = {k: round(v, 6) if isinstance(v, float) else v for k, v in check.items()}
     check["agree"] = bool(check["max_iou_diff"] <= IOU_TOL and check["max_depth_err_diff_mm"] <= DEPTH_TOL_MM)
+    # wbp's unary stage on these same particles (the run's profiled median saw others: the cost falls as the
+    # particles converge), and the rays they cast.
+    device = wp.get_device(solver.device)
+    wbp_ms = statistics.median(time_calls(solver._stage_unary, device, max(5, repeats)))
+    boxes = ray_boxes(
+        poses,
+        solver.part_center.numpy(),
+        solver.part_radius.numpy(),
+        part_bboxes(solver),
+        np.asarray(solver.frame.K, np.float64),
+        solver.frame.width,
+        solver.frame.height,
+        solver.config.max_rays,
+    )
+    peer_ms = quantiles([1e3 * t for t in times])
     return {
-        **quantiles([1e3 * t for t in times]),
+        **peer_ms,
+        "wbp_unary_ms": round(wbp_ms, 4),
+        "wbp_over_peer": round(wbp_ms / peer_ms["median_ms"], 6) if peer_ms["median_ms"] > 0 else None,
+        "ratio": round(peer_ms["median_ms"] / wbp_ms, 3) if wbp_ms > 0 else None,
+        "rays_per_iter": int(boxes["n_rays"].sum()),
         "repeats": len(times),
         "peer": f"open3d RaycastingScene (CPU, {peer.threads} threads)",
         "peer_device": device_label(wp.get_device("cpu"))[1],
@@ -799,7 +862,6 @@ def main(argv: list[str] | None = None) -> int:
             took = time.perf_counter() - t0
             print(f"  N={n} M={shared['message_particles']}: {total:.3f} ms per iteration ({took:.1f} s)")
             if use_peer and obj == "clamp":
-                unary_ms = values["unary"]["median_ms"]
                 peer_head = {
                     **head,
                     "n_parts": shared["n_parts"],
@@ -807,7 +869,7 @@ def main(argv: list[str] | None = None) -> int:
                     "graph": False,
                     "stage": "unary_peer",
                     "rays_per_iter": shared["rays_per_iter"],
-                    "wbp_unary_ms": unary_ms,
+                    "wbp_unary_run_ms": values["unary"]["median_ms"],
                 }
                 predicted = last_peer[1] * n / last_peer[0] if last_peer else 0.0
                 if peer_over or predicted > args.peer_budget:
@@ -818,10 +880,12 @@ def main(argv: list[str] | None = None) -> int:
                     peer = bench_peer(solver, peer_cache, args.peer_budget, args.peer_repeats)
                     peer_over = peer.pop("over_budget")
                     last_peer = (n, peer["median_ms"] * 1e-3)
-                    ratio = round(peer["median_ms"] / unary_ms, 3) if unary_ms > 0 else None
-                    rows.append({**peer_head, **peer, "iterations": peer["repeats"], "ratio": ratio})
+                    rows.append({**peer_head, **peer, "iterations": peer["repeats"]})
                     agree = f"agrees {peer['agree']} (max IoU diff {peer['max_iou_diff']:.4f})"
-                    print(f"    peer {peer['median_ms']:.1f} ms ({ratio}x wbp's unary); {agree}")
+                    print(
+                        f"    peer {peer['median_ms']:.1f} ms, wbp's unary on the same particles "
+                        f"{peer['wbp_unary_ms']:.3f} ms (wbp/peer {peer['wbp_over_peer']}); {agree}"
+                    )
             plot.write_rows(rows, partial, merge=False)  # a run cut short keeps the N it finished
             del solver
             gc.collect()

@@ -29,7 +29,7 @@ import trimesh
 import warp as wp
 
 from wbp import quiet_warp
-from wbp.benchutil import device_name
+from wbp.benchutil import device_name, merge_rows
 from wbp.geometry import matrix_to_pq
 from wbp.messages import DEFAULT_BLOCK_DIM, JointArrays, launch_messages
 from wbp.model import Joint, ObjectModel, Part
@@ -172,10 +172,7 @@ def main() -> None:
                 print(json.dumps(row))
                 rows.append(row)
 
-    old = json.loads(RESULTS.read_text()) if RESULTS.is_file() else []
-    done = {r["device"] for r in rows}
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps([r for r in old if r["device"] not in done] + rows, indent=2) + "\n")
+    merge_rows(RESULTS, rows)
     print(f"wrote {RESULTS}")
 
 

@@ -172,7 +172,8 @@ def count_rays(
 
 
 def time_launch(launch, device: wp.context.Device, repeats: int) -> tuple[float, float]:
-    """Seconds of the first launch (compile included) and the median milliseconds of ``repeats`` more."""
+    """Seconds of the first launch beyond a steady one (its compile or module load: 0 when the module was
+    loaded already) and the median milliseconds of ``repeats`` more."""
     t0 = time.perf_counter()
     launch()
     wp.synchronize_device(device)
@@ -182,11 +183,12 @@ def time_launch(launch, device: wp.context.Device, repeats: int) -> tuple[float,
         with wp.ScopedCapture(device=device) as capture:
             launch()
         start, end = wp.Event(device, enable_timing=True), wp.Event(device, enable_timing=True)
-        wp.capture_launch(capture.graph)  # warm the graph
+        stream = wp.get_stream(device)  # the launches' (wp.record_event takes the current device's)
+        wp.capture_launch(capture.graph, stream=stream)  # warm the graph
         for _ in range(repeats):
-            wp.record_event(start)
-            wp.capture_launch(capture.graph)
-            wp.record_event(end)
+            stream.record_event(start)
+            wp.capture_launch(capture.graph, stream=stream)
+            stream.record_event(end)
             wp.synchronize_event(end)
             times.append(wp.get_event_elapsed_time(start, end))
     else:
@@ -195,7 +197,8 @@ def time_launch(launch, device: wp.context.Device, repeats: int) -> tuple[float,
             launch()
             wp.synchronize_device(device)
             times.append(1e3 * (time.perf_counter() - t0))
-    return first, statistics.median(times)
+    median = statistics.median(times)
+    return max(0.0, first - 1e-3 * median), median
 
 
 def bench(

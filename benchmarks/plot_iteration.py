@@ -15,6 +15,8 @@ import json
 import pathlib
 import sys
 
+from wbp.benchutil import device_key, replaced_by
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results" / "iteration.json"
 OBJECTS = ("clamp", "scene8")
@@ -30,7 +32,8 @@ STAGE_COLORS = {
 
 
 def write_rows(rows: list[dict], path: pathlib.Path, merge: bool = False) -> list[dict]:
-    """Merge rows into the JSON file: other devices' rows are kept, this device's replaced.
+    """Merge rows into the JSON file: other devices' rows are kept, this device's replaced (a device is
+    ``wbp.benchutil.device_key``: the row's device and its CPU or GPU model).
 
     Args:
         rows: New rows.
@@ -41,12 +44,9 @@ def write_rows(rows: list[dict], path: pathlib.Path, merge: bool = False) -> lis
         Every row now in the file.
     """
     old = json.loads(path.read_text()) if path.exists() else []
-    if merge:
-        keys = {(r["device"], r["object"], r["n_particles"]) for r in rows}
-        kept = [r for r in old if (r.get("device"), r.get("object"), r.get("n_particles")) not in keys]
-    else:
-        devices = {r["device"] for r in rows}
-        kept = [r for r in old if r.get("device") not in devices]
+    fields = ("object", "n_particles") if merge else ()
+    keys = {(*device_key(r), *(r[f] for f in fields)) for r in rows}
+    kept = [r for r in old if not replaced_by(r, keys, fields)]
     merged = kept + rows
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(merged, indent=2) + "\n")

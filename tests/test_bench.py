@@ -35,7 +35,9 @@ def test_benchmark_rows_schema_and_stage_sum(tmp_path):
         "median_ms": 1.0,
     }
     stale = {"device": "cpu", "object": "clamp", "n_particles": 999, "stage": "total", "median_ms": 1.0}
-    out.write_text(json.dumps([other, stale]))
+    # another CPU model's row stays (it went before the model was in the key); a row naming none goes
+    elsewhere = {**stale, "device_name": "Another CPU model"}
+    out.write_text(json.dumps([other, stale, elsewhere]))
     argv = [
         "--device",
         "cpu",
@@ -52,8 +54,8 @@ def test_benchmark_rows_schema_and_stage_sum(tmp_path):
     assert bench.main(argv) == 0
 
     rows = json.loads(out.read_text())
-    assert other in rows and stale not in rows
-    mine = [r for r in rows if r["device"] == "cpu"]
+    assert other in rows and elsewhere in rows and stale not in rows
+    mine = [r for r in rows if r["device"] == "cpu" and r != elsewhere]
     assert sorted(r["stage"] for r in mine) == sorted(STAGES)
     types = {"device": str, "object": str, "n_particles": int, "stage": str, "median_ms": float}
     types |= {"message_particles": int, "n_parts": int, "iterations": int, "graph": bool}

@@ -489,10 +489,11 @@ class Solver:
         dev = wp.get_device(self.device)
         if dev.is_cuda:
             events = [wp.Event(dev, enable_timing=True) for _ in range(len(stages) + 1)]
-            wp.record_event(events[0])
+            stream = wp.get_stream(dev)  # the solver's device's (wp.record_event takes the current device's)
+            stream.record_event(events[0])
             for k, fn in enumerate(stages.values()):
                 fn()
-                wp.record_event(events[k + 1])
+                stream.record_event(events[k + 1])
             wp.synchronize_event(events[-1])
             for k, name in enumerate(stages):
                 out[name] = wp.get_event_elapsed_time(events[k], events[k + 1])
