@@ -53,6 +53,12 @@ def write_rows(rows: list[dict], path: pathlib.Path, merge: bool = False) -> lis
     return merged
 
 
+def device_label(row: dict) -> str:
+    """A row's device as the plot and the table name it: the GPU's name, or "cpu (<model>)"."""
+    dev, name = device_key(row)
+    return f"cpu ({name})" if dev == "cpu" and name else str(dev)
+
+
 def plot_rows(rows: list[dict], path: pathlib.Path) -> None:
     """Log-log plot of median ms per iteration against N per stage and device, one panel per object.
 
@@ -70,7 +76,7 @@ def plot_rows(rows: list[dict], path: pathlib.Path) -> None:
     shown = {s for s in STAGE_COLORS if any(r["stage"] == s and r["median_ms"] >= 0.01 for r in rows)}
     n_all = [r["n_particles"] for r in rows] or [1]
     objects = [o for o in OBJECTS if any(r["object"] == o for r in rows)] or ["(no rows)"]
-    devices = list(dict.fromkeys(r["device"] for r in rows))
+    devices = list(dict.fromkeys(device_label(r) for r in rows))
     styles = ["-", ":", "-.", (0, (5, 1, 1, 1))]
     fig, axes = plt.subplots(1, len(objects), figsize=(6.5 * len(objects), 4.8), squeeze=False)
     for ax, obj in zip(axes[0], objects, strict=True):
@@ -81,7 +87,7 @@ def plot_rows(rows: list[dict], path: pathlib.Path) -> None:
                 pts = sorted(
                     (r["n_particles"], r["median_ms"])
                     for r in rows
-                    if r["object"] == obj and r["device"] == dev and r["stage"] == stage
+                    if r["object"] == obj and device_label(r) == dev and r["stage"] == stage
                 )
                 if not pts:
                     continue
@@ -117,14 +123,14 @@ def format_table(rows: list[dict]) -> str:
         The table as text ("skip" marks a skipped measurement, "-" a missing one).
     """
     head = (
-        f"{'device':<12.12} {'object':<7} {'N':>6} {'M':>5} {'total':>9} {'augment':>8} {'unary':>9} "
+        f"{'device':<22.22} {'object':<7} {'N':>6} {'M':>5} {'total':>9} {'augment':>8} {'unary':>9} "
         f"{'messages':>9} {'resample':>9} {'peer':>9} {'ratio':>6} {'setup s':>8} {'compile s':>9} "
         f"{'mem MB':>7}"
     )
     lines = ["median ms per iteration", head]
     groups: dict[tuple, dict[str, dict]] = {}
     for r in rows:
-        groups.setdefault((r["device"], r["object"], r["n_particles"]), {})[r["stage"]] = r
+        groups.setdefault((device_label(r), r["object"], r["n_particles"]), {})[r["stage"]] = r
     for (dev, obj, n), g in groups.items():
 
         def ms(stage: str, g: dict = g) -> str:
@@ -137,7 +143,7 @@ def format_table(rows: list[dict]) -> str:
         ratio = g.get("unary_peer", {}).get("ratio")
         mem = first.get("mem_mb")
         lines.append(
-            f"{dev:<12.12} {obj:<7} {n:>6} {first.get('message_particles', 0):>5} {ms('total'):>9} "
+            f"{dev:<22.22} {obj:<7} {n:>6} {first.get('message_particles', 0):>5} {ms('total'):>9} "
             f"{ms('augment'):>8} {ms('unary'):>9} {ms('messages'):>9} {ms('resample'):>9} "
             f"{ms('unary_peer'):>9} {'-' if not ratio else f'{ratio:.1f}':>6} "
             f"{first.get('setup_s') or 0:>8.2f} {first.get('compile_s') or 0:>9.2f} "
