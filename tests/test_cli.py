@@ -296,11 +296,18 @@ def test_config_overrides_parse_and_refuse():
         ("anneal=inf", "anneal must be a finite number"),
         ("anneal=1.5", r"anneal must be in \(0.0, 1.0\], got 1.5"),
         ("message_particles=-3", r"message_particles must be in \[0, inf\], got -3"),
-        ("heat_threshold=7", r"heat_threshold must be in \[0.0, 1.0\]"),
+        ("heat_threshold=7", r"heat_threshold must be in \[0.0, 1.0\)"),
+        ("init_heat_threshold=1", r"init_heat_threshold must be in \[0.0, 1.0\), got 1.0"),  # no pixel passes
         ("diffuse_pos=-1", r"diffuse_pos must be in \[0.0, inf\]"),
+        ("max_rays=-1", r"max_rays must be in \[0, 32768\], got -1"),
+        ("max_rays=4294967297", r"max_rays must be in \[0, 32768\]"),  # would wrap to 1 in the kernel
     ]:
         with pytest.raises(WbpError, match=message):
             base.with_overrides([bad])
+    assert base.with_overrides(["heat_threshold=0.999"]).heat_threshold == 0.999
+    # Parsed by the field's type, whatever the current value's: a NumPy bool, an int in a float field.
+    assert Config(use_depth=np.bool_(True)).with_overrides(["use_depth=false"]).use_depth is False
+    assert Config(sigma_t=1).with_overrides(["sigma_t=0.5"]).sigma_t == 0.5
 
 
 def test_config_checks_types_of_direct_construction():

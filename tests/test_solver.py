@@ -69,6 +69,8 @@ def _spoil(frame, what):
         f.K = K + [[0, 0.5, 0], [0, 0, 0], [0, 0, 0]]
     elif what == "misspelled part":
         heat[part + "_"] = heat.pop(part)
+    elif what == "misspelled object":
+        f.heatmaps["Boxcutter"] = f.heatmaps.pop("boxcutter")
     return f
 
 
@@ -81,6 +83,7 @@ def _spoil(frame, what):
         ("heat of another size", r"has shape \(119, 160\)"),
         ("skewed K", "no skew"),
         ("misspelled part", "that the model lacks"),
+        ("misspelled object", "none for boxcutter but some for Boxcutter, not an object of this solver"),
     ],
 )
 def test_solver_refuses_a_frame_it_would_misread(what, message):
@@ -93,6 +96,26 @@ def test_solver_refuses_a_frame_it_would_misread(what, message):
     Solver([model], frame, dataclasses.replace(CONFIG, n_particles=4), "cpu")  # the clean frame is taken
     with pytest.raises(SceneError, match=message):
         Solver([model], _spoil(frame, what), CONFIG, "cpu")
+
+
+def test_solver_checks_its_config_again():
+    """A Config field set after construction (Config is not frozen) is checked when the Solver takes it,
+    and the Solver holds its own copy; heatmaps of objects it does not solve are left alone."""
+    from wbp.types import ConfigError
+
+    model, frame, _, _ = make_frame("boxcutter", seed=1, device="cpu")
+    for name, value in (("use_depth", "false"), ("message_particles", -3), ("init_oversample", 2.5)):
+        cfg = dataclasses.replace(CONFIG, n_particles=4)
+        setattr(cfg, name, value)
+        with pytest.raises(ConfigError, match=name):
+            Solver([model], frame, cfg, "cpu")
+    cfg = dataclasses.replace(CONFIG, n_particles=4)
+    other = dict(frame.heatmaps["boxcutter"])
+    solver = Solver(
+        [model], dataclasses.replace(frame, heatmaps={**frame.heatmaps, "hammer": other}), cfg, "cpu"
+    )
+    cfg.n_particles = 7
+    assert solver.config.n_particles == 4 and solver.config is not cfg
 
 
 @pytest.mark.parametrize("augmentation", [False, True])

@@ -134,8 +134,17 @@ class Solver:
                     f"Frame.heatmaps[{name!r}] has part(s) {', '.join(unknown)} that the model lacks (parts: "
                     f"{', '.join(model.part_names)})"
                 )
+        # Heatmaps of other objects may be there (a subset of a scene's solved), not in place of these.
+        missing = [n for n in self.object_names if n not in frame.heatmaps]
+        stray = sorted(set(frame.heatmaps) - set(self.object_names))
+        if missing and stray:
+            raise SceneError(
+                f"Frame.heatmaps has none for {', '.join(missing)} but some for {', '.join(stray)}, not an "
+                f"object of this solver (objects: {', '.join(self.object_names)}): a misspelt name?"
+            )
         self.frame = frame
-        self.config = config or Config()
+        # A copy, checked again: Config is not frozen, so a field set after construction skipped the checks.
+        self.config = dataclasses.replace(config) if config is not None else Config()
         self.device = str(wp.get_device(device))
         is_cuda = wp.get_device(self.device).is_cuda
         self.use_graph = is_cuda if use_graph is None else (use_graph and is_cuda)

@@ -225,12 +225,12 @@ class Config:
             if not ok:
                 want = {bool: "a bool", int: "an int"}.get(kind, "a finite number")
                 raise ConfigError(f"{f.name} must be {want}, got {value!r}")
-        for names, lo, hi, lo_open in _RANGES:
+        for names, lo, hi, lo_open, hi_open in _RANGES:
             for name in names:
                 v = getattr(self, name)
-                if v < lo or (lo_open and v == lo) or v > hi:
-                    left = "(" if lo_open else "["
-                    raise ConfigError(f"{name} must be in {left}{lo}, {hi}], got {v}")
+                if v < lo or (lo_open and v == lo) or v > hi or (hi_open and v == hi):
+                    left, right = "(" if lo_open else "[", ")" if hi_open else "]"
+                    raise ConfigError(f"{name} must be in {left}{lo}, {hi}{right}, got {v}")
         if self.n_particles < 1:
             raise ConfigError(f"n_particles must be >= 1, got {self.n_particles}")
         if self.n_iterations < 0:
@@ -242,11 +242,6 @@ class Config:
         for name in ("object_flip_jitter", "object_flip_refine_samples"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.init_coarse_rays < 0:
-            raise ConfigError(f"init_coarse_rays must be >= 0 (0: max_rays), got {self.init_coarse_rays}")
-        if self.object_flip_coarse_rays < 0:
-            coarse = self.object_flip_coarse_rays
-            raise ConfigError(f"object_flip_coarse_rays must be >= 0 (0: no coarse look), got {coarse}")
         if self.object_flip_rescore < 1:
             raise ConfigError(f"object_flip_rescore must be >= 1, got {self.object_flip_rescore}")
         if self.object_flip_top < 0:
@@ -264,8 +259,6 @@ class Config:
             )
         if self.init_axis_ratio < 1.0:
             raise ConfigError(f"init_axis_ratio must be >= 1, got {self.init_axis_ratio}")
-        if self.max_rays < 0:
-            raise ConfigError(f"max_rays must be >= 0, got {self.max_rays}")
         if self.sigma_t <= 0 or self.sigma_r <= 0 or self.depth_sigma <= 0:
             raise ConfigError("sigma_t, sigma_r and depth_sigma must be positive")
 
@@ -296,7 +289,7 @@ class Config:
                 raise WbpError(
                     f"--config {item!r}: Config has no field {name!r}; fields: {', '.join(fields)}"
                 )
-            kind = type(getattr(self, name))
+            kind = type(fields[name].default)  # the field's type, not the current value's (np.bool_, an int)
             try:
                 if kind is bool:
                     if text.lower() not in ("true", "false", "1", "0"):
@@ -319,11 +312,12 @@ class Config:
         return self.aug_unary, pair, max(0.0, 1.0 - self.aug_unary - pair)
 
 
-_RANGES: tuple[tuple[tuple[str, ...], float, float, bool], ...] = (
+_RANGES: tuple[tuple[tuple[str, ...], float, float, bool, bool], ...] = (
     (
         ("rgb_weight", "depth_weight", "iou_eps", "occlusion_margin", "diffuse_pos", "diffuse_rot"),
         0.0,
         math.inf,
+        False,
         False,
     ),
     (
@@ -331,17 +325,23 @@ _RANGES: tuple[tuple[tuple[str, ...], float, float, bool], ...] = (
         0.0,
         math.inf,
         False,
+        False,
     ),
-    (("depth_max_error",), 0.0, math.inf, True),
-    (("heat_threshold", "init_heat_threshold", "diffuse_min_scale", "flip_prob"), 0.0, 1.0, False),
-    (("aug_unary", "aug_pair_step", "aug_pair_max"), 0.0, 1.0, False),
-    (("iou_floor", "anneal"), 0.0, 1.0, True),
-    (("message_particles",), 0, math.inf, False),
-    (("aug_pair_every", "init_oversample", "init_max"), 1, math.inf, False),
-    (("seed",), 0, 2**30, False),  # the device seed is int32 and moves on by one per iteration
+    (("depth_max_error",), 0.0, math.inf, True, False),
+    # Heat passes a threshold by exceeding it and heatmaps are at most 1: at 1 no pixel would (no heat at the
+    # init, or no depth term), silently.
+    (("heat_threshold", "init_heat_threshold"), 0.0, 1.0, False, True),
+    (("diffuse_min_scale", "flip_prob"), 0.0, 1.0, False, False),
+    (("aug_unary", "aug_pair_step", "aug_pair_max"), 0.0, 1.0, False, False),
+    (("iou_floor", "anneal"), 0.0, 1.0, True, False),
+    (("message_particles",), 0, math.inf, False, False),
+    (("aug_pair_every", "init_oversample", "init_max"), 1, math.inf, False, False),
+    # Rays per axis reach the kernels as int32; 2**15 is far past any image.
+    (("max_rays", "init_coarse_rays", "object_flip_coarse_rays"), 0, 2**15, False, False),
+    (("seed",), 0, 2**30, False, False),  # the device seed is int32 and moves on by one per iteration
 )
-"""(fields, low, high, low excluded): the ranges of the Config fields that ``Config.__post_init__`` does not
-check one by one."""
+"""(fields, low, high, low excluded, high excluded): the ranges of the Config fields that
+``Config.__post_init__`` does not check one by one."""
 
 
 @dataclasses.dataclass
