@@ -61,6 +61,7 @@ import time
 import numpy as np
 import warp as wp
 
+from wbp.benchutil import time_calls
 from wbp.geometry import pixel_intrinsics
 from wbp.types import Config
 
@@ -491,47 +492,9 @@ _COMPILED_BEFORE = False
 them, so the compile_s of later rows holds only what they add."""
 
 
-def time_calls(fn, device: wp.context.Device, n: int) -> list[float]:
-    """Milliseconds of n calls of ``fn`` (launches on ``device``): events on its stream on CUDA, else
-    synchronised wall time."""
-    out = []
-    if device.is_cuda:
-        start, end = wp.Event(device, enable_timing=True), wp.Event(device, enable_timing=True)
-        stream = wp.get_stream(device)
-        for _ in range(n):
-            stream.record_event(start)
-            fn()
-            stream.record_event(end)
-            wp.synchronize_event(end)
-            out.append(wp.get_event_elapsed_time(start, end))
-    else:
-        for _ in range(n):
-            t0 = time.perf_counter()
-            fn()
-            wp.synchronize_device(device)
-            out.append(1e3 * (time.perf_counter() - t0))
-    return out
-
-
 def time_steps(solver, device: wp.context.Device, n: int) -> list[float]:
-    """Milliseconds of n full steps: wp.Event pairs around each step on CUDA, else synchronised wall time."""
-    out = []
-    if device.is_cuda:
-        start, end = wp.Event(device, enable_timing=True), wp.Event(device, enable_timing=True)
-        stream = wp.get_stream(device)  # the stream the solver launches on (wp.record_event: current device)
-        for _ in range(n):
-            stream.record_event(start)
-            solver.step()
-            stream.record_event(end)
-            wp.synchronize_event(end)
-            out.append(wp.get_event_elapsed_time(start, end))
-    else:
-        for _ in range(n):
-            t0 = time.perf_counter()
-            solver.step()
-            wp.synchronize_device(device)
-            out.append(1e3 * (time.perf_counter() - t0))
-    return out
+    """Milliseconds of n full steps (``wbp.benchutil.time_calls``)."""
+    return time_calls(solver.step, device, n)
 
 
 def solver_poses(solver) -> np.ndarray:

@@ -24,7 +24,6 @@ import argparse
 import pathlib
 import statistics
 import sys
-import time
 
 import warp as wp
 
@@ -33,7 +32,7 @@ sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 from bench_iteration import build_scene  # noqa: E402
 
 from wbp import quiet_warp  # noqa: E402
-from wbp.benchutil import device_name, merge_rows  # noqa: E402
+from wbp.benchutil import device_name, merge_rows, time_calls  # noqa: E402
 from wbp.solver import Solver  # noqa: E402
 from wbp.types import Config  # noqa: E402
 
@@ -41,23 +40,8 @@ RESULTS = pathlib.Path(__file__).resolve().parent / "results" / "object_flip.jso
 
 
 def timed_ms(fn, device: str, repeats: int) -> float:
-    """Median wall time [ms] of fn() over repeats (device synchronised; CUDA events on CUDA)."""
-    dev = wp.get_device(device)
-    out = []
-    for _ in range(repeats):
-        if dev.is_cuda:
-            a, b = wp.Event(dev, enable_timing=True), wp.Event(dev, enable_timing=True)
-            wp.record_event(a)
-            fn()
-            wp.record_event(b)
-            wp.synchronize_event(b)
-            out.append(wp.get_event_elapsed_time(a, b))
-        else:
-            t0 = time.perf_counter()
-            fn()
-            wp.synchronize_device(dev)
-            out.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(out)
+    """Median time [ms] of fn() over repeats (``wbp.benchutil.time_calls``)."""
+    return statistics.median(time_calls(fn, device, repeats))
 
 
 def main() -> None:

@@ -35,7 +35,7 @@ import numpy as np
 import trimesh
 import warp as wp
 
-from wbp.benchutil import device_name, merge_rows
+from wbp.benchutil import device_name, merge_rows, time_calls
 from wbp.geometry import bounding_box, bounding_sphere, matrix_to_pq
 from wbp.types import Config
 from wbp.unary import launch_unary
@@ -178,25 +178,14 @@ def time_launch(launch, device: wp.context.Device, repeats: int) -> tuple[float,
     launch()
     wp.synchronize_device(device)
     first = time.perf_counter() - t0
-    times = []
-    if device.is_cuda:
+    if device.is_cuda:  # the launch as a graph: its own launch overhead left out
         with wp.ScopedCapture(device=device) as capture:
             launch()
-        start, end = wp.Event(device, enable_timing=True), wp.Event(device, enable_timing=True)
-        stream = wp.get_stream(device)  # the launches' (wp.record_event takes the current device's)
+        stream = wp.get_stream(device)
         wp.capture_launch(capture.graph, stream=stream)  # warm the graph
-        for _ in range(repeats):
-            stream.record_event(start)
-            wp.capture_launch(capture.graph, stream=stream)
-            stream.record_event(end)
-            wp.synchronize_event(end)
-            times.append(wp.get_event_elapsed_time(start, end))
+        times = time_calls(lambda: wp.capture_launch(capture.graph, stream=stream), device, repeats)
     else:
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            launch()
-            wp.synchronize_device(device)
-            times.append(1e3 * (time.perf_counter() - t0))
+        times = time_calls(launch, device, repeats)
     median = statistics.median(times)
     return max(0.0, first - 1e-3 * median), median
 

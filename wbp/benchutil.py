@@ -1,10 +1,11 @@
-"""Small helpers the benchmarks share: device names and merging JSON result rows."""
+"""Small helpers the benchmarks share: device names, timing calls and merging JSON result rows."""
 
 from __future__ import annotations
 
 import json
 import pathlib
 import platform
+import time
 
 import warp as wp
 
@@ -48,3 +49,26 @@ def merge_rows(path: str | pathlib.Path, rows: list[dict]) -> None:
     merged = [r for r in old if not replaced_by(r, devices)] + rows
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(merged, indent=2) + "\n")
+
+
+def time_calls(fn, device: wp.context.Device | str, n: int) -> list[float]:
+    """Milliseconds of each of n calls of ``fn``, whose launches go to ``device``: CUDA events on its stream
+    (``wp.record_event`` would take the current device's), else wall time with the device synchronised."""
+    device = wp.get_device(device)
+    out = []
+    if device.is_cuda:
+        start, end = wp.Event(device, enable_timing=True), wp.Event(device, enable_timing=True)
+        stream = wp.get_stream(device)
+        for _ in range(n):
+            stream.record_event(start)
+            fn()
+            stream.record_event(end)
+            wp.synchronize_event(end)
+            out.append(wp.get_event_elapsed_time(start, end))
+    else:
+        for _ in range(n):
+            t0 = time.perf_counter()
+            fn()
+            wp.synchronize_device(device)
+            out.append(1e3 * (time.perf_counter() - t0))
+    return out
