@@ -108,19 +108,17 @@ def run_eval_cmd(args: argparse.Namespace) -> int:
         WbpError: An argument is out of range or a method is unknown.
     """
     from wbp.distributed import parse_devices
-    from wbp.eval import EVAL_METHODS, EvalSettings, benchmark_scenes, run_eval
+    from wbp.eval import EVAL_METHODS, EvalSettings, benchmark_scenes, check_methods, run_eval
     from wbp.localize import available_device, default_device
 
     if args.merge:
         return _merge(args)
 
     methods = list(EVAL_METHODS) if args.methods is None else [m.strip() for m in args.methods.split(",")]
-    unknown = [m for m in methods if m not in EVAL_METHODS]
-    if unknown or not methods:
-        raise WbpError(f"unknown method(s) {unknown}; choose from {', '.join(EVAL_METHODS)}")
-    twice = sorted({m for m in methods if methods.count(m) > 1})
-    if twice:
-        raise WbpError(f"--methods names {', '.join(twice)} more than once")
+    try:
+        check_methods(methods)
+    except ValueError as e:
+        raise WbpError(f"--methods: {e}") from None
     if not 0.0 <= args.quality <= 1.0:
         raise WbpError(f"--quality must lie in [0, 1], got {args.quality}")
     if args.particles < 1 or (args.iterations is not None and args.iterations < 0):

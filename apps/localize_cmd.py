@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from wbp.io import load_scene_models, read_scene, validate_scene, write_estimate
+from wbp.io import load_scene_models, output_file, read_scene, validate_scene, write_estimate
 from wbp.localize import (
     available_device,
     default_device,
@@ -397,8 +397,8 @@ def run_demo(args: argparse.Namespace) -> int:
     if args.no_trace and args.out != "demo.rrd":
         raise SceneError(f"--out {args.out} names the trace, and --no-trace writes none: give one of them")
     # Checked before the solve, which a path that cannot be written would otherwise waste.
-    trace = None if args.no_trace else _output_file(args.out, "the trace")
-    json_file = _output_file(args.json, "the error rows") if getattr(args, "json", None) else None
+    trace = None if args.no_trace else output_file(args.out, "the trace")
+    json_file = output_file(args.json, "the error rows") if getattr(args, "json", None) else None
     t0 = time.perf_counter()
     synth = generate_scene(seed=args.seed, config=SynthConfig(tools=TOOLS, clutter="high"), device=device)
     scene = synth.scene
@@ -425,16 +425,3 @@ def run_demo(args: argparse.Namespace) -> int:
         data = {"device": device, "rows": rows, "seconds": result.seconds}
         json_file.write_text(json.dumps(data, indent=1))
     return 0
-
-
-def _output_file(path: str, what: str) -> Path:
-    """``path`` as a file to write ``what`` to, its folder created.
-
-    Raises:
-        OSError: ``path`` is a folder, or its folder cannot be made (with the path: ``wbp`` prints one line).
-    """
-    p = Path(path)
-    if p.is_dir():
-        raise IsADirectoryError(21, f"is a folder, not a file to write {what} to", str(p))
-    p.parent.mkdir(parents=True, exist_ok=True)
-    return p

@@ -296,7 +296,7 @@ def test_resume_runs_only_the_scenes_left(tmp_path, capsys):
     assert (cut / "results.jsonl").read_text() == kept_before
     # a method named twice would give each instance two rows: refused before anything runs
     assert main(["eval", "--out", str(tmp_path / "twice"), *common, "--methods", "Parts-PF,Parts-PF"]) == 2
-    assert "names Parts-PF more than once" in capsys.readouterr().err
+    assert "--methods: method(s) given more than once: Parts-PF" in capsys.readouterr().err
     assert not (tmp_path / "twice").exists()
     with pytest.raises(ValueError, match="more than once: Parts-PF"):
         run_eval(["Parts-PF", "MP+RGB", "Parts-PF"], [], "cpu", EvalSettings(), tmp_path / "twice")

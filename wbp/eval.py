@@ -471,9 +471,9 @@ def run_method(
         out = drn_icp(scene, models, settings, device, meshes)
     elif method == "MP+RGB+ICP":
         base = run_method("MP+RGB", scene, models, settings, device, cache)
-        t0 = time.perf_counter()
+        t_icp = time.perf_counter()
         out = icp_refine(scene, models, base, settings, device, meshes)
-        t0 -= seconds["MP+RGB"]
+        t0 = t_icp - seconds["MP+RGB"]  # as if the solve it refines ran just before
     elif method in METHODS:
         res = localize(scene, models, settings.solver_config(method), device)
         out = {o: e.parts for o, e in res.estimates.items()}
@@ -656,6 +656,17 @@ def eval_scene(job: SceneJob, device: str) -> list[dict]:
     return rows
 
 
+def check_methods(methods: Sequence[str]) -> None:
+    """Raise ValueError unless ``methods`` is a non-empty list of ``EVAL_METHODS`` names, each once (a name
+    given twice would give each instance two rows: the tables' n would count it twice)."""
+    unknown = [m for m in methods if m not in EVAL_METHODS]
+    if unknown or not methods:
+        raise ValueError(f"unknown method(s) {unknown}; choose from {', '.join(EVAL_METHODS)}")
+    twice = sorted({m for m in methods if list(methods).count(m) > 1})
+    if twice:
+        raise ValueError(f"method(s) given more than once: {', '.join(twice)}")
+
+
 def run_eval(
     methods: Sequence[str],
     scenes: Sequence[BenchScene],
@@ -705,12 +716,7 @@ def run_eval(
     """
     from .distributed import map_scenes
 
-    unknown = [m for m in methods if m not in EVAL_METHODS]
-    if unknown:
-        raise ValueError(f"unknown method(s) {unknown}; choose from {', '.join(EVAL_METHODS)}")
-    twice = sorted({m for m in methods if list(methods).count(m) > 1})
-    if twice:  # each instance would get a row per mention: the tables' n counts it twice
-        raise ValueError(f"method(s) given more than once: {', '.join(twice)}")
+    check_methods(methods)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if ray_address is not None:

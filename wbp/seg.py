@@ -36,6 +36,7 @@ from torch import nn
 from tqdm import tqdm
 
 from .assets import TOOLS
+from .io import output_file
 from .model import ObjectModel
 
 DRN_D_22_CHANNELS = (16, 32, 64, 128, 256, 512, 512, 512)
@@ -511,10 +512,7 @@ def train_seg(cfg: TrainConfig, out: str | Path, command: str = "", progress: bo
     Raises:
         OSError: ``out`` is a folder or its folder cannot be made (checked before the scenes are made).
     """
-    out = Path(out)
-    if out.is_dir():
-        raise IsADirectoryError(21, "is a folder, not a file to write the weights to", str(out))
-    out.parent.mkdir(parents=True, exist_ok=True)
+    out = output_file(out, "the weights")
     if cfg.device == "cpu":
         if cfg.threads > 0:
             torch.set_num_threads(cfg.threads)

@@ -55,6 +55,7 @@ import rerun.blueprint as rrb
 from matplotlib import colormaps
 
 from .geometry import pixel_intrinsics
+from .io import output_file
 from .metrics import add
 from .render import Renderer
 
@@ -190,9 +191,7 @@ class RerunObserver:
         self._part_colors = _palette(_PART_PALETTE, max(1, len(self._keys)))
         self._renderer = Renderer(solver.part_meshes, solver.device)
 
-        if self.path.is_dir():  # rerun's own error would not name it
-            raise IsADirectoryError(21, "is a folder, not a file to write the trace to", str(self.path))
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        output_file(self.path, "the trace")  # rerun's own error would not name a folder in the way
         self.rec = rr.RecordingStream(application_id, recording_id=uuid.uuid4())
         self.rec.save(self.path, default_blueprint=self.blueprint())
         try:

@@ -8,7 +8,7 @@ and a ``Scene``. A round trip is loss-free up to the storage quantisation, which
 ``quantize_heatmap`` reproduce in memory.
 """
 
-from .results import read_estimate, write_estimate
+from .results import output_file, read_estimate, write_estimate
 from .scene import (
     load_scene_models,
     quantize_depth,
@@ -22,6 +22,7 @@ from .urdf import load_object
 __all__ = [
     "load_object",
     "load_scene_models",
+    "output_file",
     "quantize_depth",
     "quantize_heatmap",
     "read_estimate",

@@ -11,6 +11,21 @@ import numpy as np
 from ..types import SceneError
 
 
+def output_file(path: str | os.PathLike, what: str) -> Path:
+    """``path`` as a file to write ``what`` to, its folder created: checked before the work whose result it
+    holds, which a path that cannot be written would otherwise waste.
+
+    Raises:
+        OSError: ``path`` is a folder, or its folder cannot be made; the error holds the path (``wbp`` prints
+            it as one line).
+    """
+    p = Path(path)
+    if p.is_dir():
+        raise IsADirectoryError(21, f"is a folder, not a file to write {what} to", str(p))
+    p.parent.mkdir(parents=True, exist_ok=True)
+    return p
+
+
 def write_estimate(path: str | os.PathLike, estimates: dict) -> None:
     """Write ``{"<object>": {"parts": {"<part>": 4x4}, "joints": {"<joint>": value}, "score": float}}``.
 
@@ -26,10 +41,7 @@ def write_estimate(path: str | os.PathLike, estimates: dict) -> None:
         }
         for name, e in estimates.items()
     }
-    path = Path(path)
-    if path.is_dir():
-        raise IsADirectoryError(21, "is a folder, not a file to write the estimate to", str(path))
-    path.parent.mkdir(parents=True, exist_ok=True)
+    path = output_file(path, "the estimate")
     tmp = path.with_suffix(path.suffix + ".tmp")
     tmp.write_text(json.dumps(data, indent=1, allow_nan=False))
     try:
