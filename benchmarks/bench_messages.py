@@ -146,6 +146,9 @@ def main() -> None:
     )
     parser.add_argument("--methods", default=None, help="thread,tiled (default: thread on CPU, both on CUDA)")
     parser.add_argument(
+        "--out", default=str(RESULTS), help=f"results file (default: {RESULTS.relative_to(ROOT)})"
+    )
+    parser.add_argument(
         "--repeats", type=int, default=None, help="timed batches per size (default: 10; 3 for N >= 1e5)"
     )
     args = parser.parse_args()
@@ -172,8 +175,8 @@ def main() -> None:
                 print(json.dumps(row))
                 rows.append(row)
 
-    merge_rows(RESULTS, rows)
-    print(f"wrote {RESULTS}")
+    merge_rows(args.out, rows)
+    print(f"wrote {args.out}")
 
 
 if __name__ == "__main__":

@@ -286,6 +286,9 @@ def main(argv: list[str] | None = None) -> int:
         "--warm-cache", action="store_true", help="use the kernel cache (compile_s = load time)"
     )
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--out", default=str(RESULTS), help=f"results file (default: {RESULTS.relative_to(ROOT)})"
+    )
     args = parser.parse_args(argv)
 
     wp.config.quiet = True
@@ -322,8 +325,8 @@ def main(argv: list[str] | None = None) -> int:
                 f"{row['rays_per_particle']:>14.1f} {row['rays_per_s'] / 1e6:>9.2f} "
                 f"{row['particles_per_s']:>12.0f}"
             )
-    merge_rows(RESULTS, rows)
-    print(f"wrote {RESULTS.relative_to(ROOT)}")
+    merge_rows(args.out, rows)
+    print(f"wrote {args.out}")
     return 0
 
 

@@ -211,8 +211,9 @@ def simulate_depth(
 
     In order: axial noise with standard deviation ``depth_noise * z^2``; disparity quantisation, z =
     f b / (round(f b / z * subpixel) / subpixel) with f = ``sensor_focal`` and b = ``baseline``; missing
-    pixels within one pixel of a depth discontinuity (a jump above ``edge_jump`` to a neighbour, or the edge
-    of the no-hit background) with probability ``edge_drop``, at grazing angles (|n . ray| below
+    pixels within one pixel of a pixel on a depth discontinuity (a jump above ``edge_jump`` to a neighbour, or
+    the edge of the no-hit background; both sides of it are on it, so the band is 4 pixels wide) with
+    probability ``edge_drop``, at grazing angles (|n . ray| below
     ``grazing_cos``; with a linear ramp of dropout probability up to twice that), isolated dropouts with
     probability ``dropout`` plus a few small missing blobs, and outside ``depth_range``; finally rounding to
     ``depth_scale``.
