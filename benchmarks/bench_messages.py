@@ -11,7 +11,8 @@ Launch shapes (kernels/messages.py): ``thread`` (one thread per receiver particl
 timed unless asked: Warp runs one lane per block there, so ``tiled`` is the same loop.
 
 Rows {"device", "device_name", "method", "n_msgs", "n_particles", "median_ms", "pairs_per_s", "compile_s",
-"repeats"} go to benchmarks/results/messages.json, replacing earlier rows of the same device.
+"repeats"} go to benchmarks/results/messages.json (or --out), replacing earlier rows of the same device and
+model.
 
 Usage: python benchmarks/bench_messages.py [--devices cpu,cuda:0] [--sizes 300,1000] [--methods thread,tiled]
 """

@@ -10,7 +10,7 @@ events. Rays are the cells the kernel scans (counted on the host with a replica 
 rule); the cells whose ray misses the part's bounding box skip the BVH, so the time follows the rays that
 land on the part more than this count.
 
-Rows go to benchmarks/results/unary.json, replacing earlier rows of the same device:
+Rows go to benchmarks/results/unary.json (or --out), replacing earlier rows of the same device and model:
 {"device", "device_name", "n_parts", "n_particles", "max_rays", "block_dim", "median_ms", "compile_s",
 "rays_per_s", "particles_per_s", "rays_per_particle"}.
 
