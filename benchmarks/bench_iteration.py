@@ -487,14 +487,24 @@ def wbp_unary_of(solver, pq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 # ------------------------------------------------------------------------------------------ wbp timing
-_COMPILED_BEFORE = False
-"""Whether a bench_wbp call of this process compiled (or loaded) the solver's modules already: Warp keeps
-them, so the compile_s of later rows holds only what they add."""
-
-
 def time_steps(solver, device: wp.context.Device, n: int) -> list[float]:
     """Milliseconds of n full steps (``wbp.benchutil.time_calls``)."""
     return time_calls(solver.step, device, n)
+
+
+def solver_rays(solver, poses: np.ndarray) -> int:
+    """Rays the unary casts for ``poses`` (n_parts, n, 4, 4) in the solver's frame (``ray_boxes``)."""
+    boxes = ray_boxes(
+        poses,
+        solver.part_center.numpy(),
+        solver.part_radius.numpy(),
+        part_bboxes(solver),
+        np.asarray(solver.frame.K, np.float64),
+        solver.frame.width,
+        solver.frame.height,
+        solver.config.max_rays,
+    )
+    return int(boxes["n_rays"].sum())
 
 
 def solver_poses(solver) -> np.ndarray:
@@ -513,6 +523,7 @@ def bench_wbp(
     iterations: int,
     warmup: int,
     budget_s: float = 0.0,
+    compiled_before: bool = False,
 ) -> tuple[dict, dict[str, dict], object]:
     """Time one (object, N) on wbp (see the module docstring).
 
@@ -526,6 +537,8 @@ def bench_wbp(
         warmup: Steps before timing, after the first object-flip period (``Config.object_flip_every``
             steps, at least one: the step's and the flips' compile and graph capture fall there).
         budget_s: Skip the timing when the warm-up step time predicts more than this [s]; 0: no limit.
+        compiled_before: An earlier call of this process loaded the solver's modules (Warp keeps them), so
+            compile_s holds only what this one adds ("compile_scope").
 
     Returns:
         (fields shared by the rows of this (object, N), quantiles by stage incl. "total", the solver); the
@@ -564,23 +577,8 @@ def bench_wbp(
     captures = capture_s + (solver.flip_capture_s or 0.0)
     warm_ms = time_steps(solver, device, max(1, warmup))
     compile_s = max(0.0, cold_setup + sum(cold_steps) - setup_s - (sum(warm_steps) - captures))
-    global _COMPILED_BEFORE
-    scope = "modules left by earlier rows of this run" if _COMPILED_BEFORE else "every module"
-    _COMPILED_BEFORE = True
     n_cap = solver.n_cap
     m_eff = config.message_particles if solver.sender_idx is not None else n_cap
-    K = np.asarray(frame.K, np.float64)
-    centers, radii = solver.part_center.numpy(), solver.part_radius.numpy()
-    boxes = ray_boxes(
-        solver_poses(solver),
-        centers,
-        radii,
-        part_bboxes(solver),
-        K,
-        frame.width,
-        frame.height,
-        config.max_rays,
-    )
     shared = {
         "n_parts": solver.n_parts,
         "n_particles": config.n_particles,
@@ -590,14 +588,14 @@ def bench_wbp(
         "graph": bool(solver.use_graph),
         "setup_s": round(setup_s, 4),
         "compile_s": round(compile_s, 4),
-        "compile_scope": scope,
+        "compile_scope": "modules left by earlier rows of this run" if compiled_before else "every module",
         "first_step_s": round(first_s, 4),
         "cold_setup_s": round(cold_setup, 4),
         "cold_first_step_s": round(cold_steps[0], 4),
         "cold_steps": k,
         "capture_s": round(capture_s, 4) if solver.use_graph else None,
         "flip_capture_s": round(solver.flip_capture_s, 4) if solver.flip_capture_s is not None else None,
-        "rays_per_iter": int(boxes["n_rays"].sum()),
+        "rays_per_iter": solver_rays(solver, solver_poses(solver)),
         "pairs_per_iter": int(solver.joints.n_msgs * n_cap * m_eff) if config.use_messages else 0,
         "buffers_mb": round(warp_array_bytes(solver) / 2**20, 3),
     }
@@ -665,23 +663,13 @@ def bench_peer(solver, cache: dict, budget_s: float, repeats: int) -> dict:
     # particles converge), and the rays they cast.
     device = wp.get_device(solver.device)
     wbp_ms = statistics.median(time_calls(solver._stage_unary, device, max(5, repeats)))
-    boxes = ray_boxes(
-        poses,
-        solver.part_center.numpy(),
-        solver.part_radius.numpy(),
-        part_bboxes(solver),
-        np.asarray(solver.frame.K, np.float64),
-        solver.frame.width,
-        solver.frame.height,
-        solver.config.max_rays,
-    )
     peer_ms = quantiles([1e3 * t for t in times])
     return {
         **peer_ms,
         "wbp_unary_ms": round(wbp_ms, 4),
         "wbp_over_peer": round(wbp_ms / peer_ms["median_ms"], 6) if peer_ms["median_ms"] > 0 else None,
         "ratio": round(peer_ms["median_ms"] / wbp_ms, 3) if wbp_ms > 0 else None,
-        "rays_per_iter": int(boxes["n_rays"].sum()),
+        "rays_per_iter": solver_rays(solver, poses),
         "repeats": len(times),
         "peer": f"open3d RaycastingScene (CPU, {peer.threads} threads)",
         "peer_device": device_label(wp.get_device("cpu"))[1],
@@ -812,8 +800,9 @@ def main(argv: list[str] | None = None) -> int:
                 ]
                 continue
             t0 = time.perf_counter()
+            compiled = any("compile_scope" in r for r in rows)  # an earlier bench_wbp of this run
             shared, values, solver = bench_wbp(
-                models, frame, names, cfg, device, args.iterations, warmup, args.budget
+                models, frame, names, cfg, device, args.iterations, warmup, args.budget, compiled
             )
             if solver is None:
                 over = True
