@@ -11,6 +11,26 @@ import sys
 
 from wbp.types import WbpError
 
+# Config fields that have an option of their own: ``--config`` refuses them, so that a run's seed, particle
+# and iteration counts are set in one place (and the eval's tables record what ran).
+OPTION_FIELDS = {"seed": "--seed", "n_particles": "--particles", "n_iterations": "--iterations"}
+
+
+def check_config_items(items: list[str] | tuple[str, ...]) -> None:
+    """Refuse ``--config`` items that name a field twice or one of ``OPTION_FIELDS``.
+
+    Raises:
+        WbpError: On the first such item.
+    """
+    seen: set[str] = set()
+    for item in items:
+        name = str(item).partition("=")[0].strip()
+        if name in OPTION_FIELDS:
+            raise WbpError(f"--config {item!r}: {name} is set with {OPTION_FIELDS[name]}")
+        if name in seen:
+            raise WbpError(f"--config {item!r}: {name} given twice")
+        seen.add(name)
+
 
 def _add_run_options(p: argparse.ArgumentParser, *, device_default: str | None = None) -> None:
     p.add_argument(

@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+from wbp.apps.cli import check_config_items
 from wbp.types import WbpError
 
 
@@ -163,6 +164,7 @@ def run_eval_cmd(args: argparse.Namespace) -> int:
         seg_weights=args.seg_weights,
         config=tuple(args.config),
     )
+    check_config_items(args.config)
     settings.solver_config("MP+RGB-D")  # a bad --config stops here, before any scene is generated
     scenes = benchmark_scenes(cache, u, c, args.quality, args.width, args.height, device, progress)
     start = time.perf_counter()

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from wbp.apps.cli import check_config_items
 from wbp.io import load_scene_models, output_file, read_scene, validate_scene, write_estimate
 from wbp.localize import (
     available_device,
@@ -29,6 +30,7 @@ CPU_DEFAULTS = {"n_particles": 150, "n_iterations": 60, "max_rays": 16}
 
 
 def _config(args: argparse.Namespace | LocalizeJob, device: str) -> Config:
+    check_config_items(args.config)
     base = Config(seed=args.seed)
     if device.startswith("cpu"):
         base = dataclasses.replace(base, **CPU_DEFAULTS)
@@ -49,7 +51,7 @@ def _report(result, scene, models, config: Config, device: str, n_parts: int) ->
     graph = "CUDA graph" if result.graph else "eager launches"
     print(
         f"{len(scene.objects)} objects, {n_parts} parts x {config.n_particles} particles, "
-        f"{result.iterations} iterations, {rays_label(config)} on {device} ({graph}): "
+        f"{result.iterations} iterations, {rays_label(config)} on {device} ({graph}), seed {config.seed}: "
         f"{result.seconds:.2f} s, "
         f"{per_it:.2f} ms/iteration; set-up {result.init_seconds:.2f} s"
         + (f", graph capture {result.capture_seconds * 1e3:.1f} ms" if result.capture_seconds else "")
@@ -196,6 +198,7 @@ def localize_job(job: LocalizeJob, device: str) -> dict:
         "seconds": result.seconds,
         "iterations": result.iterations,
         "particles": config.n_particles,
+        "seed": config.seed,
         "rays": rays_label(config),
         "rows": error_rows(scene, models, result.estimates),
         "notes": notes,
@@ -422,6 +425,15 @@ def run_demo(args: argparse.Namespace) -> int:
         print(f"wrote {trace}; open it with: rerun {trace}")
     if json_file is not None:
         rows = error_rows(scene, models, result.estimates)
-        data = {"device": device, "rows": rows, "seconds": result.seconds}
+        data = {
+            "device": device,
+            "method": args.method,
+            "seed": config.seed,
+            "particles": config.n_particles,
+            "iterations": result.iterations,
+            "rays": rays_label(config),
+            "rows": rows,
+            "seconds": result.seconds,
+        }
         json_file.write_text(json.dumps(data, indent=1))
     return 0

@@ -183,6 +183,10 @@ def test_localize_notes_a_depth_scale_off_by_a_thousand(scene_dir, tmp_path, cap
         (["--devices", "cpu,cpu"], "one scene runs on one device"),
         (["--ray", "local"], "--ray runs a folder of scenes"),
         (["--config", "anneal=2"], "anneal must be in"),
+        (["--seed", "2", "--config", "seed=3"], "seed is set with --seed"),
+        (["--config", "n_particles=50"], "n_particles is set with --particles"),
+        (["--config", "n_iterations=5"], "n_iterations is set with --iterations"),
+        (["--config", "anneal=0.5", "--config", "anneal=0.4"], "anneal given twice"),
     ],
 )
 def test_localize_refuses_options_it_would_ignore(scene_dir, tmp_path, capsys, extra, message):
@@ -247,13 +251,13 @@ def test_localize_batch_profile_and_skipped_folders(scene_dir, tmp_path, capsys)
 
 def test_localize_trace_records_real_solver(scene_dir, tmp_path, capsys):
     """`wbp localize --trace` records the real solver: entities for every part, iterations 0..K-1; the
-    summary says what share of the run the trace took, for the four iterations recorded."""
+    summary names the seed and says what share of the run the trace took, for the four iterations recorded."""
     rr = pytest.importorskip("rerun")
     out = tmp_path / "out"
     args = ["localize", str(scene_dir), "--out", str(out), "--device", "cpu", "--trace"]
-    assert main([*args, "--particles", "30", "--iterations", "4"]) == 0
+    assert main([*args, "--particles", "30", "--iterations", "4", "--seed", "5"]) == 0
     text = capsys.readouterr().out
-    run_s = float(re.search(r"rays on cpu \(eager launches\): ([0-9.]+) s", text).group(1))
+    run_s = float(re.search(r"rays on cpu \(eager launches\), seed 5: ([0-9.]+) s", text).group(1))
     trace = re.search(
         r"of which the trace ([0-9.]+) s: 4 iterations recorded, ([0-9.]+) ms each \(([0-9.]+) ms", text
     )
@@ -335,6 +339,8 @@ def test_eval_bad_config_stops_before_scenes(tmp_path, capsys):
     assert len(err) == 1 and "Config has no field 'occlusion_margn'" in err[0]
     assert not (tmp_path / "c").exists()
     for extra, message in (
+        (["--device", "cpu", "--config", "seed=1"], "seed is set with --seed"),
+        (["--device", "cpu", "--config", "anneal=0.5", "--config", "anneal=0.5"], "anneal given twice"),
         (["--device", "cuda:7"], "device 'cuda:7' is not available"),
         (["--device", "cpu", "--width", "4"], "--width and --height must be at least 8"),
     ):
