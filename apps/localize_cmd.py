@@ -67,6 +67,11 @@ def _report(result, scene, models, config: Config, device: str, n_parts: int) ->
         print(format_profile(result.profile, n_parts, config.n_particles, config.object_flip_every))
 
 
+def trace_every(config: Config) -> int:
+    """The CLI's trace records one iteration in this many (and the last): about 50 of a run."""
+    return max(1, config.n_iterations // 50)
+
+
 def rays_label(config: Config) -> str:
     """The unary's ray budget per particle and part, as the run reports print it."""
     s = config.max_rays
@@ -191,7 +196,7 @@ def localize_job(job: LocalizeJob, device: str) -> dict:
     out = Path(job.out)
     out.mkdir(parents=True, exist_ok=True)
     trace = out / "trace.rrd" if job.trace else None
-    result = localize(scene, models, config, device, trace=trace)
+    result = localize(scene, models, config, device, trace=trace, trace_every=trace_every(config))
     write_estimate(out / "estimate.json", result.estimates)
     return {
         "objects": len(scene.objects),
@@ -381,7 +386,14 @@ def run_localize(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     trace = out / "trace.rrd" if args.trace else None
     result = localize(
-        scene, models, config, device, trace=trace, progress=sys.stderr.isatty(), profile=args.profile
+        scene,
+        models,
+        config,
+        device,
+        trace=trace,
+        trace_every=trace_every(config),
+        progress=sys.stderr.isatty(),
+        profile=args.profile,
     )
     write_estimate(out / "estimate.json", result.estimates)
     n_parts = sum(len(m.parts) for m in models.values())
@@ -415,7 +427,7 @@ def run_demo(args: argparse.Namespace) -> int:
         config,
         device,
         trace=trace,
-        trace_every=max(1, config.n_iterations // 50),
+        trace_every=trace_every(config),
         progress=sys.stderr.isatty(),
         profile=args.profile,
     )

@@ -31,7 +31,7 @@ def _part(name: str, extents: tuple[float, float, float], rng: np.random.Generat
         name=name,
         mesh=mesh,
         points=points,
-        center=np.zeros(3),
+        center=rng.uniform(-0.5, 0.5, size=3) * np.asarray(extents),  # off the origin: particles sit at it
         radius=float(np.linalg.norm(extents) / 2),
         bbox=np.asarray(mesh.bounds, dtype=np.float64),
     )
@@ -224,12 +224,20 @@ def test_layout_timeline_and_static(tmp_path, rng):
     assert len(rr.chunk.RrdReader(path).blueprints()) == 1, "the default blueprint is missing"
 
 
+def _viridis_packed(log_w: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """Rerun's packed RGBA (0xRRGGBBAA) of viridis at (log_w - lo) / (hi - lo)."""
+    rgb = (np.asarray(colormaps["viridis"]((log_w - lo) / (hi - lo)))[:, :3] * 255).round().astype(np.uint64)
+    return (rgb[:, 0] << 24) | (rgb[:, 1] << 16) | (rgb[:, 2] << 8) | 255
+
+
 def test_logged_values_match_the_solver_state(tmp_path, rng):
-    """Particles are the top-weight ones (capped); transforms, scalars, ADD and the mask match references."""
+    """Particles are an even subsample (capped), each at its pose of the part's centre, coloured over all
+    the part's weights; transforms, scalars, ADD and the mask match references."""
     max_points = 50
     solver, gt, _, path = _record(tmp_path, rng, max_points=max_points)
     chunks = _read(path)
-    top_color = (np.asarray(colormaps["viridis"](1.0)[:3]) * 255).round().astype(np.uint32)
+    n = solver.config.n_particles
+    sub = np.arange(3, n, n // max_points)  # 300 particles, 50 points: one in each run of 6, the 4th
     for g, key in enumerate(PARTS):
         points = _rows(chunks[f"world/particles/{key}"], "Points3D:positions")
         colors = _rows(chunks[f"world/particles/{key}"], "Points3D:colors")
@@ -241,14 +249,15 @@ def test_logged_values_match_the_solver_state(tmp_path, rng):
         obj, part = key.split("/")
         model = solver.models[solver.part_object[g]]
         pts = model.parts[model.part_index(part)].points
+        centre = model.parts[model.part_index(part)].center
         for it in (0, 2, 4, 6):
             snap = solver.history[it]
             got = np.asarray(points[it], dtype=np.float64)
             assert got.shape == (max_points, 3)
-            top = np.argsort(-snap.log_w[g])[:max_points]
-            np.testing.assert_allclose(got, snap.poses[g, top, :3, 3], rtol=0, atol=1e-6)
-            # Packed RGBA: the highest weight is the top of the colormap.
-            assert colors[it][0] >> 8 == (top_color[0] << 16) | (top_color[1] << 8) | top_color[2]
+            want = np.einsum("nij,j->ni", snap.poses[g, sub, :3, :3], centre) + snap.poses[g, sub, :3, 3]
+            np.testing.assert_allclose(got, want, rtol=0, atol=1e-6)
+            lw = snap.log_w[g]
+            np.testing.assert_array_equal(colors[it], _viridis_packed(lw[sub], lw.min(), lw.max()))
             np.testing.assert_allclose(translation[it][0], snap.best[g, :3, 3], atol=1e-6)
             np.testing.assert_allclose(
                 np.asarray(mat[it][0]).reshape(3, 3, order="F"), snap.best[g, :3, :3], atol=1e-6
@@ -285,6 +294,21 @@ def test_last_iteration_always_recorded(tmp_path, rng):
     assert sorted(_rows(_read(tmp_path / "ctx.rrd")["metrics/iteration_ms"], "Scalars:scalars")) == [0, 4, 5]
     with pytest.raises(RuntimeError):
         obs2.log_iteration(solver, 9)
+    # Without callbacks the last iteration is numbered as the callbacks number it (from 0), the initial
+    # draw -1.
+    for steps, want in ((3, [2]), (0, [-1])):
+        solver = FakeSolver(20, rng)
+        for _ in range(steps):
+            solver.step()
+        with RerunObserver(tmp_path / f"manual{steps}.rrd", solver) as obs3:
+            pass
+        assert obs3.recorded == want
+        assert (
+            sorted(
+                _rows(_read(tmp_path / f"manual{steps}.rrd")["metrics/clamp_1/bar/ess"], "Scalars:scalars")
+            )
+            == want
+        )
     with pytest.raises(ValueError):
         RerunObserver(tmp_path / "bad.rrd", solver, every=0)
 
@@ -301,11 +325,15 @@ def test_file_size_of_a_large_run(tmp_path, rng):
 
 
 def test_select_particles_and_colors(rng):
-    """select_particles gives the top-k indices in weight order; weight_colors maps min/max to map ends."""
+    """select_particles gives one index in each of k equal runs (all when there are fewer); weight_colors
+    maps the min and max of the weights it spans to the map's ends, -inf to the bottom."""
+    np.testing.assert_array_equal(select_particles(1000, 10), 50 + 100 * np.arange(10))
+    np.testing.assert_array_equal(select_particles(5, 10), np.arange(5))
+    idx = select_particles(997, 31)
+    assert len(idx) == 31 and np.all(np.diff(idx) > 0)
+    np.testing.assert_array_equal(np.floor(idx * 31 / 997), np.arange(31))  # one in each run
     lw = rng.normal(size=1000)
     lw[3] = -np.inf
-    np.testing.assert_array_equal(select_particles(lw, 10), np.argsort(-lw)[:10])
-    np.testing.assert_array_equal(select_particles(lw[:5], 10), np.argsort(-lw[:5], kind="stable"))
     cmap = colormaps["viridis"]
     ends = (np.asarray([cmap(0.0)[:3], cmap(1.0)[:3]]) * 255).round().astype(np.uint8)
     c = weight_colors(lw)
@@ -313,6 +341,42 @@ def test_select_particles_and_colors(rng):
     np.testing.assert_array_equal(c[3], ends[0])
     np.testing.assert_array_equal(c[np.argmax(lw)], ends[1])
     np.testing.assert_array_equal(weight_colors(np.zeros(4)), np.tile(ends[1], (4, 1)))
+    # A subsample coloured over all the weights: the colours of the whole, not its own min-max.
+    sub = select_particles(1000, 10)
+    np.testing.assert_array_equal(weight_colors(lw[sub], over=lw), c[sub])
+    assert not np.array_equal(weight_colors(lw[sub]), c[sub])
+
+
+def test_camera_conventions(tmp_path, rng):
+    """The pinhole holds K in Rerun's pixel-area convention (principal point + 0.5, column-major), the
+    frame's resolution and RDF axes; the depth image is the frame's depth in metres (meter = 1)."""
+    solver = FakeSolver(20, rng)
+    fx, fy, cx, cy = 31.0, 27.0, 15.25, 11.75
+    Kc = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    solver.frame = dataclasses.replace(solver.frame, K=Kc)
+    with RerunObserver(tmp_path / "cam.rrd", solver) as obs:
+        solver.run(1, callback=obs)
+    chunks = _read(tmp_path / "cam.rrd")
+    (pin,) = [c.to_record_batch() for c in chunks["world/camera"]]
+    np.testing.assert_allclose(
+        pin.column("Pinhole:image_from_camera").to_pylist()[0][0],
+        [fx, 0, 0, 0, fy, 0, cx + 0.5, cy + 0.5, 1],
+        rtol=1e-6,
+    )
+    assert pin.column("Pinhole:resolution").to_pylist()[0][0] == [W, H]
+    rdf = [3, 2, 5]  # rerun's ViewDir: Right, Down, Forward
+    assert pin.column("Pinhole:camera_xyz").to_pylist()[0][0] == rdf
+    world = [c.to_record_batch() for c in chunks["world"]]
+    (xyz,) = [
+        b.column("ViewCoordinates:xyz").to_pylist()[0][0]
+        for b in world
+        if "ViewCoordinates:xyz" in b.schema.names
+    ]
+    assert xyz == rdf
+    (depth,) = [c.to_record_batch() for c in chunks["world/camera/depth"]]
+    assert depth.column("DepthImage:meter").to_pylist()[0] == [1.0]
+    buffer = np.frombuffer(bytes(depth.column("DepthImage:buffer").to_pylist()[0][0]), dtype=np.float32)
+    np.testing.assert_array_equal(buffer.reshape(H, W), solver.frame.depth)
 
 
 def test_object_flips_logged_when_they_happen(tmp_path, rng):

@@ -20,8 +20,10 @@ URDF link names, escaped with ``rr.escape_entity_path_part``)::
                                             (class 0 = background, class g + 1 = global part g)
     world/objects/<object>/<part>           per iteration: Transform3D, the part's current estimate
     world/objects/<object>/<part>/mesh      static: Mesh3D in the part frame (moves with the transform above)
-    world/particles/<object>/<part>         per iteration: Points3D, particle positions (<= max_points),
-                                            coloured by min-max normalised log weight (viridis)
+    world/particles/<object>/<part>         per iteration: Points3D, an even subsample (<= max_points) of
+                                            the resampled particles (a draw from the belief), each at its
+                                            pose of the part's centre, coloured by its ancestor's log
+                                            weight min-max normalised over all the part's (viridis)
     world/heat_axes/<object>/<part>         static, where the solver found one: LineStrips3D, the observed
                                             long axis the axis proposals use (heat centroid +- part radius)
     world/gt/<object>/<part>                static, only with gt: Transform3D of the ground truth
@@ -81,45 +83,49 @@ def _palette(name: str, n: int) -> np.ndarray:
     return (np.asarray([cmap(i % k) for i in range(n)]) * 255.0).round().astype(np.uint8).reshape(n, 4)
 
 
-def weight_colors(log_w: np.ndarray) -> np.ndarray:
-    """Viridis colours of particles by log weight min-max normalised over the given particles.
+def weight_colors(log_w: np.ndarray, over: np.ndarray | None = None) -> np.ndarray:
+    """Viridis colours of particles by log weight, min-max normalised over ``over`` (default: ``log_w``).
 
     Args:
         log_w: Log weights, shape (n,); non-finite values count as the lowest weight.
+        over: The log weights whose finite range the colours span (e.g. all of a part's particles when
+            ``log_w`` is a subsample of them); None: ``log_w`` itself.
 
     Returns:
         RGB colours, shape (n, 3), uint8: the lowest weight dark purple, the highest yellow (all yellow when
         every weight is equal).
     """
     lw = np.asarray(log_w, dtype=np.float64)
-    finite = np.isfinite(lw)
+    ref = lw if over is None else np.asarray(over, dtype=np.float64)
+    finite = np.isfinite(ref)
     if not finite.any():
         v = np.zeros(lw.shape)
     else:
-        lo, hi = lw[finite].min(), lw[finite].max()
-        v = np.where(finite, lw, lo)
-        v = np.ones(lw.shape) if hi <= lo else (v - lo) / (hi - lo)
+        lo, hi = ref[finite].min(), ref[finite].max()
+        v = np.where(np.isfinite(lw), lw, lo)
+        v = np.ones(lw.shape) if hi <= lo else np.clip((v - lo) / (hi - lo), 0.0, 1.0)
     rgba = colormaps[_WEIGHT_COLORMAP](v)
     return (np.asarray(rgba)[..., :3] * 255.0).round().astype(np.uint8).reshape(lw.shape + (3,))
 
 
-def select_particles(log_w: np.ndarray, max_points: int) -> np.ndarray:
-    """Indices of the at most ``max_points`` highest-weight particles, in decreasing weight order.
+def select_particles(n: int, max_points: int) -> np.ndarray:
+    """Indices of an even subsample of ``n`` particles: all of them when ``n <= max_points``, else one in each
+    of ``max_points`` equal runs of indices (the middle one).
+
+    The particles after resampling are draws from the belief, copies of their ancestors, so an even
+    subsample is a smaller draw from it; the highest-weight ones would be copies of a few ancestors and hide
+    the belief's spread.
 
     Args:
-        log_w: Log weights of one part's particles, shape (N,).
+        n: Particles of the part.
         max_points: Upper bound on the number of indices returned.
 
     Returns:
-        Particle indices, shape (min(N, max_points),), int64.
+        Increasing particle indices, shape (min(n, max_points),), int64.
     """
-    lw = np.nan_to_num(np.asarray(log_w, dtype=np.float64), nan=-np.inf)
-    n = lw.shape[0]
-    if n > max_points:
-        idx = np.argpartition(-lw, max_points - 1)[:max_points]
-    else:
-        idx = np.arange(n)
-    return idx[np.argsort(-lw[idx], kind="stable")]
+    if n <= max_points:
+        return np.arange(n, dtype=np.int64)
+    return ((np.arange(max_points) + 0.5) * (n / max_points)).astype(np.int64)
 
 
 def _pixel_area_K(K: np.ndarray) -> np.ndarray:
@@ -153,7 +159,7 @@ class RerunObserver:
             path: The ``.rrd`` file to write (parent folders are created).
             solver: The solver observed (``wbp.solver.Solver`` or anything with its attributes).
             every: Record every ``every``-th iteration (iteration numbers divisible by it), plus the last one.
-            max_points: At most this many particles per part are logged per iteration (the highest-weight).
+            max_points: At most this many particles per part are logged per iteration (an even subsample).
             gt: Ground-truth camera-from-part poses (4x4) by object and part name; enables the ADD metrics.
             application_id: Rerun application id (the viewer groups recordings and blueprints by it).
         """
@@ -189,7 +195,12 @@ class RerunObserver:
         ]
         self._object_colors = _palette(_OBJECT_PALETTE, max(1, len(solver.models)))
         self._part_colors = _palette(_PART_PALETTE, max(1, len(self._keys)))
-        self._renderer = Renderer(solver.part_meshes, solver.device)
+        self._centre = [
+            np.asarray(solver.models[o].parts[k].center, dtype=np.float64)
+            for o, k in zip(self._object_of, self._local, strict=True)
+        ]
+        # The solver's BVHs where it has them (no second upload of every mesh).
+        self._renderer = Renderer(getattr(solver, "warp_meshes", None) or solver.part_meshes, solver.device)
 
         output_file(self.path, "the trace")  # rerun's own error would not name a folder in the way
         self.rec = rr.RecordingStream(application_id, recording_id=uuid.uuid4())
@@ -378,12 +389,13 @@ class RerunObserver:
     def finish(self, solver: Any) -> None:
         """Record the last iteration when it was skipped (no-op when already recorded).
 
-        The last iteration is that of the last callback; without one, ``solver.snapshot().iteration``.
+        The last iteration is that of the last callback; without one, the solver's last (iterations are
+        numbered from 0, as the solver's callback numbers them; -1 is the initial draw, when none ran).
         """
         if self._last is not None:
             iteration, ms = self._last
         else:
-            iteration, ms = int(solver.snapshot().iteration), None
+            iteration, ms = int(solver.snapshot().iteration) - 1, None
         if iteration not in self.recorded:
             self.log_iteration(solver, iteration, ms)
 
@@ -403,12 +415,13 @@ class RerunObserver:
         log_w = np.asarray(snap.log_w)
         best = np.asarray(snap.best, dtype=np.float64)
         for g in range(len(self._keys)):
-            idx = select_particles(log_w[g], self.max_points)
+            idx = select_particles(log_w.shape[1], self.max_points)
+            centre = self._centre[g]
             rec.log(
                 self.entity("particles", g),
                 rr.Points3D(
-                    poses[g, idx, :3, 3].astype(np.float32),
-                    colors=weight_colors(log_w[g, idx]),
+                    (poses[g, idx, :3, :3] @ centre + poses[g, idx, :3, 3]).astype(np.float32),
+                    colors=weight_colors(log_w[g, idx], over=log_w[g]),
                     radii=rr.components.Radius.ui_points(_POINT_RADIUS_UI),
                 ),
             )
