@@ -279,3 +279,35 @@ def test_method_configs():
     assert method_config("Parts-PF", base, iterations=None).n_iterations == 85
     with pytest.raises(ValueError, match="unknown method"):
         method_config("MP+X", base)
+
+
+def test_snapshot_copies_the_state(device):
+    """``snapshot()`` gives the particles as 4x4 poses (checked against a float64 quaternion formula), each
+    particle's ancestor weight, and ``snapshot(idx)`` the poses of the particles idx with the same weights."""
+    model, frame, _, _ = make_frame("longnose_pliers", seed=2, device=device)
+    solver = Solver([model], frame, dataclasses.replace(CONFIG, n_particles=40), device)
+    first = solver.snapshot()
+    assert first.iteration == 0 and np.all(first.log_w == 0.0) and np.all(first.ess == 40.0)
+    for _ in range(2):
+        solver.step()
+    snap = solver.snapshot()
+    pq = solver.poses.numpy()[:, :40].astype(np.float64)
+    x, y, z, w = np.moveaxis(pq[..., 3:] / np.linalg.norm(pq[..., 3:], axis=-1, keepdims=True), -1, 0)
+    rot = np.stack(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )  # (3, 3, parts, N)
+    assert snap.iteration == 2 and snap.poses.shape == (2, 40, 4, 4)
+    np.testing.assert_allclose(snap.poses[..., :3, :3], np.moveaxis(rot, (0, 1), (-2, -1)), atol=1e-12)
+    np.testing.assert_array_equal(snap.poses[..., :3, 3], pq[..., :3])
+    ancestors = solver.res.idx.numpy()
+    np.testing.assert_array_equal(
+        snap.log_w, np.take_along_axis(solver.log_w.numpy(), ancestors, axis=1).astype(np.float64)
+    )
+    idx = np.array([39, 0, 7, 7])
+    sub = solver.snapshot(idx)
+    np.testing.assert_array_equal(sub.poses, snap.poses[:, idx])
+    np.testing.assert_array_equal(sub.log_w, snap.log_w)

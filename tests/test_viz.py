@@ -122,8 +122,10 @@ class FakeSolver:
             ess=self.rng.uniform(1.0, n, size=p),
         )
 
-    def snapshot(self) -> FakeSnapshot:
-        return self._snap
+    def snapshot(self, particles=None) -> FakeSnapshot:
+        if particles is None:
+            return self._snap
+        return dataclasses.replace(self._snap, poses=self._snap.poses[:, particles])
 
     def step(self) -> None:
         self.iteration += 1

@@ -72,9 +72,10 @@ class Snapshot:
     iteration: int
     """Iterations completed."""
     poses: np.ndarray
-    """Current particles, shape (n_parts, N, 4, 4), camera-from-part."""
+    """Current particles (those ``snapshot(particles)`` asked for, by default all N), shape (n_parts, n, 4,
+    4), camera-from-part."""
     log_w: np.ndarray
-    """Log weight of each current particle's ancestor at the last reweight, shape (n_parts, N)."""
+    """Log weight of each current particle's ancestor at the last reweight, shape (n_parts, N): all N."""
     best: np.ndarray
     """Current estimate (maximum-weight particle of the last reweight), shape (n_parts, 4, 4)."""
     best_log_w: np.ndarray
@@ -592,10 +593,18 @@ class Solver:
             out[name] = Estimate(parts=parts, joints=joints, score=score)
         return out
 
-    def snapshot(self) -> Snapshot:
-        """Host copies of the particles and weights (for traces; synchronises the device)."""
+    def snapshot(self, particles: np.ndarray | None = None) -> Snapshot:
+        """Host copies of the particles and weights (for traces; synchronises the device).
+
+        Args:
+            particles: Indices in [0, N) of the particles whose poses to convert (a trace's subsample: the
+                4x4 float64 poses of all N would be n_parts * N * 128 bytes); None: all N.
+        """
         n = self.n_keep
-        poses = pq_to_matrix(self.poses.numpy()[:, :n].astype(np.float64))
+        pq = self.poses.numpy()[:, :n]
+        if particles is not None:
+            pq = pq[:, np.asarray(particles, dtype=np.int64)]
+        poses = pq_to_matrix(pq.astype(np.float64))
         if self.iteration:
             idx = self.res.idx.numpy()
             log_w = np.take_along_axis(self.log_w.numpy(), idx, axis=1)

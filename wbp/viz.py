@@ -395,7 +395,7 @@ class RerunObserver:
         if self._last is not None:
             iteration, ms = self._last
         else:
-            iteration, ms = int(solver.snapshot().iteration) - 1, None
+            iteration, ms = int(solver.iteration) - 1, None
         if iteration not in self.recorded:
             self.log_iteration(solver, iteration, ms)
 
@@ -408,19 +408,19 @@ class RerunObserver:
         if self._closed:
             raise RuntimeError(f"RerunObserver for {self.path} is closed")
         t0 = time.perf_counter()
-        snap = solver.snapshot()
+        idx = select_particles(int(solver.config.n_particles), self.max_points)
+        snap = solver.snapshot(idx)
         rec = self.rec
         rec.set_time(TIMELINE, sequence=int(iteration))
-        poses = np.asarray(snap.poses)
+        poses = np.asarray(snap.poses)  # of the particles idx
         log_w = np.asarray(snap.log_w)
         best = np.asarray(snap.best, dtype=np.float64)
         for g in range(len(self._keys)):
-            idx = select_particles(log_w.shape[1], self.max_points)
             centre = self._centre[g]
             rec.log(
                 self.entity("particles", g),
                 rr.Points3D(
-                    (poses[g, idx, :3, :3] @ centre + poses[g, idx, :3, 3]).astype(np.float32),
+                    (poses[g, :, :3, :3] @ centre + poses[g, :, :3, 3]).astype(np.float32),
                     colors=weight_colors(log_w[g, idx], over=log_w[g]),
                     radii=rr.components.Radius.ui_points(_POINT_RADIUS_UI),
                 ),
