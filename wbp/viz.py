@@ -37,9 +37,10 @@ URDF link names, escaped with ``rr.escape_entity_path_part``)::
     metrics/<object>/flip_taken             with it: Scalars, 1 where the object was turned, else 0
     metrics/<object>/flip_settled           with it: Scalars, 1 where it moved by its refined stay, else 0
 
-Per-iteration data lies on the sequence timeline ``iteration``. The recording carries a default blueprint: a
-3D view of ``world``, a 2D camera view (rgb, heatmaps, estimate mask), a 2D depth view and time-series views
-of the metrics.
+Per-iteration data lies on the sequence timeline ``iteration``; at an iteration the object flips followed,
+the particles, transforms and ADD are those after the flips, the max log weight and ESS those of the
+iteration's reweight, before them. The recording carries a default blueprint: a 3D view of ``world``, a 2D
+camera view (rgb, heatmaps, estimate mask), a 2D depth view and time-series views of the metrics.
 """
 
 from __future__ import annotations
