@@ -193,11 +193,18 @@ def check_pairwise(poses, src, joint, g: Graph, p: int, slot: int, n_src: int) -
     return q
 
 
+def mix_counts(frac, n_aug: int) -> tuple[int, int, int]:
+    """Float64 reference of the (unary, pairwise, random) slot counts: round half away from zero of f * n_aug
+    (the float32 fractions the kernel reads), pairwise clamped to what unary leaves, random the rest."""
+    f = np.asarray(frac, dtype=np.float32).astype(np.float64) * n_aug
+    n_u = min(int(np.floor(f[0] + 0.5)), n_aug)
+    n_p = min(int(np.floor(f[1] + 0.5)), n_aug - n_u)
+    return n_u, n_p, n_aug - n_u - n_p
+
+
 def expected_kind(p: int, k: int, n_aug: int, frac, s: Setup) -> int:
     """The proposal kind slot n_keep + k of part p must have (with the no-joint / no-pixel fallbacks)."""
-    f = np.asarray(frac, dtype=np.float32)
-    n_u = min(int(np.floor(f[0] * np.float32(n_aug) + np.float32(0.5))), n_aug)
-    n_p = min(int(np.floor(f[1] * np.float32(n_aug) + np.float32(0.5))), n_aug - n_u)
+    n_u, n_p, _ = mix_counts(frac, n_aug)
     has_joint = p in s.graph.parent or p in s.graph.child
     has_pixels = bool(s.heat[p][(s.heat[p] > THRESHOLD) & (s.depth > 0)].size)
     if k < n_u:
@@ -240,15 +247,27 @@ def test_build_pixel_cdf_vs_numpy(rng):
     assert list(ok) == [True, True, False, False]
 
 
-def test_slot_kinds_follow_mix(device, rng):
+# Mixes of the n_aug = 60 augmented slots: whole counts; 7.8 / 28.2 (rounding up and down, the random share
+# ignored: 0.40 would also give 24); 22.5 / 37.5 (halves round away from zero, and pairwise is clamped to
+# the 37 slots unary leaves); 4.2 / 50.4 / 5.4 (random gets the remainder, 6, not round(5.4)); 13.2 / 28.8
+# (pairwise rounds up).
+MIXES = [(0.1, 0.55, 0.35), (0.13, 0.47, 0.40), (0.375, 0.625, 0.0), (0.07, 0.84, 0.09), (0.22, 0.48, 0.30)]
+
+
+@pytest.mark.parametrize("frac", MIXES)
+def test_slot_kinds_follow_mix(device, rng, frac):
     """Slots N.. are unary, then pairwise, then random in the given proportions, with the fallbacks."""
     s = make_setup(rng, device)
-    frac = (0.1, 0.55, 0.35)
     poses, kind, src, joint = run_augment(s, device, frac)
     n_aug = N_CAP - N_KEEP
     for p in range(N_PARTS):
         want = [expected_kind(p, k, n_aug, frac, s) for k in range(n_aug)]
         np.testing.assert_array_equal(kind[p, N_KEEP:], want)
+    # Part 0 (heat and joints) has the reference counts of each kind.
+    got = [
+        int((kind[0, N_KEEP:] == int(c)).sum()) for c in (aug_k.AUG_UNARY, aug_k.AUG_PAIR, aug_k.AUG_RANDOM)
+    ]
+    assert tuple(got) == mix_counts(frac, n_aug)
     # Slots < N are untouched.
     np.testing.assert_allclose(poses[:, :N_KEEP], s.poses0[:, :N_KEEP].astype(np.float32), atol=0)
     assert (kind[:, :N_KEEP] == -1).all()
@@ -282,6 +301,54 @@ def test_pairwise_proposals_satisfy_joint(device, rng):
     for j in range(len(JOINTS)):
         roles = {p for p in range(N_PARTS) if (joint[p] == j).any()}
         assert roles == {s.graph.parent[j], s.graph.child[j]}
+
+
+def test_pairwise_joint_values_uniform(device, rng):
+    """Pairwise proposals draw joint values uniformly within the limits (continuous: [-pi, pi]): a KS test
+    per joint on ~1000 values recovered from the proposed poses in float64."""
+    from scipy.stats import kstest
+
+    n_keep, n_cap = 40, 1040
+    s = make_setup(rng, device)
+    g = s.graph
+    poses_w = wp.array(
+        random_particles(rng, N_PARTS, n_cap).astype(np.float32), dtype=wp.transform, device=device
+    )
+    buf = R.AugmentBuffers.allocate(N_PARTS, n_cap, device)
+    seed = wp.array([int(rng.integers(1 << 20))], dtype=int, device=device)
+    pair_only = wp.array([wp.vec3(0.0, 1.0, 0.0)], dtype=wp.vec3, device=device)
+    R.augment(poses_w, n_keep, seed, pair_only, g, s.pixels, 0.02, 0.3, buf, device)
+    x = pq_to_matrix(poses_w.numpy())
+    kind, src, joint = buf.kind.numpy(), buf.src.numpy(), buf.joint.numpy()
+    qs = {j: [] for j in range(len(JOINTS))}
+    for p in range(N_PARTS):
+        slots = np.arange(n_keep, n_cap)
+        if p == 4:  # no joint: random fallback
+            assert (kind[p, slots] == int(aug_k.AUG_RANDOM)).all()
+            continue
+        assert (kind[p, slots] == int(aug_k.AUG_PAIR)).all()
+        j, other = joint[p, slots], src[p, slots]
+        is_child = g.child[j] == p
+        x_other = x[np.where(is_child, g.parent[j], g.child[j]), other]
+        x_parent = np.where(is_child[:, None, None], x_other, x[p, slots])
+        x_child = np.where(is_child[:, None, None], x[p, slots], x_other)
+        t = np.linalg.inv(x_parent @ g.origin[j]) @ x_child @ np.linalg.inv(g.child_offset[j])
+        rot_q = np.einsum("ni,ni->n", Rotation.from_matrix(t[:, :3, :3]).as_rotvec(), g.axis[j])
+        lin_q = np.einsum("ni,ni->n", t[:, :3, 3], g.axis[j])
+        is_rot = np.isin(g.type[j], [int(JointType.REVOLUTE), int(JointType.CONTINUOUS)])
+        for jj, q in zip(j, np.where(is_rot, rot_q, lin_q), strict=True):
+            qs[int(jj)].append(q)
+    for j in range(len(JOINTS)):
+        lower, upper = g.limits[j]
+        if g.type[j] == int(JointType.FIXED):
+            np.testing.assert_allclose(qs[j], 0.0, atol=1e-5)
+            continue
+        q = np.asarray(qs[j])
+        assert len(q) > 700
+        assert (q >= lower - 1e-5).all() and (q <= upper + 1e-5).all()
+        # Under uniformity the p-value is U(0, 1): it is below 1e-6 by chance once in a million runs. A
+        # skewed draw (u^2: KS distance 1/4) gives sqrt(n) D ~ 8 here, a p-value ~ 1e-50.
+        assert kstest(q, "uniform", args=(lower, upper - lower)).pvalue > 1e-6, j
 
 
 def check_unary(poses, src, s: Setup, p: int, slot: int) -> None:

@@ -9,6 +9,7 @@ import warp as wp
 from scipy.spatial.transform import Rotation
 
 from wbp import resample as R
+from wbp.kernels import resample as res_k
 from wbp.kernels.common import advance_seed
 
 
@@ -189,6 +190,47 @@ def test_sample_senders(device, rng):
     # The heaviest particle of every part is among the senders.
     assert all(np.argmax(log_u[p]) in idx[p] for p in range(n_parts))
 
+    def draw(seed_value: int, stage: int | None = None, n_draws: int = m) -> np.ndarray:
+        out = wp.zeros((n_parts, n_draws), dtype=int, device=device)
+        kw = {} if stage is None else {"stage": stage}
+        seed = wp.array([seed_value], dtype=int, device=device)
+        R.sample_senders(wp.array(log_u, dtype=float, device=device), seed, buf, out, device, **kw)
+        return out.numpy()
+
+    # The same seed and stage reproduce the draw; another seed or another stage draws another offset.
+    np.testing.assert_array_equal(draw(4), idx)
+    np.testing.assert_array_equal(draw(4, int(res_k.STAGE_SENDERS)), idx)
+    assert not np.array_equal(draw(5), idx)
+    assert not np.array_equal(draw(4, int(res_k.STAGE_SENDERS) + 100), idx)
+    # Known answer: at the resampling stage, M = N senders are exactly the particles resample picks.
+    resampled, _ = run_resample(log_u, n_cap, 4, device)
+    np.testing.assert_array_equal(draw(4, int(res_k.STAGE_RESAMPLE), n_cap), resampled.idx.numpy())
+    assert not np.array_equal(draw(4, n_draws=n_cap), resampled.idx.numpy())
+
+
+def test_sender_counts_match_weights_statistically(device, rng):
+    """Over many parts and seeds (advance_seed), the mean sender count of each index is M w_i."""
+    n_rows, n_cap, m, n_iter = 64, 40, 30, 12
+    row = rng.normal(size=n_cap).astype(np.float32)
+    log_u = np.tile(row, (n_rows, 1))
+    buf = R.ResampleBuffers.allocate(n_rows, n_cap, n_cap, device)
+    out = wp.zeros((n_rows, m), dtype=int, device=device)
+    seed = wp.array([int(rng.integers(1 << 20))], dtype=int, device=device)
+    lu = wp.array(log_u, dtype=float, device=device)
+    counts = np.zeros(n_cap)
+    for _ in range(n_iter):
+        R.sample_senders(lu, seed, buf, out, device)
+        wp.launch(advance_seed, dim=1, inputs=[seed], device=device)
+        counts += np.stack([np.bincount(r, minlength=n_cap) for r in out.numpy()]).sum(axis=0)
+    draws = n_rows * n_iter
+    w = reference_weights(log_u[:1])[0]
+    expected = m * w / w.sum()
+    frac = expected - np.floor(expected)
+    # floor + Bernoulli(frac) per draw, as in test_systematic_counts_match_weights_statistically.
+    sd = np.sqrt(frac * (1 - frac) / draws) + 1e-9
+    z = (counts / draws - expected) / sd
+    assert np.abs(z).max() < 5.0, z
+
 
 def test_diffusion_noise(device, rng):
     """Diffusion keeps unit quaternions; position and rotation noise have std sigma * noise_scale (10%)."""
@@ -281,9 +323,38 @@ def test_flip_turns_by_pi_about_part_axis_in_place(device, rng):
     # the rotation axis is a part-frame axis
     axes = np.abs(rel[flipped]) / angle[flipped][:, None]
     np.testing.assert_allclose(np.sort(axes, axis=1)[:, -1], 1.0, atol=1e-3)
+    # each of x, y, z a third of the time: Binomial(n_flipped, 1/3), 6-sigma bound
+    counts = np.bincount(axes.argmax(axis=1), minlength=3)
+    assert np.all(np.abs(counts - flipped.sum() / 3) < 6 * np.sqrt(flipped.sum() * 2 / 9)), counts
     # the bounding-sphere centre stays where it was; unflipped particles are untouched
     c = np.broadcast_to(centers[:, None, :], (n_parts, n, 3)).reshape(-1, 3)
     before = r0.apply(c) + pq[..., :3].reshape(-1, 3)
     after = r1.apply(c) + out[..., :3].reshape(-1, 3)
     np.testing.assert_allclose(after, before, atol=1e-5)
     np.testing.assert_array_equal(out[~flipped], pq[~flipped].astype(np.float64))
+
+
+def test_flip_axes_uniform(device, rng):
+    """At flip_prob 1 every particle turns by pi about the part x, y or z axis, each a third of the time."""
+    n_parts, n = 2, 4000
+    pq = np.concatenate(
+        [
+            rng.normal(size=(n_parts, n, 3)),
+            Rotation.random(n_parts * n, random_state=rng.integers(2**31)).as_quat().reshape(n_parts, n, 4),
+        ],
+        axis=-1,
+    ).astype(np.float32)
+    poses = wp.array(pq, dtype=wp.transform, device=device)
+    seed = wp.array([int(rng.integers(1 << 20))], dtype=int, device=device)
+    centers = wp.zeros(n_parts, dtype=wp.vec3, device=device)
+    R.flip(poses, seed, centers, 1.0, n, device)
+    r0 = Rotation.from_quat(pq[..., 3:].reshape(-1, 4).astype(np.float64))
+    r1 = Rotation.from_quat(poses.numpy()[..., 3:].reshape(-1, 4).astype(np.float64))
+    rel = (r0.inv() * r1).as_rotvec()
+    np.testing.assert_allclose(np.linalg.norm(rel, axis=1), np.pi, atol=1e-3)
+    np.testing.assert_allclose(np.abs(rel).max(axis=1), np.pi, atol=1e-3)
+    counts = np.bincount(np.abs(rel).argmax(axis=1), minlength=3)
+    # Binomial(n_total, 1/3) per axis: a 6-sigma bound (fails by chance with probability ~1e-8).
+    n_total = n_parts * n
+    sd = np.sqrt(n_total * (1 / 3) * (2 / 3))
+    assert np.all(np.abs(counts - n_total / 3) < 6 * sd), counts
