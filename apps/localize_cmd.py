@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from wbp.apps.cli import check_config_items
 from wbp.io import load_scene_models, output_file, read_scene, validate_scene, write_estimate
@@ -65,6 +66,19 @@ def _report(result, scene, models, config: Config, device: str, n_parts: int) ->
         )
     if result.profile:
         print(format_profile(result.profile, n_parts, config.n_particles, config.object_flip_every))
+
+
+OUTPUTS = ("estimate.json", "trace.rrd")
+"""What ``wbp localize`` writes into a scene's output folder."""
+
+
+def clear_outputs(out: Path) -> None:
+    """Remove an earlier run's ``OUTPUTS`` from a scene's output folder before this run: a scene that fails
+    must not leave the last run's estimate looking like this one's."""
+    for name in OUTPUTS:
+        path = out / name
+        if path.is_file() or path.is_symlink():
+            path.unlink()
 
 
 def trace_every(config: Config) -> int:
@@ -183,6 +197,7 @@ def localize_job(job: LocalizeJob, device: str) -> dict:
         SceneError: The scene folder is malformed, or it lacks heatmaps that the network cannot give.
     """
     config = _config(job, device)
+    clear_outputs(Path(job.out))
     scene = read_scene(job.scene)
     models = load_scene_models(scene)
     validate_scene(scene, models, job.scene)
@@ -325,10 +340,13 @@ def run_localize_batch(args: argparse.Namespace) -> int:
         for s in _batch_scenes(folder)
     ]
     start = time.perf_counter()
-    results = map_scenes(localize_job, jobs, devices, ray_address, progress=sys.stderr.isatty())
-    seconds = time.perf_counter() - start
-    for r in results:
+    finished = 0
+
+    def report(r) -> None:  # each scene's line as it finishes (a long batch under a job scheduler shows it)
+        nonlocal finished
+        finished += 1
         name = Path(r.item.scene).name
+        lines = [f"[{finished}/{len(jobs)}] {name}: FAILED on {r.device}: {r.one_line()}"]
         if r.ok:
             v = r.value
             add = ""
@@ -336,15 +354,25 @@ def run_localize_batch(args: argparse.Namespace) -> int:
                 mean = sum(x["add"] for x in v["rows"]) / len(v["rows"])
                 rate = sum(bool(x["pass"]) for x in v["rows"]) / len(v["rows"])
                 add = f", mean ADD {100 * mean:.2f} cm, pass {rate:.2f}"
-            run = f"{v['particles']} particles, {v['iterations']} iterations, {v['rays']}"
-            print(f"{name}: ok, {v['objects']} objects on {r.device} ({run}), {r.seconds:.2f} s{add}")
-            for line in v["notes"]:
-                print(f"  note: {line}")
-        else:
-            print(f"{name}: FAILED on {r.device}: {r.one_line()}")
+            run = f"{v['particles']} particles, {v['iterations']} iterations, {v['rays']}, seed {v['seed']}"
+            lines = [f"[{finished}/{len(jobs)}] {name}: ok, {v['objects']} objects on {r.device} ({run}), "]
+            lines[0] += f"{r.seconds:.2f} s{add}"
+            lines += [f"  note: {line}" for line in v["notes"]]
+        for line in lines:
+            tqdm.write(line)  # above the progress bar, when there is one
+        sys.stdout.flush()
+
+    results = map_scenes(
+        localize_job, jobs, devices, ray_address, progress=sys.stderr.isatty(), on_result=report
+    )
+    seconds = time.perf_counter() - start
     where = f"ray {ray_address}" if ray_address else ", ".join(devices or [])
     print(f"wbp localize: {len(results)} scenes on {where}: " + summarize(results, seconds, _scene_name))
-    print(f"wrote {out}/<scene>/estimate.json")
+    ok = sum(r.ok for r in results)
+    print(
+        f"wrote {out}/<scene>/estimate.json of {ok} scene(s)"
+        + (f"; {len(results) - ok} failed" if ok < len(results) else "")
+    )
     return 0 if all(r.ok for r in results) else 2
 
 
@@ -368,6 +396,7 @@ def run_localize(args: argparse.Namespace) -> int:
         args.device = devices[0]
     device = _device(args)
     config = _config(args, device)
+    clear_outputs(Path(args.out))
     scene = read_scene(args.scene)
     models = load_scene_models(scene)
     validate_scene(scene, models, args.scene)

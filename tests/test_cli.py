@@ -246,7 +246,26 @@ def test_localize_batch_profile_and_skipped_folders(scene_dir, tmp_path, capsys)
     assert main([*args, "--particles", "20", "--iterations", "1"]) == 0
     out = capsys.readouterr().out
     assert "skipped 1 folder(s) without camera.json: notes" in out
-    assert "s0: ok, 2 objects on cpu (20 particles, 1 iterations, at most 16x16 rays)" in out
+    assert "[1/1] s0: ok, 2 objects on cpu (20 particles, 1 iterations, at most 16x16 rays, seed 0)" in out
+
+
+def test_localize_batch_failure_leaves_no_earlier_estimate(scene_dir, tmp_path, capsys):
+    """A scene that fails in a batch keeps no estimate.json or trace.rrd of an earlier run (it would read as
+    this run's); the others are written; the summary counts both."""
+    batch, out = tmp_path / "batch", tmp_path / "o"
+    for name in ("s0", "s1"):
+        shutil.copytree(scene_dir, batch / name)
+    args = ["localize", str(batch), "--out", str(out), "--device", "cpu", "--particles", "20"]
+    assert main([*args, "--iterations", "1", "--trace"]) == 0
+    assert (out / "s1" / "estimate.json").is_file() and (out / "s1" / "trace.rrd").is_file()
+    capsys.readouterr()
+    (batch / "s1" / "depth.png").write_bytes(b"not a png")
+    assert main([*args, "--iterations", "1"]) == 2
+    text = capsys.readouterr().out
+    assert re.search(r"\[[12]/2\] s1: FAILED on cpu: ", text), text
+    assert "estimate.json of 1 scene(s); 1 failed" in text
+    assert not (out / "s1" / "estimate.json").exists() and not (out / "s1" / "trace.rrd").exists()
+    assert (out / "s0" / "estimate.json").is_file() and not (out / "s0" / "trace.rrd").exists()
 
 
 def test_localize_trace_records_real_solver(scene_dir, tmp_path, capsys):

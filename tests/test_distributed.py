@@ -3,6 +3,9 @@
 import json
 import os
 import shutil
+import signal
+import subprocess
+import sys
 import time
 
 import pytest
@@ -134,6 +137,62 @@ def test_worker_that_fails_to_start_hands_its_items_on(caplog):
     assert all(not r.ok and "failed to start" in r.error for r in results)
 
 
+def test_thousands_of_items_over_two_workers():
+    """Thousands of items over two workers complete (a pipe of started indices, read only after the round,
+    filled after about 3,500 and blocked the workers for good); run in a child process with a time limit,
+    so that a hang fails the test instead of stopping the suite."""
+    code = (
+        "import operator\n"
+        "from wbp.distributed import map_scenes\n"
+        "items = [str(i) for i in range(6000)]\n"
+        "r = map_scenes(operator.add, items, ['cpu', 'cpu'], progress=False)\n"
+        "assert [x.value for x in r] == [i + 'cpu' for i in items]\n"
+        "print('ok', len(r))\n"
+    )
+    child = subprocess.Popen(
+        [sys.executable, "-c", code],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,  # its workers in its process group, stopped with it on a hang
+    )
+    try:
+        out, err = child.communicate(timeout=240)
+    except subprocess.TimeoutExpired:
+        os.killpg(child.pid, signal.SIGKILL)
+        child.communicate()
+        pytest.fail("6000 items over two workers did not finish in 240 s")
+    assert child.returncode == 0 and "ok 6000" in out, err[-2000:]
+
+
+def test_eval_with_ray_leaves_the_devices_to_the_cluster(tmp_path, monkeypatch):
+    """`run_eval` with Ray and no devices passes none (the cluster's GPUs when it has any), not this
+    machine's device; without Ray it runs on the device given."""
+    import wbp.distributed
+    from wbp.eval import BenchScene, EvalSettings, run_eval
+
+    class Stop(Exception):
+        pass
+
+    asked = []
+
+    def fake(fn, jobs, devices, ray_address, **kwargs):
+        asked.append((devices, ray_address))
+        raise Stop
+
+    monkeypatch.setattr(wbp.distributed, "map_scenes", fake)
+    folder = tmp_path / "s"
+    folder.mkdir()
+    (folder / "camera.json").write_text(json.dumps({"width": 8, "height": 8}))
+    scenes = [BenchScene(name="s", folder=folder, clutter="uncluttered", seed=0)]
+    for k, ray_address in enumerate(("auto", None)):
+        with pytest.raises(Stop):
+            run_eval(
+                ["MP+RGB-D"], scenes, "cpu", EvalSettings(), tmp_path / f"o{k}", False, None, ray_address
+            )
+    assert asked == [(None, "auto"), (["cpu"], None)]
+
+
 def test_interrupt_stops_the_workers(tmp_path):
     """An exception in the parent (Ctrl-C, here raised by on_result at the first result) propagates at once
     and the workers are stopped: the queued items never start."""
@@ -198,10 +257,13 @@ def test_eval_two_workers_identical_tables(tmp_path):
 def test_batch_ray_identical(scenes, single, tmp_path):
     """The batch as Ray tasks on a local instance (2 CPUs) writes the single-process estimate.json files."""
     ray = pytest.importorskip("ray")
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    ray.init(num_cpus=2, num_gpus=0, include_dashboard=False, log_to_driver=False)
     try:
         out = tmp_path / "ray"
         assert main(["localize", str(scenes), "--out", str(out), "--ray", "local", *ARGS]) == 0
+        # CUDA tasks on a cluster without a GPU could never be scheduled: refused, not waited on for good.
+        with pytest.raises(RuntimeError, match="a local Ray instance has no GPU"):
+            map_scenes(_probe, [1], ["cuda:0"], ray_address="local", progress=False)
     finally:
         ray.shutdown()
     assert _estimates(out) == single

@@ -197,7 +197,7 @@ def _pool_run(fn: Callable, index: int, item: Any) -> Result | _NotRun:
     if "init_error" in _WORKER:
         return _NotRun(os.getpid(), _WORKER["label"], *_WORKER["init_error"])
     if _WORKER.get("started") is not None:
-        _WORKER["started"].put(index)  # a SimpleQueue writes at once: the parent sees it if this process dies
+        _WORKER["started"][index] = 1  # shared memory: the parent sees it if this process dies
     return _call(fn, index, item, _WORKER["device"], _WORKER["label"])
 
 
@@ -303,13 +303,15 @@ def _pool_round(fn, items, indices, devices, finish) -> tuple[set[int], str | No
     from .parallel import cpu_threads
 
     ctx = mp.get_context("spawn")
-    queue, started_q = ctx.Queue(), ctx.SimpleQueue()
+    # A flag per item in shared memory, not a queue: the parent reads it only after the round, and a pipe's
+    # buffer holds a few thousand indices (a larger batch blocked its workers for good).
+    queue, started_flags = ctx.Queue(), ctx.Array("b", len(items), lock=False)
     for d in devices:
         queue.put(d)
     n_cpu = sum(d == "cpu" for d in devices)
     threads = max(1, cpu_threads() // n_cpu) if n_cpu else None
     pool = ProcessPoolExecutor(
-        len(devices), mp_context=ctx, initializer=_pool_init, initargs=(queue, threads, started_q)
+        len(devices), mp_context=ctx, initializer=_pool_init, initargs=(queue, threads, started_flags)
     )
     broken, dead = None, {}
     try:
@@ -334,9 +336,7 @@ def _pool_round(fn, items, indices, devices, finish) -> tuple[set[int], str | No
             proc.terminate()
         raise
     pool.shutdown(wait=True)
-    started = set()
-    while not started_q.empty():
-        started.add(started_q.get())
+    started = {i for i in indices if started_flags[i]}
     return started, broken, list(dead.values())
 
 
@@ -350,10 +350,11 @@ def _ray(fn, items, devices, ray_address, progress, on_result) -> list[Result]:
         ray.init(address=None if ray_address == "local" else ray_address, log_to_driver=False)
         started = True
     try:
-        if devices:
-            use_gpu = any(d.startswith("cuda") for d in devices)
-        else:
-            use_gpu = ray.cluster_resources().get("GPU", 0) > 0
+        gpus = ray.cluster_resources().get("GPU", 0)
+        use_gpu = any(d.startswith("cuda") for d in devices) if devices else gpus > 0
+        if use_gpu and gpus <= 0:  # the tasks could never be scheduled: Ray would wait for a GPU for good
+            where = "a local Ray instance" if ray_address == "local" else f"the Ray cluster at {ray_address}"
+            raise RuntimeError(f"{where} has no GPU for the CUDA tasks asked for; give a CPU device")
         # max_calls=1 (Ray's default for GPU tasks, stated here): a fresh worker per GPU task, so Warp never
         # keeps a context on a GPU that Ray has since given to another task.
         resources = {"num_gpus": 1, "max_calls": 1} if use_gpu else {"num_cpus": 1}

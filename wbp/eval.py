@@ -761,8 +761,10 @@ def run_eval(
             with open(partial, "a") as f:
                 f.writelines(json.dumps(row) + "\n" for row in result.value)
 
+    on_devices = devices if ray_address is not None else (devices or [device])
     results = (
-        map_scenes(eval_scene, jobs, devices or [device], ray_address, progress=progress, on_result=save)
+        # With Ray, no devices means the cluster's kind (its GPUs when it has any), not this machine's.
+        map_scenes(eval_scene, jobs, on_devices, ray_address, progress=progress, on_result=save)
         if jobs
         else []
     )
