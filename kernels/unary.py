@@ -42,7 +42,9 @@ Design:
   along the ray to its centre, ``box_image_area``) and k = ceil(sqrt(A) / S):
   kx = min(k, ceil(box_w / S)) and ky = min(k, ceil(box_h / S)) (box_w / kx >= S / 2 cells along x where
   box_w > S, likewise y; an axis of at most S pixels is sampled at every pixel); when one of them is cut
-  below k the other grows to ceil(A / (S² k_cut)) so that kx ky >= A / S² still holds. Each stride is at least
+  below k the other grows to ceil(A / (S² k_cut)) so that kx ky >= A / S² still holds, unless that one is
+  cut by its own axis too (a box within about 3 S on both axes, whose A can exceed its pixel area): its cells
+  then number at most S² all the same (at most S along each axis). Each stride is at least
   ceil(extent / (4 S)), which bounds the cells scanned per particle by (4 S)². A box within S x S pixels, or
   S = 0, has kx = ky = 1. One ray per cell goes through the centre pixel of the part of the cell inside the
   box (pixel ``start + extent // 2`` along each axis; border cells are cut by the box), and weighs as many

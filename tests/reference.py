@@ -44,3 +44,28 @@ def raycast_reference(
         label[closer] = index
     depth = np.where(np.isfinite(best_t), best_t * dz, 0.0)
     return depth.reshape(height, width), label.reshape(height, width)
+
+
+def raycast_pixels_reference(
+    mesh: trimesh.Trimesh, pose: np.ndarray, K: np.ndarray, u: np.ndarray, v: np.ndarray
+) -> np.ndarray:
+    """Depth (n,; 0 = no hit) of one mesh at camera-from-mesh ``pose`` through the centres of the pixels
+    (u[k], v[k]) only, in float64 with trimesh's pure-NumPy triangle intersector (``raycast_reference``'s
+    conventions: OpenCV K, depth is the camera-frame z of the first hit)."""
+    u = np.asarray(u, dtype=np.float64).ravel()
+    v = np.asarray(v, dtype=np.float64).ravel()
+    d = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1)
+    n = np.linalg.norm(d, axis=1)
+    dirs = d / n[:, None]
+    best_t = np.full(len(dirs), np.inf)
+    if len(dirs):
+        m = mesh.copy()
+        m.apply_transform(np.asarray(pose, dtype=np.float64))
+        locs, ray_idx, _ = RayMeshIntersector(m).intersects_location(
+            np.zeros_like(dirs), dirs, multiple_hits=True
+        )
+        if len(ray_idx):
+            t = np.einsum("ij,ij->i", locs, dirs[ray_idx])
+            keep = t > 1e-9
+            np.minimum.at(best_t, ray_idx[keep], t[keep])
+    return np.where(np.isfinite(best_t), best_t / n, 0.0)

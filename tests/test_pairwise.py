@@ -289,6 +289,40 @@ def test_revolute_projects_round_the_circle(device):
     np.testing.assert_allclose(d_t, [0.0], atol=1e-7)
 
 
+def test_revolute_nearer_limit_at_gap_midpoint(device, rng):
+    """Angles 2-10 mrad either side of the middle of the out-of-limit gap project to the nearer limit round
+    the circle (upper before the middle, lower after it): d_r = gap / 2 - |offset|, d_t = 0, as the float64
+    reference gives; fixed offsets, so a decision moved off the middle fails on every seed."""
+    offsets = np.array([-0.01, -0.005, -0.002, 0.002, 0.005, 0.01])
+    # Fixed limit pairs (a small, a middling and a wide gap; one spanning pi) and random ones.
+    limits = np.array([[0.0, 1.0], [-0.7, 1.1], [-2.9, 2.8], [-np.pi, 0.2]])
+    limits = np.concatenate([limits, np.stack([rng.uniform(-2.5, 0.0, 4), rng.uniform(0.0, 2.5, 4)], 1)])
+    lower, upper = np.repeat(limits[:, 0], len(offsets)), np.repeat(limits[:, 1], len(offsets))
+    delta = np.tile(offsets, len(limits))
+    n = len(delta)
+    gap = 2.0 * np.pi - (upper - lower)
+    q_gen = upper + 0.5 * gap + delta  # past the upper limit by half the gap, give or take delta
+    jtype = np.full(n, JointType.REVOLUTE)
+    axis = rng.normal(size=(n, 3))
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    origin = random_pose(rng, 0.05, n)
+    child_offset = random_pose(rng, 0.03, n)
+    X_parent = camera_poses(rng, n)
+    X_child = through_joint(jtype, axis, origin, child_offset, X_parent, q_gen)
+    joints = Joints(jtype, axis, lower, upper, origin, child_offset, device)
+    log_psi, q, d_t, d_r = run_pairwise(joints, X_parent, X_child, device)
+    nearer = np.where(delta < 0.0, upper, lower)
+    np.testing.assert_allclose(q, nearer, atol=1e-5)
+    np.testing.assert_allclose(d_r, 0.5 * gap - np.abs(delta), atol=2e-5)
+    np.testing.assert_allclose(d_t, 0.0, atol=1e-7)
+    np.testing.assert_allclose(log_psi, -(0.5 * gap - np.abs(delta)) / SIGMA_R, atol=2e-4)
+    q_ref, _, d_r_ref = ref_project(
+        jtype, axis, lower, upper, ref_relative(origin, child_offset, X_parent, X_child)
+    )
+    np.testing.assert_allclose(q_ref, nearer, atol=1e-12)
+    np.testing.assert_allclose(d_r, d_r_ref, atol=2e-5)
+
+
 def test_fixed_joint_any_perturbation_lowers_score(device, rng):
     """A fixed joint scores 0 at its configuration and strictly less after any perturbation, even 0.1 mm."""
     n = 300

@@ -1,4 +1,5 @@
-"""The unary kernel against a float64 full-image reference (trimesh ray casting), exact and capped."""
+"""The unary kernel against float64 references (trimesh ray casting): the full image, exact and capped, and
+the capped kernel's own ray lattice."""
 
 import dataclasses
 import functools
@@ -7,10 +8,10 @@ import numpy as np
 import pytest
 import trimesh
 import warp as wp
-from reference import raycast_reference
+from reference import raycast_pixels_reference, raycast_reference
 
 from wbp.assets import TOOLS, tool_urdf
-from wbp.geometry import bounding_box, bounding_sphere
+from wbp.geometry import bounding_box, bounding_sphere, matrix_to_pq, pixel_intrinsics, pq_to_matrix
 from wbp.io import load_object
 from wbp.model import axis_angle_matrix
 from wbp.types import Config
@@ -140,6 +141,166 @@ def intrinsics(width: int, height: int, f: float) -> np.ndarray:
     return np.array([[f, 0.0, width / 2 + 0.37], [0.0, f * 1.02, height / 2 - 0.21], [0.0, 0.0, 1.0]])
 
 
+# The kernel's padding of bounding spheres and boxes and its near plane (kernels/unary.py).
+PAD_REL, PAD_ABS, NEAR = 1.0e-4, 1.0e-6, 1.0e-3
+BOUNDARY_TOL = 1.0e-3
+"""A float that the kernel rounds to a pixel or stride within this of an integer may round differently in
+float32: such poses are redrawn (``capped_lattice``'s ``ambiguous``)."""
+
+
+def near_integer(x: float, lo: float = -np.inf, hi: float = np.inf) -> bool:
+    """Whether x lies within BOUNDARY_TOL of an integer in (lo, hi) (float32 may round it either way)."""
+    n = np.round(x)
+    return bool(lo < n < hi and abs(x - n) < BOUNDARY_TOL)
+
+
+def capped_lattice(mesh: trimesh.Trimesh, pose: np.ndarray, K: np.ndarray, width: int, height: int, S: int):
+    """The cells the capped unary kernel casts for one particle, recomputed in float64 from the documented
+    rule (kernels/unary.py, "Pixel box" and "Ray cap"): the padded sphere and corner pixel boxes, the
+    box's image area A and k = ceil(sqrt(A) / S), the strides (kx, ky) and one ray per cell through the
+    centre pixel of the part of the cell inside the box.
+
+    Returns:
+        dict with u, v (ray pixels), w (cell weights, pixels), kx, ky, area (A, 0 when uncapped), box
+        (u0, v0, box_w, box_h) and ambiguous (a rounding that float32 may take the other way).
+    """
+    points = np.asarray(
+        mesh.vertices, dtype=np.float32
+    )  # compute_unary bounds the Warp mesh's float32 points
+    centre, radius = bounding_sphere(points)
+    lo, hi = bounding_box(points).astype(np.float32).astype(np.float64)
+    centre = centre.astype(np.float32).astype(np.float64)
+    radius = float(np.float32(radius)) * (1.0 + PAD_REL) + PAD_ABS
+    pad = PAD_REL * 0.5 * np.linalg.norm(hi - lo) + PAD_ABS
+    lo, hi = lo - pad, hi + pad
+    fx, fy, cx, cy = pixel_intrinsics(K)
+    R, t = pose[:3, :3], pose[:3, 3]
+    ambiguous = False
+
+    def clip_box(umin, umax, vmin, vmax):
+        nonlocal ambiguous
+        umin, umax = np.clip([umin, umax], -1.0, width + 1.0)
+        vmin, vmax = np.clip([vmin, vmax], -1.0, height + 1.0)
+        for x, n in ((umin, width), (umax, width), (vmin, height), (vmax, height)):
+            ambiguous |= near_integer(x, 0, n)
+        return (
+            max(int(np.floor(umin)), 0),
+            max(int(np.floor(vmin)), 0),
+            min(int(np.ceil(umax)), width),
+            min(int(np.ceil(vmax)), height),
+        )
+
+    x, y, z = R @ centre + t
+    if z + radius <= NEAR:
+        ball = (0, 0, 0, 0)
+    elif z - radius <= NEAR:
+        ball = (0, 0, width, height)
+    else:
+        d2 = z * z - radius * radius
+        sx, sy = np.sqrt(x * x + d2), np.sqrt(y * y + d2)
+        ball = clip_box(
+            fx * (x * z - radius * sx) / d2 + cx,
+            fx * (x * z + radius * sx) / d2 + cx,
+            fy * (y * z - radius * sy) / d2 + cy,
+            fy * (y * z + radius * sy) / d2 + cy,
+        )
+    bits = np.array([[(c >> j) & 1 for j in range(3)] for c in range(8)], dtype=bool)
+    corners = np.where(bits, hi, lo) @ R.T + t
+    if corners[:, 2].min() <= NEAR:
+        box = (0, 0, width, height)
+    else:
+        uv = corners[:, :2] / corners[:, 2:]
+        box = clip_box(
+            fx * uv[:, 0].min() + cx,
+            fx * uv[:, 0].max() + cx,
+            fy * uv[:, 1].min() + cy,
+            fy * uv[:, 1].max() + cy,
+        )
+    u0, v0 = max(ball[0], box[0]), max(ball[1], box[1])
+    box_w = max(min(ball[2], box[2]) - u0, 0)
+    box_h = max(min(ball[3], box[3]) - v0, 0)
+
+    area, kx, ky = 0.0, 1, 1
+    if S > 0 and (box_w > S or box_h > S):
+        c = R @ (0.5 * (lo + hi)) + t
+        h = 0.5 * (hi - lo)
+        view = c / np.linalg.norm(c)
+        shadow = 4.0 * (h[1] * h[2] * abs(R[:, 0] @ view) + h[0] * h[2] * abs(R[:, 1] @ view))
+        shadow += 4.0 * h[0] * h[1] * abs(R[:, 2] @ view)
+        area = fx * fy * shadow * np.linalg.norm(c) / c[2] ** 3
+
+        def ceil_of(x):
+            nonlocal ambiguous
+            ambiguous |= near_integer(x)
+            return int(np.ceil(x))
+
+        def stride(extent, n):
+            return max(1, -(-extent // n))
+
+        k = max(ceil_of(min(np.sqrt(area / S**2), max(box_w, box_h))), 1)
+        kx, ky = min(k, stride(box_w, S)), min(k, stride(box_h, S))
+        if kx < ky:
+            ky = max(ky, ceil_of(min(area / (S**2 * kx), box_h)))
+        elif ky < kx:
+            kx = max(kx, ceil_of(min(area / (S**2 * ky), box_w)))
+        kx, ky = max(kx, stride(box_w, 4 * S)), max(ky, stride(box_h, 4 * S))
+    us = u0 + kx * np.arange(-(-box_w // kx))
+    vs = v0 + ky * np.arange(-(-box_h // ky))
+    cell_w = np.minimum(kx, u0 + box_w - us)
+    cell_h = np.minimum(ky, v0 + box_h - vs)
+    u, v = np.meshgrid(us + cell_w // 2, vs + cell_h // 2)
+    w = np.outer(cell_h, cell_w)
+    return dict(
+        u=u.ravel(), v=v.ravel(), w=w.ravel(), kx=kx, ky=ky, area=area, box=(u0, v0, box_w, box_h),
+        ambiguous=ambiguous,
+    )  # fmt: skip
+
+
+def capped_reference(meshes, poses, heatmaps, depth, K, config):
+    """Float64 unary of the capped kernel: the sums over ``capped_lattice``'s cells, each ray cast with
+    trimesh, weighted by its cell's pixels. Returns (log_unary (n_parts, n), stats (n_parts, n, 4), lattices
+    (n_parts, n) of ``capped_lattice`` dicts with ``hit`` (the rays that hit the part) added)."""
+    n_parts, n = poses.shape[:2]
+    height, width = depth.shape
+    stats = np.zeros((n_parts, n, 4))
+    lattices = np.empty((n_parts, n), dtype=object)
+    threshold = np.float32(config.heat_threshold)
+    for s in range(n_parts):
+        for i in range(n):
+            cells = capped_lattice(meshes[s], poses[s, i], K, width, height, config.max_rays)
+            u, v, w = cells["u"], cells["v"], cells["w"]
+            z = raycast_pixels_reference(meshes[s], poses[s, i], K, u, v)
+            z_obs = depth[v, u].astype(np.float64)
+            hit = z > 0
+            if config.use_depth and config.occlusion_margin > 0:
+                hit &= ~((z_obs > 0) & (z_obs < z - config.occlusion_margin))
+            heat = heatmaps[s][v, u]
+            both = hit & (heat > threshold) & (z_obs > 0) if config.use_depth else np.zeros_like(hit)
+            stats[s, i] = (
+                w[hit].sum(),
+                (w * heat.astype(np.float64))[hit].sum(),
+                (w * np.abs(z - z_obs))[both].sum(),
+                w[both].sum(),
+            )
+            lattices[s, i] = cells | dict(hit=hit)
+    heat_total = heatmaps.reshape(n_parts, -1).sum(axis=1, dtype=np.float64)
+    return log_unary_of(stats, heat_total, config), stats, lattices
+
+
+def log_unary_of(stats: np.ndarray, heat_total: np.ndarray, config: Config) -> np.ndarray:
+    """The log unary (n_parts, n) of per-particle sums (n_parts, n, 4) and heatmap totals (n_parts,), float64
+    (kernels/unary.py's formula)."""
+    area, inter, err, overlap = np.moveaxis(stats, -1, 0)
+    eps = np.where(heat_total < config.iou_eps, config.iou_eps, 0.0)[:, None]
+    union = area + heat_total[:, None] - inter + eps
+    iou = np.where(union > 0, (inter + eps) / np.where(union > 0, union, 1.0), 0.0)
+    log_unary = config.rgb_weight * np.log(np.maximum(iou, config.iou_floor))
+    if config.use_depth:
+        mean_err = np.where(overlap > 0, err / np.where(overlap > 0, overlap, 1.0), config.depth_max_error)
+        log_unary -= config.depth_weight * mean_err / config.depth_sigma
+    return log_unary
+
+
 @pytest.mark.parametrize(("max_rays", "use_depth"), [(0, True), (200, True), (0, False)])
 def test_exact_matches_reference(device, rng, max_rays, use_depth):
     """Uncapped (S = 0, or S >= the box) sums and log unary match the full-image float64 reference."""
@@ -194,6 +355,77 @@ def test_capped_iou_close_to_exact(device, rng):
     wide = ref_stats[..., 3] > 1000  # mean depth errors over many pixels
     ref_mean = ref_stats[..., 2][wide] / ref_stats[..., 3][wide]
     np.testing.assert_allclose(stats[..., 2][wide] / stats[..., 3][wide], ref_mean, rtol=0.3, atol=2e-3)
+
+
+def float32_poses(poses: np.ndarray) -> np.ndarray:
+    """The 4x4 poses after the round trip through float32 pose vectors (what the kernel reads)."""
+    return pq_to_matrix(matrix_to_pq(poses).astype(np.float32).astype(np.float64))
+
+
+@pytest.mark.parametrize("use_depth", [True, False])
+def test_capped_matches_lattice_reference(device, rng, use_depth):
+    """S = 12: the capped sums (|M|, |M∩Z|, depth error, overlap) and log unary equal a float64 reference
+    casting the documented lattice (one ray per cell through the centre pixel of the cell's part inside the
+    box, weighted by its pixels), for primitives and the clamp bar, near ones included; at most one particle
+    may differ, by one grazing ray (one cell of |M| and |M∩Z|). That lattice keeps the cap: the cells tile
+    the box, at most (4 S)² of them, and the rays on the projected box, A / (kx ky) (A clipped to the pixel
+    box), are at most S² and, where the scan stride does not set them, at least min(A, S²) / 4."""
+    width, height, S, n = 160, 120, 12, 6
+    K = intrinsics(width, height, 150.0)
+    meshes = [random_primitive(rng), random_primitive(rng), dict(tool_part_meshes())["clamp_bar"]]
+    z_far = [(0.25, 0.5), (0.25, 0.5), (0.35, 0.6)]
+
+    def unambiguous(s, draw):
+        """A pose from draw() (float32-rounded) whose box and strides are clear of float32 rounding."""
+        pose = float32_poses(draw())
+        while capped_lattice(meshes[s], pose, K, width, height, S)["ambiguous"]:
+            pose = float32_poses(draw())
+        return pose
+
+    ahead = functools.partial(pose_ahead, rng, K, width, height)
+    truth = [unambiguous(s, functools.partial(ahead, z_far[s])) for s in range(len(meshes))]
+    depth, heat = observation(rng, meshes, truth, K, width, height)
+    # Per part: the truth, two perturbations and three nearer poses (boxes of up to the whole image).
+    poses = np.stack(
+        [
+            [truth[s]]
+            + [unambiguous(s, functools.partial(perturb, rng, truth[s], 0.005, 0.1)) for _ in range(2)]
+            + [
+                unambiguous(s, functools.partial(ahead, (0.4 * z_far[s][0], z_far[s][0])))
+                for _ in range(n - 3)
+            ]
+            for s in range(len(meshes))
+        ]
+    )
+    config = Config(max_rays=S, use_depth=use_depth, occlusion_margin=0.0, rgb_weight=0.7, depth_weight=1.3)
+    log_unary, stats = compute_unary([warp_mesh(m, device) for m in meshes], poses, heat, depth, K, config)
+    ref_log, ref_stats, lattices = capped_reference(meshes, poses, heat, depth, K, config)
+
+    capped = 0
+    for cells in lattices.ravel():
+        kx, ky, area, (_, _, box_w, box_h) = cells["kx"], cells["ky"], cells["area"], cells["box"]
+        assert cells["w"].sum() == box_w * box_h and len(cells["w"]) <= (4 * S) ** 2
+        if area == 0.0:  # uncapped: every pixel of a box within S x S
+            assert kx == ky == 1 and max(box_w, box_h) <= S
+            continue
+        capped += kx * ky > 1
+        covered = min(area, box_w * box_h)  # A can exceed a box cut by the image or the sphere's box
+        assert covered / (kx * ky) <= S**2, (area, box_w, box_h, kx, ky)
+        if (kx, ky) != (-(-box_w // (4 * S)), -(-box_h // (4 * S))):
+            assert covered / (kx * ky) >= min(covered, S**2) / 4, (area, box_w, box_h, kx, ky)
+    assert capped >= lattices.size // 2  # the cap is in force (kx ky > 1) on at least half the particles
+    assert ref_stats[..., 0].min() > 0 and (not use_depth or (ref_stats[..., 3] > 0).sum() >= 3)
+
+    weight = np.array([[c["kx"] * c["ky"] for c in row] for row in lattices])
+    close = np.isclose(stats, ref_stats, rtol=1e-4, atol=1e-5).all(axis=-1)
+    close &= np.isclose(log_unary, ref_log, rtol=1e-4, atol=1e-5)
+    bad = np.argwhere(~close)
+    assert len(bad) <= 1, f"{len(bad)} particles differ: {bad.tolist()}"
+    for s, i in bad:
+        assert np.all(np.abs(stats[s, i, :2] - ref_stats[s, i, :2]) <= weight[s, i]), (
+            stats[s, i],
+            ref_stats[s, i],
+        )
 
 
 def test_no_rays_empty_heat_missing_depth(device, rng):
