@@ -77,8 +77,10 @@ def test_parse_devices_and_cuda_pinning(monkeypatch):
     """Device lists parse; a CUDA worker is pinned to its GPU (counted within CUDA_VISIBLE_DEVICES)."""
     assert parse_devices("cuda:0, cuda:1") == ["cuda:0", "cuda:1"]
     assert parse_devices("cpu,cpu") == ["cpu", "cpu"] and parse_devices(None) is None
-    with pytest.raises(ValueError):
-        parse_devices("gpu0")
+    assert parse_devices("cuda,cuda:01") == ["cuda:0", "cuda:1"]  # as Warp names them
+    for bad in ("gpu0", "cuda:", "cpu:", "cpu:0", "cuda:-1", "cuda:x", "cpu,,cpu"):
+        with pytest.raises(ValueError, match="bad device"):
+            parse_devices(bad)
     monkeypatch.delenv("CUDA_VISIBLE_DEVICES", raising=False)
     assert _pin_cuda("cuda:1") == "cuda:0" and os.environ["CUDA_VISIBLE_DEVICES"] == "1"
     monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "4,6")

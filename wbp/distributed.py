@@ -89,11 +89,13 @@ def parse_devices(spec: str | Sequence[str] | None) -> list[str] | None:
     if spec is None:
         return None
     parts = [s.strip() for s in (spec.split(",") if isinstance(spec, str) else spec)]
+    out = []
     for p in parts:
-        kind, _, idx = p.partition(":")
-        if kind not in ("cpu", "cuda") or (idx and not idx.isdigit()) or (kind == "cpu" and idx):
+        kind, colon, idx = p.partition(":")
+        if kind not in ("cpu", "cuda") or (colon and not idx.isdigit()) or (kind == "cpu" and colon):
             raise ValueError(f"bad device {p!r} in {spec!r}; expected cpu or cuda:N")
-    return [("cuda:0" if p == "cuda" else p) for p in parts] or None
+        out.append(f"cuda:{int(idx or 0)}" if kind == "cuda" else "cpu")  # cuda:01 is cuda:1
+    return out or None
 
 
 def add_scaleout_options(p: argparse.ArgumentParser) -> None:
