@@ -259,6 +259,20 @@ def test_unsupported_joint_type(tmp_path, jtype):
         load_object(path)
 
 
+@pytest.mark.parametrize(("lower", "upper"), [("-inf", "inf"), ("0", "inf"), ("nan", "1")])
+def test_limits_not_finite(tmp_path, lower, upper):
+    """A revolute or prismatic limit that is not finite raises ModelError naming the joint (an infinite
+    range loaded, then failed in the joint sampling)."""
+    path = _write_urdf(
+        tmp_path,
+        BOX_LINK.format("a") + BOX_LINK.format("b") + '<joint name="hinge" type="revolute">'
+        f'<parent link="a"/><child link="b"/><axis xyz="0 0 1"/><limit lower="{lower}" upper="{upper}"/>'
+        "</joint>",
+    )
+    with pytest.raises(ModelError, match=re.escape(str(path)) + ".*'hinge'.*not finite"):
+        load_object(path)
+
+
 def test_mesh_without_triangles(tmp_path):
     """A mesh file with vertices but no faces raises ModelError naming the mesh and the link."""
     (tmp_path / "points.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n")

@@ -55,7 +55,7 @@ def matrix_to_quat(r: np.ndarray) -> np.ndarray:
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """Rotation matrices of xyzw quaternions (normalised first, so any non-zero quaternion is accepted).
+    """Rotation matrices of xyzw quaternions (normalised first: any non-zero one; a zero one gives NaN).
 
     Args:
         q: Quaternions, shape (..., 4), xyzw.

@@ -213,6 +213,11 @@ class _JointStep:
             # URDF: lower and upper default to 0.
             lower = 0.0 if j.limit.lower is None else float(j.limit.lower)
             upper = 0.0 if j.limit.upper is None else float(j.limit.upper)
+            if not (math.isfinite(lower) and math.isfinite(upper)):
+                raise ModelError(
+                    f"{path}: joint {j.name!r} has a limit that is not finite ({lower}, {upper}); a joint "
+                    "that turns without limits is type continuous"
+                )
             if not lower <= upper:
                 raise ModelError(f"{path}: joint {j.name!r} has lower limit {lower} > upper limit {upper}")
         return cls(j.name, type_, j.parent, j.child, origin, axis, lower, upper)
