@@ -81,11 +81,6 @@ def clear_outputs(out: Path) -> None:
             path.unlink()
 
 
-def trace_every(config: Config) -> int:
-    """The CLI's trace records one iteration in this many (and the last): about 50 of a run."""
-    return max(1, config.n_iterations // 50)
-
-
 def rays_label(config: Config) -> str:
     """The unary's ray budget per particle and part, as the run reports print it."""
     s = config.max_rays
@@ -211,7 +206,7 @@ def localize_job(job: LocalizeJob, device: str) -> dict:
     out = Path(job.out)
     out.mkdir(parents=True, exist_ok=True)
     trace = out / "trace.rrd" if job.trace else None
-    result = localize(scene, models, config, device, trace=trace, trace_every=trace_every(config))
+    result = localize(scene, models, config, device, trace=trace)
     write_estimate(out / "estimate.json", result.estimates)
     return {
         "objects": len(scene.objects),
@@ -420,7 +415,6 @@ def run_localize(args: argparse.Namespace) -> int:
         config,
         device,
         trace=trace,
-        trace_every=trace_every(config),
         progress=sys.stderr.isatty(),
         profile=args.profile,
     )
@@ -456,7 +450,6 @@ def run_demo(args: argparse.Namespace) -> int:
         config,
         device,
         trace=trace,
-        trace_every=trace_every(config),
         progress=sys.stderr.isatty(),
         profile=args.profile,
     )

@@ -107,6 +107,21 @@ def test_systematic_counts_floor_or_ceil(device, rng):
         assert (idx[0] >= n_cap // 2).all()
 
 
+def assert_systematic_counts(counts: np.ndarray, draws: int, log_w: np.ndarray, m: int) -> None:
+    """Mean counts over ``draws`` systematic draws of ``m`` indices match m * w, index by index.
+
+    Per draw the count of an index is floor(m w) + Bernoulli(frac(m w)): the mean over draws has std
+    sqrt(frac (1 - frac) / draws). (Counts of neighbouring indices are strongly correlated, so a chi-square
+    sum over indices is not chi-square distributed; a per-index z bound is.)
+    """
+    w = reference_weights(log_w[None])[0]
+    expected = m * w / w.sum()
+    frac = expected - np.floor(expected)
+    sd = np.sqrt(frac * (1 - frac) / draws) + 1e-9
+    z = (counts / draws - expected) / sd
+    assert np.abs(z).max() < 5.0, z
+
+
 def test_systematic_counts_match_weights_statistically(device, rng):
     """Over many parts and seeds (advance_seed), the mean count of each index is N w_i (unbiased offsets)."""
     n_rows, n_cap, n_keep, n_iter = 64, 40, 30, 12
@@ -123,17 +138,7 @@ def test_systematic_counts_match_weights_statistically(device, rng):
         wp.launch(advance_seed, dim=1, inputs=[seed], device=device)
         idx = buf.idx.numpy()
         counts += np.stack([np.bincount(r, minlength=n_cap) for r in idx]).sum(axis=0)
-    draws = n_rows * n_iter
-    w = reference_weights(log_w[:1])[0]
-    expected = n_keep * w / w.sum()
-    frac = expected - np.floor(expected)
-    # Per draw the count is floor + Bernoulli(frac): the mean over draws has std
-    # sqrt(frac (1 - frac) / draws).
-    # (Counts of neighbouring indices are strongly correlated, so a chi-square sum over indices is not
-    # chi-square distributed; a per-index z bound is.)
-    sd = np.sqrt(frac * (1 - frac) / draws) + 1e-9
-    z = (counts / draws - expected) / sd
-    assert np.abs(z).max() < 5.0, z
+    assert_systematic_counts(counts, n_rows * n_iter, log_w[0], n_keep)
 
 
 def test_degenerate_weights(device):
@@ -222,14 +227,7 @@ def test_sender_counts_match_weights_statistically(device, rng):
         R.sample_senders(lu, seed, buf, out, device)
         wp.launch(advance_seed, dim=1, inputs=[seed], device=device)
         counts += np.stack([np.bincount(r, minlength=n_cap) for r in out.numpy()]).sum(axis=0)
-    draws = n_rows * n_iter
-    w = reference_weights(log_u[:1])[0]
-    expected = m * w / w.sum()
-    frac = expected - np.floor(expected)
-    # floor + Bernoulli(frac) per draw, as in test_systematic_counts_match_weights_statistically.
-    sd = np.sqrt(frac * (1 - frac) / draws) + 1e-9
-    z = (counts / draws - expected) / sd
-    assert np.abs(z).max() < 5.0, z
+    assert_systematic_counts(counts, n_rows * n_iter, log_u[0], m)
 
 
 def test_diffusion_noise(device, rng):

@@ -106,7 +106,7 @@ def localize(
     config: Config,
     device: str,
     trace: str | Path | None = None,
-    trace_every: int = 1,
+    trace_every: int | None = None,
     trace_points: int = 300,
     progress: bool = False,
     profile: bool = False,
@@ -119,7 +119,8 @@ def localize(
         config: Solver settings.
         device: Warp device.
         trace: Write a Rerun recording to this path (imports ``wbp.viz`` and rerun only then).
-        trace_every: Record every k-th iteration (and the last).
+        trace_every: Record every k-th iteration (and the last); None: about 50 of the run
+            (``n_iterations // 50``, at least every one).
         trace_points: Cap on particles drawn per part and iteration.
         progress: Show a progress bar.
         profile: After the timed run, time ``min(20, iterations)`` extra iterations stage by stage (at least
@@ -137,7 +138,8 @@ def localize(
     if trace is not None:
         from .viz import RerunObserver  # rerun stays off the solver's import path
 
-        observer = RerunObserver(trace, solver, every=trace_every, max_points=trace_points, gt=scene.gt)
+        every = max(1, config.n_iterations // 50) if trace_every is None else trace_every
+        observer = RerunObserver(trace, solver, every=every, max_points=trace_points, gt=scene.gt)
     try:
         t0 = time.perf_counter()
         estimates = solver.run(config.n_iterations, callback=observer, progress=progress)
