@@ -340,9 +340,10 @@ def run_localize_batch(args: argparse.Namespace) -> int:
     def report(r) -> None:  # each scene's line as it finishes (a long batch under a job scheduler shows it)
         nonlocal finished
         finished += 1
-        name = Path(r.item.scene).name
-        lines = [f"[{finished}/{len(jobs)}] {name}: FAILED on {r.device}: {r.one_line()}"]
-        if r.ok:
+        head = f"[{finished}/{len(jobs)}] {Path(r.item.scene).name}"
+        if not r.ok:
+            lines = [f"{head}: FAILED on {r.device}: {r.one_line()}"]
+        else:
             v = r.value
             add = ""
             if v["rows"]:
@@ -350,8 +351,7 @@ def run_localize_batch(args: argparse.Namespace) -> int:
                 rate = sum(bool(x["pass"]) for x in v["rows"]) / len(v["rows"])
                 add = f", mean ADD {100 * mean:.2f} cm, pass {rate:.2f}"
             run = f"{v['particles']} particles, {v['iterations']} iterations, {v['rays']}, seed {v['seed']}"
-            lines = [f"[{finished}/{len(jobs)}] {name}: ok, {v['objects']} objects on {r.device} ({run}), "]
-            lines[0] += f"{r.seconds:.2f} s{add}"
+            lines = [f"{head}: ok, {v['objects']} objects on {r.device} ({run}), {r.seconds:.2f} s{add}"]
             lines += [f"  note: {line}" for line in v["notes"]]
         for line in lines:
             tqdm.write(line)  # above the progress bar, when there is one

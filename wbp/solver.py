@@ -72,8 +72,8 @@ class Snapshot:
     iteration: int
     """Iterations completed."""
     poses: np.ndarray
-    """Current particles (those ``snapshot(particles)`` asked for, by default all N), shape (n_parts, n, 4,
-    4), camera-from-part."""
+    """Current particles, camera-from-part, shape (n_parts, n, 4, 4): the n that ``snapshot(particles)``
+    asked for, by default all N."""
     log_w: np.ndarray
     """Log weight of each current particle's ancestor at the last reweight, shape (n_parts, N): all N."""
     best: np.ndarray
