@@ -10,6 +10,7 @@ import torch
 
 from wbp.assets import TOOLS
 from wbp.seg import (
+    OUTPUT_STRIDE,
     WEIGHTS_PATH,
     DRNSeg,
     augment,
@@ -31,8 +32,9 @@ torch.set_num_threads(2)
 
 SHIPPED_MIN_MEAN_IOU = 0.35
 """Mean IoU (threshold 0.5, parts of 20 px or more) the shipped weights must reach on the fixed test scene.
-The shipped CPU-trained weights give 0.47 there (0.31 over 40 held-out scenes, benchmarks/results/seg_iou.md);
-an untrained network gives about 0."""
+The shipped CPU-trained weights give 0.55 there (0.41 over 40 held-out scenes, benchmarks/results/seg_iou.md;
+0.47 and 0.31 before the network padded frames to multiples of its stride); an untrained network gives about
+0."""
 
 
 @pytest.mark.parametrize("size", [(120, 160), (75, 97)])
@@ -57,6 +59,33 @@ def test_output_stride_and_dilations():
     for stage in model.stages:
         y = stage(y)
     assert y.shape[-2:] == (8, 12)
+
+
+class _Subsample(torch.nn.Module):
+    """Feature j = input pixel 8 j: the stride geometry of DRNSeg's stages, with nothing else."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x[..., ::OUTPUT_STRIDE, ::OUTPUT_STRIDE]
+
+
+@pytest.mark.parametrize("rows", [176, 180, 183])
+def test_features_lie_at_the_same_pixels_at_every_size(rows):
+    """With the stages reduced to their stride (feature j is pixel 8 j) and an identity head, a ramp image
+    i comes back as i - 3.5 (bilinear upsampling by 8 puts feature j at pixel 8 j + 3.5) at every interior
+    row, for a height that is a multiple of 8 or not: the mapping training learned (sides of multiples of
+    8) holds at any frame size. Upsampled straight to 180 rows, 23 feature rows drifted by up to 4 px."""
+    model = DRNSeg(3, width_mult=0.125).eval()
+    model.stem = _Subsample()
+    model.stages = torch.nn.ModuleList()
+    model.head = torch.nn.Conv2d(3, 3, 1, bias=False)
+    with torch.no_grad():
+        model.head.weight.copy_(torch.eye(3)[:, :, None, None])
+        ramp = torch.arange(rows, dtype=torch.float32)[None, None, :, None].expand(1, 3, rows, 40)
+        out = model(ramp.contiguous())
+    assert out.shape == (1, 3, rows, 40)
+    interior = slice(OUTPUT_STRIDE, rows - 2 * OUTPUT_STRIDE)  # away from the clamped top and bottom
+    offset = (out - ramp)[0, 0, interior, 0].numpy().astype(np.float64)
+    np.testing.assert_allclose(offset, -3.5, atol=1e-4)
 
 
 def test_soft_jaccard_hand_computed():

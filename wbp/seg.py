@@ -102,6 +102,10 @@ class BasicBlock(nn.Module):
         return F.relu(y + (x if self.down is None else self.down(x)), inplace=True)
 
 
+OUTPUT_STRIDE = 8
+"""Input pixels per feature cell of ``DRNSeg`` (strides 2 in stages 2, 3 and 4)."""
+
+
 class DRNSeg(nn.Module):
     """DRN-D-22 segmentation network: logits (N, n_classes, H, W) at the input resolution."""
 
@@ -152,12 +156,23 @@ class DRNSeg(nn.Module):
             self.head.bias[0] = 3.0
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """Logits (N, n_classes, H, W) of a normalised image batch ``x`` (N, 3, H, W)."""
+        """Logits (N, n_classes, H, W) of a normalised image batch ``x`` (N, 3, H, W).
+
+        An input whose sides are not multiples of the output stride (8) is padded at the bottom and right
+        (edge pixels repeated) and the logits cropped back: upsampled by exactly 8, feature j lies at the
+        same pixels at every input size, as in training (sides of multiples of 8). Upsampled straight to a
+        size such as 180 rows (23 feature rows stretched over 180), the rows drifted by up to 4 px, 2 px on
+        average, from where training put them.
+        """
         h, w = x.shape[-2:]
+        ph, pw = -h % OUTPUT_STRIDE, -w % OUTPUT_STRIDE
+        if ph or pw:
+            x = F.pad(x, (0, pw, 0, ph), mode="replicate")
         y = self.stem(x)
         for stage in self.stages:
             y = stage(y)
-        return F.interpolate(self.head(y), size=(h, w), mode="bilinear", align_corners=False)
+        logits = F.interpolate(self.head(y), size=(h + ph, w + pw), mode="bilinear", align_corners=False)
+        return logits[..., :h, :w]
 
 
 def normalize_rgb(rgb: torch.Tensor) -> torch.Tensor:
