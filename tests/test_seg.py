@@ -30,7 +30,7 @@ from wbp.synth import tool_model
 
 torch.set_num_threads(2)
 
-SHIPPED_MIN_MEAN_IOU = 0.35
+SHIPPED_MIN_MEAN_IOU = 0.50
 """Mean IoU (threshold 0.5, parts of 20 px or more) the shipped weights must reach on the fixed test scene.
 The shipped CPU-trained weights give 0.55 there (0.41 over 40 held-out scenes, benchmarks/results/seg_iou.md;
 0.47 and 0.31 before the network padded frames to multiples of its stride); an untrained network gives about
