@@ -37,7 +37,8 @@ def _add_run_options(p: argparse.ArgumentParser, *, device_default: str | None =
         "--device",
         default=device_default,
         help="Warp device (default: cuda:0 if present); on cpu the defaults drop to 150 particles, 60 "
-        "iterations and at most 16x16 rays per particle (--particles, --iterations, --config max_rays=32)",
+        "iterations and a ray cap of 16 (about 16x16 rays on a particle's part box; --particles, "
+        "--iterations, --config max_rays=32)",
     )
     p.add_argument("--particles", type=int, default=None, help="particles per part (300; 150 on cpu)")
     p.add_argument(
@@ -50,7 +51,9 @@ def _add_run_options(p: argparse.ArgumentParser, *, device_default: str | None =
         "--method",
         default="MP+RGB-D",
         choices=["MP+RGB-D", "MP+RGB", "MP+RGB-D+Aug", "Parts-PF"],
-        help="solver variant (ablation switches)",
+        help="solver variant: MP+RGB-D+Aug adds augmentation, MP+RGB drops the depth term and runs the "
+        "object flips every 10 iterations instead of 3 (--config object_flip_every=3 restores them), "
+        "Parts-PF drops the messages (85 iterations; 60 on cpu)",
     )
     p.add_argument("--profile", action="store_true", help="print the per-stage time of an iteration")
     p.add_argument(
@@ -87,7 +90,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
 
     p = sub.add_parser("localize", help="localise the objects of a scene folder, write OUT/estimate.json")
-    p.add_argument("scene", help="scene folder (DESIGN.md format), or a folder of scene folders (batch)")
+    p.add_argument(
+        "scene", help="scene folder (README, 'Scene folders'), or a folder of scene folders (batch)"
+    )
     p.add_argument("--out", required=True, help="output folder (batch: OUT/<scene>/estimate.json)")
     _add_run_options(p)
     p.add_argument("--trace", action="store_true", help="write OUT/trace.rrd (Rerun)")

@@ -26,7 +26,9 @@ def add_eval_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
     p = subparsers.add_parser(
         "eval",
         help="evaluate the methods on the synthetic benchmark: Tables 1 and 2, pass-rate plot",
-        description="Writes OUT/table1.md|json, table2.md|json, pass_rate.png, results.jsonl.",
+        description="Writes OUT/table1.md|json, table2.md|json, pass_rate.png, results.jsonl (one row per "
+        "instance; results.partial.jsonl while it runs) and run.json (the settings, for --resume and "
+        "--merge).",
     )
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--methods", default=None, help="comma-separated methods (default: all six)")
@@ -202,7 +204,7 @@ def _print_table1(t1: dict, out: str) -> None:
             if not math.isnan(add)
             else f"  {m}: no instances"
         )
-    print(f"wbp eval: wrote {out}/table1.md, table2.md, pass_rate.png, results.jsonl")
+    print(f"wbp eval: wrote {out}/table1.md, table2.md, pass_rate.png, results.jsonl, run.json")
 
 
 def _merge(args: argparse.Namespace) -> int:

@@ -84,7 +84,7 @@ def clear_outputs(out: Path) -> None:
 def rays_label(config: Config) -> str:
     """The unary's ray budget per particle and part, as the run reports print it."""
     s = config.max_rays
-    return f"at most {s}x{s} rays" if s > 0 else "a ray per pixel"
+    return f"about {s}x{s} rays per part" if s > 0 else "a ray per pixel"
 
 
 def _is_batch(folder: Path) -> bool:
@@ -185,8 +185,9 @@ def localize_job(job: LocalizeJob, device: str) -> dict:
         device: Warp device of this worker.
 
     Returns:
-        ``{"objects", "seconds", "iterations", "rows", "notes"}``: object count, solve time [s], iterations,
-        the ``error_rows`` when the scene has ground truth and ``missing_part_heatmaps``.
+        ``{"objects", "seconds", "iterations", "particles", "seed", "rays", "rows", "notes"}``: object count,
+        solve time [s], iterations, particles per part, solver seed, ``rays_label``, the ``error_rows`` when
+        the scene has ground truth, and the notes on its depth and on missing or weak heatmaps.
 
     Raises:
         SceneError: The scene folder is malformed, or it lacks heatmaps that the network cannot give.

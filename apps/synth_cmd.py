@@ -1,4 +1,5 @@
-"""``wbp synth``: write synthetic scene folders (DESIGN.md format, with gt.json) for tests and benchmarks."""
+"""``wbp synth``: write synthetic scene folders (README, "Scene folders"; with gt.json) for tests and
+benchmarks."""
 
 from __future__ import annotations
 

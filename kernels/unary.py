@@ -1,7 +1,7 @@
-"""NBP unary kernel: render-and-compare of every particle of every part in one tiled launch.
+"""NBP unary kernel: render-and-compare of every particle of every part in one launch (tiled on CUDA).
 
 For particle pose X (camera-from-part) of part s the unary compares the part's mask M, rendered at X, with the
-part heatmap Z_s, and the rendered depth with the observed depth (DESIGN.md, "Unary"):
+part heatmap Z_s, and the rendered depth with the observed depth:
 
     IoU            = (|M∩Z| + eps) / (|M| + |Z| - |M∩Z| + eps)          (0 when the denominator is 0)
     log phi_rgb    = log(max(IoU, iou_floor))
@@ -19,7 +19,8 @@ sums.
 
 Design:
 
-- Launch ``wp.launch_tiled(kernel, dim=(n_parts, n_cap), block_dim=B)``: one block per particle. Every lane
+- Launch ``wp.launch_tiled(kernel, dim=(n_parts, n_cap), block_dim=B)``: one block per particle (on the CPU
+  B = 1, and ``wbp.unary`` splits the particles into slices launched from host threads). Every lane
   computes the particle's pixel box (cheap, redundant), then the B lanes stride over the particle's rays and
   each keeps four running sums in registers. ``wp.tile_sum`` reduces them across the block in a fixed order
   (deterministic for a given B and device, no atomics) and lane 0 writes the log unary and the sums. No image

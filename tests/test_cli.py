@@ -151,7 +151,7 @@ def test_localize_notes_heatmaps_without_strong_heat(scene_dir, tmp_path, capsys
     out, err = capsys.readouterr()
     assert f"note: {bad / 'heatmaps' / obj}: no pixel above init_heat_threshold 0.5 (peak 0.00392)" in err
     assert err.count("note:") == 1
-    assert "x 20 particles, 2 iterations, at most 16x16 rays on cpu" in out
+    assert "x 20 particles, 2 iterations, about 16x16 rays per part on cpu" in out
 
 
 def test_localize_notes_a_depth_scale_off_by_a_thousand(scene_dir, tmp_path, capsys):
@@ -246,7 +246,10 @@ def test_localize_batch_profile_and_skipped_folders(scene_dir, tmp_path, capsys)
     assert main([*args, "--particles", "20", "--iterations", "1"]) == 0
     out = capsys.readouterr().out
     assert "skipped 1 folder(s) without camera.json: notes" in out
-    assert "[1/1] s0: ok, 2 objects on cpu (20 particles, 1 iterations, at most 16x16 rays, seed 0)" in out
+    assert (
+        "[1/1] s0: ok, 2 objects on cpu (20 particles, 1 iterations, about 16x16 rays per part, seed 0)"
+        in out
+    )
 
 
 def test_localize_batch_failure_leaves_no_earlier_estimate(scene_dir, tmp_path, capsys):
@@ -276,7 +279,7 @@ def test_localize_trace_records_real_solver(scene_dir, tmp_path, capsys):
     args = ["localize", str(scene_dir), "--out", str(out), "--device", "cpu", "--trace"]
     assert main([*args, "--particles", "30", "--iterations", "4", "--seed", "5"]) == 0
     text = capsys.readouterr().out
-    run_s = float(re.search(r"rays on cpu \(eager launches\), seed 5: ([0-9.]+) s", text).group(1))
+    run_s = float(re.search(r"rays per part on cpu \(eager launches\), seed 5: ([0-9.]+) s", text).group(1))
     trace = re.search(
         r"of which the trace ([0-9.]+) s: 4 iterations recorded, ([0-9.]+) ms each \(([0-9.]+) ms", text
     )

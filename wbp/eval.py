@@ -138,7 +138,7 @@ class BenchScene:
     name: str
     """Scene name, e.g. ``uncluttered_003``."""
     folder: Path
-    """The scene folder (DESIGN.md format plus synth.json)."""
+    """The scene folder (README, "Scene folders", with synth.json)."""
     clutter: str
     """"uncluttered" or "cluttered"."""
     seed: int

@@ -1,7 +1,8 @@
 """Ray-cast RGB-D rendering of posed triangle meshes: depth, mesh label and camera-facing normals.
 
-``Renderer`` holds one ``wp.Mesh`` (BVH) per mesh and renders all pixels in one launch; every pixel's ray is
-tested against every mesh whose bounding sphere it meets, and the nearest hit wins. ``render`` takes NumPy
+``Renderer`` holds one ``wp.Mesh`` (BVH) per mesh and renders all pixels in one launch (on the CPU, rows
+split over host threads: ``wbp.parallel``); every pixel's ray is tested against every mesh whose bounding
+sphere it meets, and the nearest hit wins. ``render`` takes NumPy
 poses and returns NumPy images; ``render_device`` reads device poses and writes preallocated device images,
 with no host copy, for callers that render every iteration.
 """

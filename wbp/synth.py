@@ -625,8 +625,8 @@ def generate_dataset(
     device: str = "cpu",
     progress: bool = True,
 ) -> list[Path]:
-    """Generate scene folders ``out_dir/scene_0000`` ... (DESIGN.md format, with gt.json, plus the extras of
-    ``write_synth_extras``).
+    """Generate scene folders ``out_dir/scene_0000`` ... (README, "Scene folders"; with gt.json, plus the
+    extras of ``write_synth_extras``).
 
     Args:
         out_dir: Folder to write into (created if missing).

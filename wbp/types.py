@@ -45,7 +45,8 @@ class Config:
     ``init_oversample`` = 10, ``init_axis_frac`` = 0.8, ``flip_prob`` = 0.02, ``depth_sigma`` = 2 cm,
     ``occlusion_margin`` = 3 cm and ``object_flip_every`` = 3. ``init_oversample=1, init_axis_frac=0,
     flip_prob=0, occlusion_margin=0, object_flip_every=0`` with ``depth_sigma=0.01`` gives the paper's method
-    exactly.
+    with wbp's ray cap (``max_rays`` = 32 subsamples each particle's rendered box; add ``max_rays=0`` to cast
+    a ray through every pixel of it).
     """
 
     # Particles and iterations.
@@ -138,9 +139,11 @@ class Config:
     jitter - 1 randomly perturbed ones."""
     object_flip_top: int = 0
     """The exact turns of each object's estimate are scored first; where this is > 0 only that many of the
-    best get jittered copies, else every turn does. 4 makes a flip call 2.2-2.5x cheaper on the CPU but
-    lost 4 of 196 instances of the full CPU benchmark (pass rate 0.969 -> 0.944): the turns that rescue a
-    tool often score poorly until jittered (benchmarks/NOTES.md)."""
+    best get jittered copies, else every turn does. 4 makes a flip call cheaper (on the Intel Xeon CPU
+    the clamp's 61 -> 45 ms, the eight tools' 254 -> 231 ms against the default's coarse look;
+    benchmarks/results/object_flip.json) but lost 5 of 196 instances of the full CPU benchmark and gained
+    none (pass rate 0.969 -> 0.944): the turns that rescue a tool often score poorly until jittered
+    (benchmarks/NOTES.md)."""
     object_flip_coarse_rays: int = 16
     """Ray cap S of a coarse first look at the object flips' candidates (0: none, they are scored at
     max_rays): with S > 0 every candidate is scored at S, then the estimate and its copies and each object's
@@ -449,7 +452,7 @@ class SceneObject:
 
 @dataclasses.dataclass
 class Scene:
-    """A scene folder in memory (DESIGN.md, "Scene directory")."""
+    """A scene folder in memory (README, "Scene folders"; ``wbp.io.read_scene``)."""
 
     frame: Frame
     """The observation."""

@@ -16,7 +16,7 @@ from wbp.parallel import cpu_ranges, cpu_threads, run_parallel
 from wbp.types import Config
 
 DEFAULT_BLOCK_DIM_CUDA = 128
-"""Lanes per particle on CUDA (S = 32 gives at most 1024 rays, 8 per lane)."""
+"""Lanes per particle on CUDA (S = 32 casts about 1024 rays on the part's box, 8 per lane)."""
 
 
 CPU_SLICES_PER_THREAD = 4
@@ -55,7 +55,7 @@ def launch_unary(
     block_dim: int | None = None,
     threads: int | None = None,
 ) -> None:
-    """Launch the unary of every particle of every part (one tiled launch; no allocation).
+    """Launch the unary of every particle of every part (no allocation).
 
     On the CPU the particles are split into ``threads`` slices launched from as many host threads at once
     (``wbp.parallel``; the same numbers as one launch); on CUDA it is one launch.

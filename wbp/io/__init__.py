@@ -1,9 +1,10 @@
-"""The loader module: URDF and meshes in, scene folders in and out. Nothing else in wbp reads files.
+"""The loader module: URDF and meshes in, scene folders and estimates in and out (the benchmark's own
+files are read by ``wbp.eval``, the segmentation weights by ``wbp.seg``).
 
 Object models: ``load_object`` parses a URDF with yourdfpy, loads the link geometry with trimesh and
 folds links without geometry into the joints around them (see ``wbp.model``).
 
-Scene folders (DESIGN.md, "Scene directory"): ``read_scene`` / ``write_scene`` convert between a folder
+Scene folders (README, "Scene folders"): ``read_scene`` / ``write_scene`` convert between a folder
 and a ``Scene``. A round trip is loss-free up to the storage quantisation, which ``quantize_depth`` and
 ``quantize_heatmap`` reproduce in memory.
 """

@@ -1,4 +1,4 @@
-"""Estimates out and back: ``OUT/estimate.json`` of ``wbp localize`` (DESIGN.md, "Scene directory")."""
+"""Estimates out and back: ``OUT/estimate.json`` of ``wbp localize`` (README, "Scene folders")."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Scene folders (DESIGN.md, "Scene directory"): ``read_scene`` / ``write_scene`` convert between a folder
+"""Scene folders (README, "Scene folders"): ``read_scene`` / ``write_scene`` convert between a folder
 and a ``Scene``. A round trip is loss-free up to the storage quantisation, which ``quantize_depth`` and
 ``quantize_heatmap`` reproduce in memory."""
 
@@ -62,7 +62,7 @@ def _heat_from_uint8(raw: np.ndarray) -> np.ndarray:
 
 
 def read_scene(path: str | os.PathLike) -> Scene:
-    """Read a scene folder (DESIGN.md, "Scene directory").
+    """Read a scene folder (README, "Scene folders").
 
     Args:
         path: The scene folder.
@@ -123,7 +123,7 @@ def read_scene(path: str | os.PathLike) -> Scene:
 
 
 def write_scene(path: str | os.PathLike, scene: Scene) -> None:
-    """Write a scene folder (DESIGN.md, "Scene directory"); everything is checked before anything is written.
+    """Write a scene folder (README, "Scene folders"); everything is checked before anything is written.
 
     Depth is stored in units of ``scene.depth_scale`` and heatmaps in 1/255 steps (see ``quantize_depth``,
     ``quantize_heatmap``). A URDF path is written relative to the folder when it lies inside it, else
