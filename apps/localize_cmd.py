@@ -137,22 +137,101 @@ def missing_part_heatmaps(scene, models) -> list[str]:
     return lines
 
 
+SATURATED_SHARE = 0.5
+"""A part heatmap above ``init_heat_threshold`` on more than this share of the image gets a note (inverted, or
+saturated: no tool fills half the frame)."""
+
+
 def weak_heatmaps(scene, config: Config) -> list[str]:
-    """One line per object whose heatmaps have no pixel above ``config.init_heat_threshold``: its initial
-    particles have no heat pixel to start from and start around the image centre (a 0/1 mask saved as a PNG
-    reads as at most 1/255: heatmaps are 255 = 1.0)."""
+    """Notes on heatmaps that are unlikely to be what they should: an object none of whose heatmaps has a
+    pixel above ``config.init_heat_threshold`` (its particles start around the image centre; a peak of 1/255
+    is named as a 0/1 mask saved as a PNG, heatmaps being 255 = 1.0), and a heatmap above the threshold on
+    most of the image (``SATURATED_SHARE``). One part without heat is no note: a hidden part has none, and
+    it starts through its joints from a neighbour with heat."""
+    threshold = config.init_heat_threshold
     lines = []
     for o in scene.objects:
         maps = scene.frame.heatmaps.get(o.name)
         if not maps:
             continue
-        peak = max(float(np.max(h, initial=0.0)) for h in maps.values())
-        if peak <= config.init_heat_threshold:
+        peaks = {part: float(np.max(h, initial=0.0)) for part, h in maps.items()}
+        hint = ", a 0/1 mask? heatmaps are 255 = 1.0" if 0 < max(peaks.values()) <= 1.5 / 255 else ""
+        if max(peaks.values()) <= threshold:
             lines.append(
-                f"heatmaps/{o.name}: no pixel above init_heat_threshold {config.init_heat_threshold} (peak "
-                f"{peak:.3g}); its particles start around the image centre"
+                f"heatmaps/{o.name}: no pixel above init_heat_threshold {threshold} (peak "
+                f"{max(peaks.values()):.3g}{hint}); its particles start around the image centre"
             )
+            continue
+        for part, h in maps.items():
+            share = float(np.mean(h > threshold))
+            if share > SATURATED_SHARE:
+                lines.append(
+                    f"heatmaps/{o.name}/{part}.png: above init_heat_threshold {threshold} on "
+                    f"{100 * share:.0f} % of the image: an inverted or saturated heatmap? (255: part here)"
+                )
     return lines
+
+
+SCALE_RANGE = (0.4, 3.0)
+"""The median over a scene's objects of ``heat_scale`` outside this range gets a note (measured on 48
+synthetic scenes of the eight tools at 160x120, uncluttered and cluttered: medians 0.68-1.69)."""
+OBJECT_SCALE_RANGE = (0.1, 20.0)
+"""An object whose ``heat_scale`` over the scene's median is outside this range gets a note (on those scenes:
+0.42-5.84; heat that leaks onto look-alike tools widens it)."""
+
+
+def heat_scale(scene, model, name: str, threshold: float) -> float | None:
+    """How large an object's heat looks against its model: the extent of its heat pixels (above ``threshold``,
+    2nd to 98th percentile along x and y, the diagonal) back-projected at their median depth, over the
+    diagonal of the model's points at joint values 0. About 1 when depth_scale, K and the mesh units agree;
+    a depth in the wrong unit or a mesh in millimetres moves it by the factor. None with under 10 heat
+    pixels with depth."""
+    maps = scene.frame.heatmaps.get(name)
+    if not maps:
+        return None
+    mask = np.max(np.stack(list(maps.values())), axis=0) > threshold
+    depth = scene.frame.depth[mask]
+    depth = depth[np.isfinite(depth) & (depth > 0)]
+    if depth.size < 10:
+        return None
+    v, u = np.nonzero(mask)
+    extent_px = float(np.hypot(*(np.percentile(a, 98) - np.percentile(a, 2) + 1.0 for a in (u, v))))
+    K = scene.frame.K
+    extent_m = extent_px * float(np.median(depth)) / float(np.sqrt(K[0, 0] * K[1, 1]))
+    poses = model.part_poses(np.eye(4))
+    points = np.concatenate([p.points @ poses[p.name][:3, :3].T + poses[p.name][:3, 3] for p in model.parts])
+    size = float(np.linalg.norm(np.percentile(points, 98, axis=0) - np.percentile(points, 2, axis=0)))
+    return extent_m / size if size > 0 else None
+
+
+def scale_notes(scene, models, config: Config) -> list[str]:
+    """Notes when the objects' heat, back-projected at the observed depth, is far larger or smaller than their
+    models (``heat_scale``): one for the scene when the median over its objects is out of ``SCALE_RANGE``
+    (a depth_scale or K off by a factor moves every object), and one per object that differs from that
+    median by a factor out of ``OBJECT_SCALE_RANGE`` (a mesh in millimetres moves only its own)."""
+    threshold = config.init_heat_threshold
+    scales = {o.name: heat_scale(scene, models[o.name], o.name, threshold) for o in scene.objects}
+    scales = {name: r for name, r in scales.items() if r is not None}
+    if not scales:
+        return []
+    median = float(np.median(list(scales.values())))
+    notes = []
+    lo, hi = SCALE_RANGE
+    if not lo <= median <= hi:
+        notes.append(
+            f"camera.json: the objects' heat, back-projected at the observed depth, is {median:.2g} times "
+            f"the size of their models (median of {len(scales)}; about 1 expected): check depth_scale, K and "
+            "the meshes' units"
+        )
+    lo, hi = OBJECT_SCALE_RANGE
+    notes += [
+        f"objects.json: {name}'s heat, back-projected at the observed depth, is {r:.2g} times the size of "
+        f"its model, {r / median:.2g} times the median of the scene's objects: check its URDF's mesh units "
+        "(<mesh scale>) and its heatmaps"
+        for name, r in scales.items()
+        if not lo <= r / median <= hi
+    ]
+    return notes
 
 
 DEPTH_RANGE_M = (0.05, 20.0)
@@ -160,21 +239,41 @@ DEPTH_RANGE_M = (0.05, 20.0)
 
 
 def depth_notes(scene) -> list[str]:
-    """One line when the frame has no depth reading, or when its median reading lies outside
+    """Notes on the frame's depth and camera: no depth reading at all; a median reading outside
     ``DEPTH_RANGE_M`` (a tabletop RGB-D camera sees 0.2 to 5 m; depth in millimetres read with
-    ``depth_scale`` 1 puts the table hundreds of metres away, and every estimate with it)."""
-    depth = scene.frame.depth
+    ``depth_scale`` 1 puts the table hundreds of metres away, and every estimate with it); readings at the
+    uint16 maximum (65535, which some drivers write for no depth, and which reads as 65535 x depth_scale
+    metres); and a principal point outside the image (a K for another resolution, or a crop's)."""
+    notes = []
+    f = scene.frame
+    h, w = f.depth.shape
+    cx, cy = float(f.K[0, 2]), float(f.K[1, 2])
+    if not (-0.5 <= cx <= w - 0.5 and -0.5 <= cy <= h - 0.5):
+        notes.append(
+            f"camera.json: principal point ({cx:.1f}, {cy:.1f}) outside the {w}x{h} image: is K for another "
+            "resolution? (scale fx, fy, cx + 0.5 and cy + 0.5 with the image)"
+        )
+    depth = f.depth
     valid = depth[np.isfinite(depth) & (depth > 0)]
     if valid.size == 0:
-        return ["depth.png: no depth reading (all 0): the depth terms and the pixel proposals have nothing"]
+        return [
+            *notes,
+            "depth.png: no depth reading (all 0): the depth terms and the pixel proposals have nothing",
+        ]
+    saturated = int(np.count_nonzero(np.isclose(valid, np.float32(65535 * scene.depth_scale), rtol=1e-6)))
+    if saturated:
+        notes.append(
+            f"depth.png: {saturated} pixel(s) ({100 * saturated / depth.size:.2g} %) at 65535, the uint16 "
+            f"maximum, read as {65535 * scene.depth_scale:.6g} m: if they mean no depth, write 0 there"
+        )
     median = float(np.median(valid))
     lo, hi = DEPTH_RANGE_M
     if not lo <= median <= hi:
-        return [
+        notes.append(
             f"depth.png: median depth {median:.3g} m, outside {lo}-{hi} m: check depth_scale in camera.json "
             "(metres per depth.png unit; 0.001 for millimetres)"
-        ]
-    return []
+        )
+    return notes
 
 
 def localize_job(job: LocalizeJob, device: str) -> dict:
@@ -203,7 +302,7 @@ def localize_job(job: LocalizeJob, device: str) -> dict:
     scene = fill_heatmaps(scene, models, job.scene, job.heatmaps, job.seg_weights, device, quiet=True)
     if learned:
         notes.append(f"heatmaps of {', '.join(learned)} from the segmentation network")
-    notes += weak_heatmaps(scene, config)
+    notes += weak_heatmaps(scene, config) + scale_notes(scene, models, config)
     out = Path(job.out)
     out.mkdir(parents=True, exist_ok=True)
     trace = out / "trace.rrd" if job.trace else None
@@ -405,7 +504,7 @@ def run_localize(args: argparse.Namespace) -> int:
         unused = f"--seg-weights {args.seg_weights} unused: every object has heatmaps of its own"
         print(f"note: {unused} (give --heatmaps learned to replace them)", file=sys.stderr)
     scene = fill_heatmaps(scene, models, args.scene, args.heatmaps, args.seg_weights, device)
-    for line in weak_heatmaps(scene, config):
+    for line in weak_heatmaps(scene, config) + scale_notes(scene, models, config):
         print(f"note: {Path(args.scene) / line}", file=sys.stderr)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -3,7 +3,9 @@
 import json
 import re
 import shutil
+from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -149,9 +151,99 @@ def test_localize_notes_heatmaps_without_strong_heat(scene_dir, tmp_path, capsys
     args = ["--out", str(tmp_path / "o"), "--device", "cpu", "--particles", "20", "--iterations", "2"]
     assert main(["localize", str(bad), *args]) == 0
     out, err = capsys.readouterr()
-    assert f"note: {bad / 'heatmaps' / obj}: no pixel above init_heat_threshold 0.5 (peak 0.00392)" in err
+    assert (
+        f"note: {bad / 'heatmaps' / obj}: no pixel above init_heat_threshold 0.5 (peak 0.00392, a 0/1 mask? "
+        "heatmaps are 255 = 1.0); its particles start around the image centre"
+    ) in err
     assert err.count("note:") == 1
     assert "x 20 particles, 2 iterations, about 16x16 rays per part on cpu" in out
+
+
+def _scale_depth(factor):
+    def edit(d):
+        scene = read_scene(d)
+        scene.frame.depth = (scene.frame.depth * factor).astype(np.float32)
+        write_scene(d, scene)
+
+    return edit
+
+
+def _saturate_depth(d):
+    raw = cv2.imread(str(d / "depth.png"), cv2.IMREAD_UNCHANGED)
+    raw[::7, ::3] = 65535  # 1/21 of the pixels: a driver's "no depth"
+    cv2.imwrite(str(d / "depth.png"), raw)
+
+
+def _scale_K(d):
+    camera = json.loads((d / "camera.json").read_text())
+    K = np.array(camera["K"])
+    K[:2] = (K[:2] + [[0, 0, 0.5], [0, 0, 0.5]]) * 4 - [[0, 0, 0.5], [0, 0, 0.5]]  # a K of 4x the size
+    camera["K"] = K.tolist()
+    (d / "camera.json").write_text(json.dumps(camera))
+
+
+def _millimetre_mesh(d):
+    """The first object's URDF copied with its meshes scaled by 1000 (a mesh in millimetres)."""
+    objects = json.loads((d / "objects.json").read_text())
+    src = Path(objects[0]["urdf"])
+    shutil.copytree(src.parent, d / "tool")
+    urdf = d / "tool" / src.name
+    text = urdf.read_text()
+    assert "scale=" not in text and text.count('.stl"/>') >= 2
+    urdf.write_text(text.replace('.stl"/>', '.stl" scale="1000 1000 1000"/>'))
+    objects[0]["urdf"] = f"tool/{src.name}"
+    (d / "objects.json").write_text(json.dumps(objects))
+
+
+def _saturate_heatmap(d):
+    scene = read_scene(d)
+    obj = scene.objects[0].name
+    part = sorted(scene.frame.heatmaps[obj])[0]
+    scene.frame.heatmaps[obj][part] = np.ones_like(scene.frame.heatmaps[obj][part])
+    write_scene(d, scene)
+
+
+HEAT = r"heat, back-projected at the observed depth, is (?P<r>[0-9.e+-]+) times the size of"
+
+
+@pytest.mark.parametrize(
+    "edit, pattern, ratio",
+    [
+        # Depth 10x too far or too near: the median depth stays plausible, the heat's size does not.
+        (_scale_depth(10.0), rf"camera.json: the objects' {HEAT} their models \(median of 2", (3, 30)),
+        (_scale_depth(0.1), rf"camera.json: the objects' {HEAT} their models \(median of 2", (0.03, 0.3)),
+        (
+            _saturate_depth,
+            r"depth.png: 972 pixel\(s\) \(5.1 %\) at 65535, the uint16 maximum, read as 65.535 m",
+            None,
+        ),
+        (_scale_K, r"camera.json: principal point \(319.5, 239.5\) outside the 160x120 image", None),
+        (_millimetre_mesh, rf"objects.json: (?P<name>\w+)'s {HEAT} its model", (1e-4, 1e-2)),
+        (
+            _saturate_heatmap,
+            r"heatmaps/\w+/\w+.png: above init_heat_threshold 0.5 on 100 % of the image",
+            None,
+        ),
+    ],
+    ids=["depth x10", "depth x0.1", "depth 65535", "K of 640x480", "mesh in mm", "heatmap all 255"],
+)
+def test_localize_notes_inputs_in_wrong_units(scene_dir, tmp_path, capsys, edit, pattern, ratio):
+    """Input that reads but cannot be what it should (a depth, K or mesh off by a factor, depth at the
+    uint16 maximum, a saturated heatmap) gets a note naming the file to check, and the run goes on; the
+    scene as written gets none (test_localize_notes_parts_without_heatmaps)."""
+    bad = _broken(scene_dir, tmp_path, edit)
+    args = ["--out", str(tmp_path / "o"), "--device", "cpu", "--particles", "10", "--iterations", "1"]
+    capsys.readouterr()
+    assert main(["localize", str(bad), *args]) == 0
+    err = capsys.readouterr().err
+    m = re.search(rf"note: {re.escape(str(bad))}/{pattern}", err)
+    assert m, err
+    if ratio is not None:
+        assert ratio[0] < float(m["r"]) < ratio[1], err
+    if edit is _millimetre_mesh:  # that object's note alone: the other's size is right
+        assert m["name"] == json.loads((scene_dir / "objects.json").read_text())[0]["name"], err
+        assert err.count("note:") == 1, err
+    assert "median depth" not in err  # the plausible-range check alone misses each of these
 
 
 def test_localize_notes_a_depth_scale_off_by_a_thousand(scene_dir, tmp_path, capsys):
