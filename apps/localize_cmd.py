@@ -48,13 +48,12 @@ def _report(result, scene, models, config: Config, device: str, n_parts: int) ->
     rows = error_rows(scene, models, result.estimates)
     if rows:
         print(format_error_table(rows, result.seconds))
-    per_it = 1e3 * result.seconds / max(1, result.iterations)
+    per_it = f", {1e3 * result.seconds / result.iterations:.2f} ms/iteration" if result.iterations else ""
     graph = "CUDA graph" if result.graph else "eager launches"
     print(
         f"{len(scene.objects)} objects, {n_parts} parts x {config.n_particles} particles, "
         f"{result.iterations} iterations, {rays_label(config)} on {device} ({graph}), seed {config.seed}: "
-        f"{result.seconds:.2f} s, "
-        f"{per_it:.2f} ms/iteration; set-up {result.init_seconds:.2f} s"
+        f"{result.seconds:.2f} s{per_it}; set-up {result.init_seconds:.2f} s"
         + (f", graph capture {result.capture_seconds * 1e3:.1f} ms" if result.capture_seconds else "")
     )
     if result.trace_seconds is not None and result.trace_iterations:
@@ -358,7 +357,7 @@ def fill_heatmaps(
     why = (
         f"{Path(folder) / 'heatmaps'}: no heatmaps for {', '.join(todo)}"
         if heatmaps == "auto"
-        else str(folder)
+        else f"{folder}: --heatmaps learned"
     )
     tdev = torch_device(device)
     try:
@@ -491,6 +490,12 @@ def run_localize(args: argparse.Namespace) -> int:
         args.device = devices[0]
     device = _device(args)
     config = _config(args, device)
+    folder = Path(args.scene)
+    if folder.is_dir() and not (folder / "camera.json").exists():
+        raise SceneError(
+            f"{folder}: no camera.json, nor a subfolder with one: neither a scene folder nor a folder of "
+            "scene folders (README, 'Scene folders')"
+        )
     clear_outputs(Path(args.out))
     scene = read_scene(args.scene)
     models = load_scene_models(scene)

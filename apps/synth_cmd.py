@@ -57,6 +57,8 @@ def run_synth(args: argparse.Namespace) -> int:
 
     if args.scenes < 1:
         raise WbpError(f"--scenes must be >= 1, got {args.scenes}")
+    if args.seed < 0:
+        raise WbpError(f"--seed must be >= 0, got {args.seed}")
     if args.tools is not None and not 1 <= args.tools <= 8:
         raise WbpError(f"--tools must lie in [1, 8], got {args.tools}")
     if args.quality is not None and not 0.0 <= args.quality <= 1.0:

@@ -3,6 +3,7 @@
 import json
 import re
 import shutil
+import sys
 from pathlib import Path
 
 import cv2
@@ -66,6 +67,12 @@ def test_localize_round_trip(scene_dir, tmp_path, capsys):
     assert set(next(iter(raw.values()))) == {"parts", "joints", "score"}
 
 
+def _edit_json(file, edit):
+    data = json.loads(file.read_text())
+    edit(data)
+    file.write_text(json.dumps(data))
+
+
 def _broken(scene_dir, tmp_path, edit):
     bad = tmp_path / "bad"
     shutil.copytree(scene_dir, bad)
@@ -86,6 +93,26 @@ def _broken(scene_dir, tmp_path, edit):
             "camera.json",
         ),
         ("heatmap part not in URDF", None, "not_a_part"),
+        (
+            "NaN in K",
+            lambda d: _edit_json(d / "camera.json", lambda c: c["K"][0].__setitem__(2, None)),
+            "K must be finite, got [[",
+        ),
+        (
+            "URDF a folder",
+            lambda d: _edit_json(d / "objects.json", lambda o: o[0].__setitem__("urdf", ".")),
+            "is a folder, not a URDF file: ",
+        ),
+        (
+            "object without name",
+            lambda d: _edit_json(d / "objects.json", lambda o: o[0].pop("name")),
+            "entry 0 must be an object with a string 'name' and 'urdf'",
+        ),
+        (
+            "not a scene",
+            lambda d: (d / "camera.json").rename(d / "camera.json.bak"),
+            "no camera.json, nor a subfolder with one: neither a scene folder",
+        ),
     ],
 )
 def test_bad_scene_one_line_exit_2(scene_dir, tmp_path, capsys, what, edit, message):
@@ -490,3 +517,48 @@ def test_localize_config_applies_after_method():
     cfg = _config(args, "cpu")
     assert cfg.use_depth and cfg.occlusion_margin == 0.04 and cfg.max_rays == 16  # CPU default kept
     assert not _config(build_parser().parse_args(argv[:6]), "cpu").use_depth
+
+
+def test_browser_thumbnail_files_in_heatmaps_are_skipped(scene_dir, tmp_path):
+    """A file browser's Thumbs.db or desktop.ini under heatmaps/ is left out, like .DS_Store; any other
+    stray file is refused (test_bad_scene_one_line_exit_2)."""
+
+    def thumbnails(d):
+        obj = sorted(p for p in (d / "heatmaps").iterdir())[0]
+        for name in ("Thumbs.db", "desktop.ini", ".DS_Store"):
+            (d / "heatmaps" / name).write_bytes(b"\0")
+            (obj / name).write_bytes(b"\0")
+
+    bad = _broken(scene_dir, tmp_path, thumbnails)
+    a, b = read_scene(scene_dir).frame.heatmaps, read_scene(bad).frame.heatmaps
+    assert a.keys() == b.keys() and all(a[o].keys() == b[o].keys() for o in a)
+
+
+def test_synth_refuses_a_negative_seed(tmp_path, capsys):
+    assert main(["synth", "--out", str(tmp_path / "s"), "--seed", "-3", "--device", "cpu"]) == 2
+    assert capsys.readouterr().err.strip().endswith("--seed must be >= 0, got -3")
+    assert not (tmp_path / "s").exists()
+
+
+def test_localize_with_no_iterations_reports_no_iteration_time(scene_dir, tmp_path, capsys):
+    """--iterations 0 gives the initial estimate; the report has no time per iteration (there is none)."""
+    args = ["localize", str(scene_dir), "--out", str(tmp_path / "o"), "--device", "cpu", "--iterations", "0"]
+    assert main([*args, "--particles", "10"]) == 0
+    out = capsys.readouterr().out
+    assert (
+        re.search(r"0 iterations, .* seed 0: [0-9.]+ s; set-up [0-9.]+ s", out) and "ms/iteration" not in out
+    )
+    assert (tmp_path / "o" / "estimate.json").is_file()
+
+
+def test_trace_without_rerun_is_one_line_before_the_solve(scene_dir, tmp_path, capsys, monkeypatch):
+    """--trace where the Rerun SDK does not import: a one-line error naming it, before any solver set-up."""
+    import wbp.localize
+
+    monkeypatch.setitem(sys.modules, "rerun", None)  # import rerun raises ImportError
+    monkeypatch.delitem(sys.modules, "wbp.viz", raising=False)
+    monkeypatch.setattr(wbp.localize, "Solver", lambda *a, **k: pytest.fail("the solver was set up"))
+    args = ["localize", str(scene_dir), "--out", str(tmp_path / "o"), "--device", "cpu", "--trace"]
+    assert main([*args, "--particles", "10", "--iterations", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "a trace needs the Rerun SDK (pip install rerun-sdk)" in err, err

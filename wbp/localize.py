@@ -17,7 +17,7 @@ import warp as wp
 from . import metrics
 from .model import ObjectModel
 from .solver import STAGES, Estimate, Solver
-from .types import Config, Scene, SceneError
+from .types import Config, Scene, SceneError, WbpError
 
 METHODS = ("MP+RGB-D", "MP+RGB", "MP+RGB-D+Aug", "Parts-PF")
 """Solver variants by their names in the paper (DRN+ICP and MP+RGB+ICP add ICP; see ``wbp.eval``)."""
@@ -130,14 +130,17 @@ def localize(
         Estimates, timings and the optional per-stage profile.
     """
     names = [o.name for o in scene.objects]
+    if trace is not None:  # before the set-up, which a broken install would otherwise waste
+        try:
+            from .viz import RerunObserver  # rerun stays off the solver's import path
+        except ImportError as e:
+            raise WbpError(f"a trace needs the Rerun SDK (pip install rerun-sdk): {e}") from e
     t0 = time.perf_counter()
     solver = Solver([models[n] for n in names], scene.frame, config, device, object_names=names)
     wp.synchronize_device(solver.device)
     init_s = time.perf_counter() - t0
     observer = None
     if trace is not None:
-        from .viz import RerunObserver  # rerun stays off the solver's import path
-
         every = max(1, config.n_iterations // 50) if trace_every is None else trace_every
         observer = RerunObserver(trace, solver, every=every, max_points=trace_points, gt=scene.gt)
     try:

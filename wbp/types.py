@@ -431,8 +431,10 @@ def pinhole_problem(K) -> str | None:
         K = np.asarray(K, dtype=np.float64)
     except (TypeError, ValueError) as e:
         return f"K must be a 3x3 matrix of numbers: {e}"
-    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
-        return f"K must be a finite 3x3 matrix, got shape {K.shape}"
+    if K.shape != (3, 3):
+        return f"K must be a 3x3 matrix, got shape {K.shape}"
+    if not np.all(np.isfinite(K)):
+        return f"K must be finite, got {K.tolist()}"
     pinhole = K[0, 1] == 0 and K[1, 0] == 0 and np.array_equal(K[2], [0.0, 0.0, 1.0])
     if not (K[0, 0] > 0 and K[1, 1] > 0 and pinhole):
         want = "[[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0 (no skew)"

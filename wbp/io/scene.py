@@ -18,6 +18,7 @@ from ..types import Frame, Scene, SceneError, SceneObject, pinhole_problem
 from .urdf import load_object
 
 _UINT16_MAX = 65535
+_BROWSER_FILES = ("Thumbs.db", "desktop.ini")
 
 
 def quantize_depth(depth: np.ndarray, depth_scale: float) -> np.ndarray:
@@ -292,8 +293,9 @@ def _is_number(x) -> bool:
 
 
 def _listing(folder: Path) -> list[Path]:
-    """The entries of a folder, sorted, without hidden ones (``.DS_Store``, editor files)."""
-    return sorted(p for p in folder.iterdir() if not p.name.startswith("."))
+    """The entries of a folder, sorted, without hidden ones (``.DS_Store``, editor files) and the thumbnail
+    caches of file browsers (``Thumbs.db``, ``desktop.ini``)."""
+    return sorted(p for p in folder.iterdir() if not p.name.startswith(".") and p.name not in _BROWSER_FILES)
 
 
 def _describe(image: np.ndarray) -> str:
@@ -384,13 +386,16 @@ def _read_objects(file: Path, folder: Path) -> list[SceneObject]:
         raise SceneError(f"{file}: expected a non-empty list of {{'name': ..., 'urdf': ...}}")
     objects = []
     for i, entry in enumerate(data):
-        if not isinstance(entry, dict) or not isinstance(entry.get("urdf"), str) or not entry["urdf"]:
+        if not isinstance(entry, dict) or not all(isinstance(entry.get(k), str) for k in ("name", "urdf")):
             raise SceneError(f"{file}: entry {i} must be an object with a string 'name' and 'urdf'")
-        _check_name(entry.get("name"), file, f"entry {i}:")
+        if not entry["urdf"]:
+            raise SceneError(f"{file}: entry {i} ({entry['name']!r}) has an empty 'urdf'")
+        _check_name(entry["name"], file, f"entry {i}:")
         urdf = Path(entry["urdf"])
         urdf = Path(os.path.normpath(urdf if urdf.is_absolute() else folder / urdf))
         if not urdf.is_file():
-            raise SceneError(f"{file}: URDF of object {entry['name']!r} not found: {urdf}")
+            what = "is a folder, not a URDF file" if urdf.is_dir() else "not found"
+            raise SceneError(f"{file}: URDF of object {entry['name']!r} {what}: {urdf}")
         objects.append(SceneObject(name=entry["name"], urdf=str(urdf)))
     names = [o.name for o in objects]
     if len(set(names)) != len(names):
