@@ -1,6 +1,7 @@
 """The command line: help, synth -> localize round trip through a scene folder, one-line errors (exit 2)."""
 
 import json
+import logging
 import re
 import shutil
 import sys
@@ -371,7 +372,7 @@ def test_localize_batch_profile_and_skipped_folders(scene_dir, tmp_path, capsys)
     )
 
 
-def test_localize_batch_failure_leaves_no_earlier_estimate(scene_dir, tmp_path, capsys):
+def test_localize_batch_failure_leaves_no_earlier_estimate(scene_dir, tmp_path, capsys, caplog):
     """A scene that fails in a batch keeps no estimate.json or trace.rrd of an earlier run (it would read as
     this run's); the others are written; the summary counts both."""
     batch, out = tmp_path / "batch", tmp_path / "o"
@@ -385,6 +386,8 @@ def test_localize_batch_failure_leaves_no_earlier_estimate(scene_dir, tmp_path, 
     assert main([*args, "--iterations", "1"]) == 2
     text = capsys.readouterr().out
     assert re.search(r"\[[12]/2\] s1: FAILED on cpu: ", text), text
+    # reported by the CLI's lines, not again as a warning of the library's log (stderr outside pytest)
+    assert not [r for r in caplog.records if r.name == "wbp.distributed" and r.levelno >= logging.WARNING]
     assert "estimate.json of 1 scene(s); 1 failed" in text
     assert not (out / "s1" / "estimate.json").exists() and not (out / "s1" / "trace.rrd").exists()
     assert (out / "s0" / "estimate.json").is_file() and not (out / "s0" / "trace.rrd").exists()

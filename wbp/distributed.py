@@ -424,9 +424,9 @@ def map_scenes(
         results = _in_process(fn, items, device, progress, on_result)
     else:
         results = _process_pool(fn, items, devices, progress, on_result)
-    for r in results:
+    for r in results:  # the caller reports failures (they are in the results): a warning here printed twice
         if not r.ok:
-            log.warning("item %d (%s) failed on %s: %s", r.index, r.item, r.device, r.one_line())
+            log.debug("item %d (%s) failed on %s: %s", r.index, r.item, r.device, r.one_line())
             if r.traceback:
                 log.debug("%s", r.traceback)
     return results
