@@ -73,7 +73,13 @@ OUTPUTS = ("estimate.json", "trace.rrd")
 
 def clear_outputs(out: Path) -> None:
     """Remove an earlier run's ``OUTPUTS`` from a scene's output folder before this run: a scene that fails
-    must not leave the last run's estimate looking like this one's."""
+    must not leave the last run's estimate looking like this one's.
+
+    Raises:
+        SceneError: ``out`` exists and is no folder (checked here, before the scene is read and solved).
+    """
+    if out.exists() and not out.is_dir():
+        raise SceneError(f"--out {out}: is a file, not a folder to write into")
     for name in OUTPUTS:
         path = out / name
         if path.is_file() or path.is_symlink():

@@ -326,6 +326,10 @@ def test_outputs_that_cannot_be_written_are_one_line(scene_dir, tmp_path, capsys
     afile.write_text("")
     runs = [
         (["localize", str(scene_dir), "--out", str(afile / "o")], str(afile / "o")),
+        (
+            ["localize", str(scene_dir), "--out", str(afile)],
+            f"--out {afile}: is a file, not a folder to write into",
+        ),
         (["demo", "--out", str(afile / "x.rrd")], str(afile)),
         (["demo", "--no-trace", "--json", str(afile / "x.json")], str(afile)),
         (["demo", "--out", str(tmp_path)], f"{tmp_path}: is a folder, not a file to write the trace to"),
