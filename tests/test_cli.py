@@ -13,7 +13,7 @@ import pytest
 
 from wbp.apps.cli import main
 from wbp.io import read_estimate, read_scene, write_scene
-from wbp.types import Config, WbpError
+from wbp.types import Config, JointType, WbpError
 
 
 @pytest.fixture(scope="module")
@@ -569,3 +569,36 @@ def test_trace_without_rerun_is_one_line_before_the_solve(scene_dir, tmp_path, c
     assert main([*args, "--particles", "10", "--iterations", "1"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "a trace needs the Rerun SDK (pip install rerun-sdk)" in err, err
+
+
+def test_heat_scale_follows_depth_focal_length_and_mesh_size(scene_dir):
+    """heat_scale is linear in the depth, inverse in the focal length and in the model's size (exactly: a
+    median and a percentile extent scale with them), and about 1 on the scene as synthesised."""
+    import dataclasses
+
+    from wbp.apps.localize_cmd import heat_scale
+    from wbp.io import load_scene_models
+
+    scene = read_scene(scene_dir)
+    models = load_scene_models(scene)
+    frame = scene.frame
+    far = dataclasses.replace(scene, frame=dataclasses.replace(frame, depth=frame.depth * 3.0))
+    K = frame.K.copy()
+    K[:2, :2] *= 2.0
+    long_lens = dataclasses.replace(scene, frame=dataclasses.replace(frame, K=K))
+    for name, model in models.items():
+        base = heat_scale(scene, model, name, 0.5)
+        assert 0.4 < base < 3.0, name
+        parts = [dataclasses.replace(p, points=p.points * 4.0) for p in model.parts]
+        joints = []
+        for j in model.joints:  # every length x4: offsets, and the limits of a prismatic joint
+            j = dataclasses.replace(j, origin=j.origin.copy(), child_offset=j.child_offset.copy())
+            j.origin[:3, 3] *= 4.0
+            j.child_offset[:3, 3] *= 4.0
+            if j.type == JointType.PRISMATIC:
+                j.lower, j.upper = 4.0 * j.lower, 4.0 * j.upper
+            joints.append(j)
+        big = dataclasses.replace(model, parts=parts, joints=joints)
+        assert heat_scale(far, model, name, 0.5) == pytest.approx(3.0 * base, rel=1e-5)
+        assert heat_scale(long_lens, model, name, 0.5) == pytest.approx(base / 2.0, rel=1e-5)
+        assert heat_scale(scene, big, name, 0.5) == pytest.approx(base / 4.0, rel=1e-5)
