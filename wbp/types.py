@@ -203,9 +203,9 @@ class Config:
     """Ray cap S of the unary that scores the oversampled initial draw (0, or S >= max_rays: max_rays). The
     draw is scored once per frame and only weights its resampling: at 16 against 32 the set-up is 2.5x
     shorter on the CPU (eight-tool scene 4.4 -> 1.7 s), and MP+RGB-D on the full CPU benchmark moved within
-    noise (1.04 -> 0.96 cm, -0.08 +- 0.07 paired; benchmarks/ACCURACY.md). Parts-PF, which has no object
-    flips to turn back a thin part left reversed, lost 1.3 cm to it on the reduced CPU run at 320x240
-    (benchmarks/results/eval_cpu_smoke/) and nothing on the full benchmark at 640x480."""
+    noise (1.04 -> 0.96 cm, -0.08 +- 0.07 paired; benchmarks/ACCURACY.md), Parts-PF too (-0.03 +- 0.19);
+    on the reduced CPU run at 320x240 Parts-PF's mean moved 4.86 -> 6.18 cm with it, over 33 instances
+    (benchmarks/results/eval_cpu_smoke/)."""
     init_axis_frac: float = 0.8
     """Share of the initial proposals of a part that lay its long axis along the observed one: where the
     part's surface points and its heat pixels back-projected with their depth both have a long principal
