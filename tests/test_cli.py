@@ -95,6 +95,11 @@ def _broken(scene_dir, tmp_path, edit):
         ),
         ("heatmap part not in URDF", None, "not_a_part"),
         (
+            "distortion",
+            lambda d: _edit_json(d / "camera.json", lambda c: c.update(D=[0.1, 0, 0, 0, 0])),
+            "camera.json: D = [0.1, 0.0, 0.0, 0.0, 0.0]: wbp takes undistorted images",
+        ),
+        (
             "NaN in K",
             lambda d: _edit_json(d / "camera.json", lambda c: c["K"][0].__setitem__(2, None)),
             "K must be finite, got [[",

@@ -762,3 +762,15 @@ def test_estimate_round_trip_strict_json(tmp_path, rng):
         path.write_text(json.dumps(other))
         with pytest.raises(SceneError, match=re.escape(str(path)) + ".*expected"):
             read_estimate(path)
+
+
+def test_zero_distortion_coefficients_are_read_past(scene_dir):
+    """camera.json with all-zero distortion coefficients (ROS camera_info's D of a rectified image) reads as
+    without them; non-zero ones are refused (test_cli)."""
+    camera = json.loads((scene_dir / "camera.json").read_text())
+    before = read_scene(scene_dir)
+    (scene_dir / "camera.json").write_text(
+        json.dumps({**camera, "D": [0.0] * 5, "distortion_model": "plumb_bob"})
+    )
+    after = read_scene(scene_dir)
+    np.testing.assert_array_equal(before.frame.K, after.frame.K)

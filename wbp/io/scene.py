@@ -19,6 +19,9 @@ from .urdf import load_object
 
 _UINT16_MAX = 65535
 _BROWSER_FILES = ("Thumbs.db", "desktop.ini")
+_DISTORTION_KEYS = ("D", "d", "dist", "distortion", "dist_coeffs", "distortion_coefficients")
+"""camera.json keys that hold lens distortion coefficients in common formats (ROS camera_info's D, OpenCV's
+distCoeffs): all zero passes, anything else is refused."""
 
 
 def quantize_depth(depth: np.ndarray, depth_scale: float) -> np.ndarray:
@@ -365,6 +368,17 @@ def _read_camera(file: Path) -> tuple[np.ndarray, float, int, int]:
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
             raise SceneError(f"{file}: {key} must be a positive integer, got {v!r}")
         size.append(v)
+    for key in _DISTORTION_KEYS:  # the rays are a pinhole's: distortion read past would bend every one
+        if key in camera:
+            try:
+                coefficients = np.asarray(camera[key], dtype=np.float64).ravel()
+            except (TypeError, ValueError):
+                raise SceneError(f"{file}: {key} must be a list of numbers, got {camera[key]!r}") from None
+            if np.any(coefficients != 0):
+                raise SceneError(
+                    f"{file}: {key} = {coefficients.tolist()}: wbp takes undistorted images (a pinhole K); "
+                    "undistort rgb, depth and heatmaps first (e.g. cv2.undistort) and give their K"
+                )
     return K, float(scale), size[0], size[1]
 
 
