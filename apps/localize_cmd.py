@@ -239,6 +239,30 @@ def scale_notes(scene, models, config: Config) -> list[str]:
     return notes
 
 
+JOINT_RESIDUAL_NOTE = 0.03
+"""An estimate whose parts break a joint by more than this translation [m] gets a note (``Estimate.
+joint_residuals``; on cluttered synthetic scenes the estimates stay within about 1 cm of their joints unless
+a part is off. Rotation is left out: a part round about its axis, a screwdriver's tip, breaks its joint's
+rotation by any roll and looks the same)."""
+
+
+def joint_notes(estimates) -> list[str]:
+    """One line per object whose part estimates break a joint by more than ``JOINT_RESIDUAL_NOTE``: at least
+    one of its parts is then likely wrong (the estimate of each part is its own particles' best)."""
+    lines = []
+    for name, e in estimates.items():
+        if not e.joint_residuals:
+            continue
+        j = max(e.joint_residuals, key=lambda k: e.joint_residuals[k][0])
+        dt = e.joint_residuals[j][0]
+        if dt > JOINT_RESIDUAL_NOTE:
+            lines.append(
+                f"estimate of {name}: its parts lie {100 * dt:.1f} cm from where joint {j} puts them: at "
+                "least one part is likely wrong (joint_residuals in estimate.json)"
+            )
+    return lines
+
+
 DEPTH_RANGE_M = (0.05, 20.0)
 """Median depths outside this range [m] get a note: likely a wrong ``depth_scale`` (mm read as m or back)."""
 
@@ -313,6 +337,7 @@ def localize_job(job: LocalizeJob, device: str) -> dict:
     trace = out / "trace.rrd" if job.trace else None
     result = localize(scene, models, config, device, trace=trace)
     write_estimate(out / "estimate.json", result.estimates)
+    notes += joint_notes(result.estimates)
     return {
         "objects": len(scene.objects),
         "seconds": result.seconds,
@@ -530,6 +555,8 @@ def run_localize(args: argparse.Namespace) -> int:
         profile=args.profile,
     )
     write_estimate(out / "estimate.json", result.estimates)
+    for line in joint_notes(result.estimates):
+        print(f"note: {line}", file=sys.stderr)
     n_parts = sum(len(m.parts) for m in models.values())
     _report(result, scene, models, config, device, n_parts)
     print(f"wrote {out / 'estimate.json'}" + (f" and {trace} (open it with: rerun {trace})" if trace else ""))

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from wbp.apps.cli import main
-from wbp.io import read_estimate, read_scene, write_scene
+from wbp.io import load_scene_models, read_estimate, read_scene, write_scene
 from wbp.types import Config, JointType, WbpError
 
 
@@ -65,7 +65,19 @@ def test_localize_round_trip(scene_dir, tmp_path, capsys):
         assert np.isfinite(e["score"])
     # estimate.json is plain JSON of the documented shape
     raw = json.loads((out / "estimate.json").read_text())
-    assert set(next(iter(raw.values()))) == {"parts", "joints", "score"}
+    assert set(next(iter(raw.values()))) == {"parts", "joints", "score", "joint_residuals"}
+    # the residuals written are those of the poses and joint values written
+    models = load_scene_models(scene)
+    for name, e in est.items():
+        again = models[name].joint_residuals(e["parts"], e["joints"])
+        assert set(e["joint_residuals"]) == set(again) == set(models[name].joint_names)
+        for j, (dt, dr) in e["joint_residuals"].items():
+            assert dt == pytest.approx(again[j][0], abs=1e-5) and dr == pytest.approx(again[j][1], abs=1e-3)
+
+
+def _input_notes(err: str) -> int:
+    """The notes on the input in a run's stderr (a tiny run's estimates may add joint notes of their own)."""
+    return err.count("note:") - err.count("note: estimate of ")
 
 
 def _edit_json(file, edit):
@@ -161,7 +173,7 @@ def test_localize_notes_parts_without_heatmap(scene_dir, tmp_path, capsys):
     assert (
         f"note: {bad / 'heatmaps' / obj}: no heatmap for part(s) {part}; they count as having no heat" in err
     )
-    assert err.count("note:") == 1
+    assert _input_notes(err) == 1
     assert main(["localize", str(scene_dir), *args]) == 0
     assert "note:" not in capsys.readouterr().err
 
@@ -188,7 +200,7 @@ def test_localize_notes_heatmaps_without_strong_heat(scene_dir, tmp_path, capsys
         f"note: {bad / 'heatmaps' / obj}: no pixel above init_heat_threshold 0.5 (peak 0.00392, a 0/1 mask? "
         "heatmaps are 255 = 1.0); its particles start around the image centre"
     ) in err
-    assert err.count("note:") == 1
+    assert _input_notes(err) == 1
     assert "x 20 particles, 2 iterations, about 16x16 rays per part on cpu" in out
 
 
@@ -275,7 +287,7 @@ def test_localize_notes_inputs_in_wrong_units(scene_dir, tmp_path, capsys, edit,
         assert ratio[0] < float(m["r"]) < ratio[1], err
     if edit is _millimetre_mesh:  # that object's note alone: the other's size is right
         assert m["name"] == json.loads((scene_dir / "objects.json").read_text())[0]["name"], err
-        assert err.count("note:") == 1, err
+        assert _input_notes(err) == 1, err
     assert "median depth" not in err  # the plausible-range check alone misses each of these
 
 
@@ -607,3 +619,25 @@ def test_heat_scale_follows_depth_focal_length_and_mesh_size(scene_dir):
         assert heat_scale(far, model, name, 0.5) == pytest.approx(3.0 * base, rel=1e-5)
         assert heat_scale(long_lens, model, name, 0.5) == pytest.approx(base / 2.0, rel=1e-5)
         assert heat_scale(scene, big, name, 0.5) == pytest.approx(base / 4.0, rel=1e-5)
+
+
+def test_joint_notes_name_the_worst_broken_joint():
+    """An estimate whose parts break a joint by more than 3 cm gets one note naming the joint broken most; one
+    within 3 cm gets none, however turned (a round part's roll breaks the rotation and looks the same)."""
+    from wbp.apps.localize_cmd import joint_notes
+    from wbp.solver import Estimate
+
+    def est(residuals):
+        return Estimate(parts={}, joints={}, score=0.0, joint_residuals=residuals)
+
+    notes = joint_notes(
+        {
+            "ok": est({"a": (0.029, 3.1), "b": (0.0, 0.0)}),
+            "moved": est({"a": (0.01, 0.1), "b": (0.05, 0.2), "c": (0.04, 0.45)}),
+            "none": est({}),
+        }
+    )
+    assert notes == [
+        "estimate of moved: its parts lie 5.0 cm from where joint b puts them: at least one part is likely "
+        "wrong (joint_residuals in estimate.json)"
+    ]

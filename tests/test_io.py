@@ -774,3 +774,36 @@ def test_zero_distortion_coefficients_are_read_past(scene_dir):
     )
     after = read_scene(scene_dir)
     np.testing.assert_array_equal(before.frame.K, after.frame.K)
+
+
+@pytest.mark.parametrize("tool", ["clamp", "longnose_pliers", "boxcutter"])
+def test_joint_residuals_of_known_offsets(tool, rng):
+    """Poses from forward kinematics have zero joint residuals; moving a leaf part by a known transform in
+    the frame the joint places it in gives that transform's translation and angle at its joint alone."""
+    from wbp.assets import tool_urdf
+    from wbp.model import axis_angle_matrix
+
+    model = load_object(tool_urdf(tool))
+    q = model.random_joint_values(rng)
+    q.update({j.name: 0.0 for j in model.joints if j.name not in q})
+    base = np.eye(4)
+    base[:3, :3] = axis_angle_matrix(rng.normal(size=3) / np.sqrt(3), rng.uniform(0, np.pi))
+    base[:3, 3] = rng.uniform(-0.2, 0.2, 3) + [0, 0, 0.8]
+    poses = model.part_poses(base, q)
+    for dt, dr in model.joint_residuals(poses, q).values():
+        assert dt < 1e-9 and dr < 1e-6
+    parents = {j.parent for j in model.joints}
+    joint = next(j for j in model.joints if j.child not in parents)
+    d, angle = rng.uniform(0.005, 0.05), rng.uniform(0.05, 2.0)
+    shift = np.eye(4)
+    shift[:3, :3] = axis_angle_matrix(rng.normal(size=3), angle)
+    direction = rng.normal(size=3)
+    shift[:3, 3] = d * direction / np.linalg.norm(direction)
+    moved = dict(poses)
+    child = model.parts[joint.child].name
+    moved[child] = poses[child] @ shift
+    res = model.joint_residuals(moved, q)
+    assert res[joint.name] == pytest.approx((d, angle), rel=1e-6)
+    for name, (dt, dr) in res.items():
+        if name != joint.name:
+            assert dt < 1e-9 and dr < 1e-6

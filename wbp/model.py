@@ -158,6 +158,27 @@ class ObjectModel:
             poses[j.child] = j.child_from_parent(parent_pose, q)
         return {p.name: pose for p, pose in zip(self.parts, poses, strict=True)}
 
+    def joint_residuals(
+        self, parts: dict[str, np.ndarray], joints: dict[str, float]
+    ) -> dict[str, tuple[float, float]]:
+        """How far part poses are from obeying the joints: per joint, the translation [m] and the rotation
+        angle [rad] from the child's pose placed through the joint at its value from the parent's pose, to
+        the child's pose given (0, 0 for poses that obey it).
+
+        Args:
+            parts: Pose (4x4) of every part by part name.
+            joints: Joint value by joint name (every joint).
+        """
+        out = {}
+        for j in self.joints:
+            placed = j.child_from_parent(
+                np.asarray(parts[self.parts[j.parent].name], np.float64), joints[j.name]
+            )
+            delta = np.linalg.solve(placed, np.asarray(parts[self.parts[j.child].name], np.float64))
+            cos = np.clip((np.trace(delta[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+            out[j.name] = (float(np.linalg.norm(delta[:3, 3])), float(np.arccos(cos)))
+        return out
+
     def random_joint_values(self, rng: np.random.Generator) -> dict[str, float]:
         """Joint values drawn uniformly within the limits (fixed joints take 0)."""
         return {

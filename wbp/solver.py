@@ -63,6 +63,10 @@ class Estimate:
     """Sum over the object's parts of the best particle's log weight, as of the last reweight: where an
     object flip follows the last iteration (``n_iterations`` a multiple of ``object_flip_every``) and moves
     the object, it is the score of the poses before the flip."""
+    joint_residuals: dict[str, tuple[float, float]] = dataclasses.field(default_factory=dict)
+    """Per joint, how far the part estimates are from obeying it at ``joints``' value: translation [m] and
+    rotation [rad] of the child's estimate from where the parent's puts it (``ObjectModel.joint_residuals``;
+    the parts are estimated apart, and the joints only weigh them)."""
 
 
 @dataclasses.dataclass
@@ -590,7 +594,8 @@ class Solver:
             parts = {p.name: best[p0 + i] for i, p in enumerate(model.parts)}
             joints = {j.name: float(q[j0 + i]) for i, j in enumerate(model.joints)}
             score = float(np.sum(best_logw[p0 : p0 + len(model.parts)]))
-            out[name] = Estimate(parts=parts, joints=joints, score=score)
+            residuals = model.joint_residuals(parts, joints)
+            out[name] = Estimate(parts=parts, joints=joints, score=score, joint_residuals=residuals)
         return out
 
     def snapshot(self, particles: np.ndarray | None = None) -> Snapshot:

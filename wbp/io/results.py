@@ -27,7 +27,8 @@ def output_file(path: str | os.PathLike, what: str) -> Path:
 
 
 def write_estimate(path: str | os.PathLike, estimates: dict) -> None:
-    """Write ``{"<object>": {"parts": {"<part>": 4x4}, "joints": {"<joint>": value}, "score": float}}``.
+    """Write ``{"<object>": {"parts": {"<part>": 4x4}, "joints": {"<joint>": value}, "score": float,
+    "joint_residuals": {"<joint>": [metres, radians]}}}``.
 
     Args:
         path: The JSON file to write (its folder is created).
@@ -38,6 +39,9 @@ def write_estimate(path: str | os.PathLike, estimates: dict) -> None:
             "parts": {part: _json_numbers(np.asarray(T, dtype=np.float64)) for part, T in e.parts.items()},
             "joints": {joint: _json_numbers(np.float64(q)) for joint, q in e.joints.items()},
             "score": _json_numbers(np.float64(e.score)),
+            "joint_residuals": {
+                j: _json_numbers(np.asarray(r, np.float64)) for j, r in e.joint_residuals.items()
+            },
         }
         for name, e in estimates.items()
     }
@@ -68,7 +72,8 @@ def read_estimate(path: str | os.PathLike) -> dict[str, dict]:
     """Read an estimate.json back.
 
     Returns:
-        ``{"<object>": {"parts": {part: 4x4 ndarray}, "joints": {joint: value}, "score": float}}``.
+        ``{"<object>": {"parts": {part: 4x4 ndarray}, "joints": {joint: value}, "score": float,
+        "joint_residuals": {joint: (metres, radians)}}}`` (residuals empty for a file written without them).
     """
     path = Path(path)
     try:
@@ -92,5 +97,11 @@ def read_estimate(path: str | os.PathLike) -> dict[str, dict]:
             j: float(_from_json(q, path, f"object {name!r} joint {j!r}")) for j, q in e["joints"].items()
         }
         score = float(_from_json(e.get("score"), path, f"object {name!r} score"))
-        out[name] = {"parts": parts, "joints": joints, "score": score}
+        residuals = {}
+        for j, r in (e.get("joint_residuals") or {}).items():
+            r = _from_json(r, path, f"object {name!r} joint residual {j!r}")
+            if r.shape != (2,):
+                raise SceneError(f"{path}: object {name!r}: joint residual {j!r} is not [metres, radians]")
+            residuals[j] = (float(r[0]), float(r[1]))
+        out[name] = {"parts": parts, "joints": joints, "score": score, "joint_residuals": residuals}
     return out
