@@ -44,6 +44,15 @@ def _device(args: argparse.Namespace) -> str:
     return available_device(args.device or default_device())
 
 
+def _solve_and_report(scene, models, config: Config, device: str, trace: Path | None, profile: bool):
+    """``localize`` the scene (a progress bar on a terminal), print the run's report, return the result."""
+    result = localize(
+        scene, models, config, device, trace=trace, progress=sys.stderr.isatty(), profile=profile
+    )
+    _report(result, scene, models, config, device, sum(len(m.parts) for m in models.values()))
+    return result
+
+
 def _report(result, scene, models, config: Config, device: str, n_parts: int) -> None:
     rows = error_rows(scene, models, result.estimates)
     if rows:
@@ -545,20 +554,10 @@ def run_localize(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     trace = out / "trace.rrd" if args.trace else None
-    result = localize(
-        scene,
-        models,
-        config,
-        device,
-        trace=trace,
-        progress=sys.stderr.isatty(),
-        profile=args.profile,
-    )
+    result = _solve_and_report(scene, models, config, device, trace, args.profile)
     write_estimate(out / "estimate.json", result.estimates)
     for line in joint_notes(result.estimates):
         print(f"note: {line}", file=sys.stderr)
-    n_parts = sum(len(m.parts) for m in models.values())
-    _report(result, scene, models, config, device, n_parts)
     print(f"wrote {out / 'estimate.json'}" + (f" and {trace} (open it with: rerun {trace})" if trace else ""))
     return 0
 
@@ -582,17 +581,7 @@ def run_demo(args: argparse.Namespace) -> int:
     models = {o.name: tool_model(o.name) for o in scene.objects}
     if args.heatmaps == "learned":
         scene = fill_heatmaps(scene, models, "the demo scene", "learned", args.seg_weights, device)
-    result = localize(
-        scene,
-        models,
-        config,
-        device,
-        trace=trace,
-        progress=sys.stderr.isatty(),
-        profile=args.profile,
-    )
-    n_parts = sum(len(m.parts) for m in models.values())
-    _report(result, scene, models, config, device, n_parts)
+    result = _solve_and_report(scene, models, config, device, trace, args.profile)
     if trace is not None:
         print(f"wrote {trace}; open it with: rerun {trace}")
     if json_file is not None:
