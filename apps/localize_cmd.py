@@ -324,7 +324,7 @@ def localize_job(job: LocalizeJob, device: str) -> dict:
     Returns:
         ``{"objects", "seconds", "iterations", "particles", "seed", "rays", "rows", "notes"}``: object count,
         solve time [s], iterations, particles per part, solver seed, ``rays_label``, the ``error_rows`` when
-        the scene has ground truth, and the notes on its depth and on missing or weak heatmaps.
+        the scene has ground truth, and the notes on its input and on its estimate.
 
     Raises:
         SceneError: The scene folder is malformed, or it lacks heatmaps that the network cannot give.
