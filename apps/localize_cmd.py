@@ -314,6 +314,17 @@ def depth_notes(scene) -> list[str]:
     return notes
 
 
+def input_notes(scene, models, heatmaps: str) -> list[str]:
+    """The notes on a scene as read, before the network fills in any heatmap: its depth and camera
+    (``depth_notes``) and, with ``heatmaps="auto"``, the parts an object's heatmaps leave out."""
+    return depth_notes(scene) + (missing_part_heatmaps(scene, models) if heatmaps == "auto" else [])
+
+
+def heatmap_notes(scene, models, config: Config) -> list[str]:
+    """The notes on the heatmaps the solve will use: ``weak_heatmaps`` and ``scale_notes``."""
+    return weak_heatmaps(scene, config) + scale_notes(scene, models, config)
+
+
 def localize_job(job: LocalizeJob, device: str) -> dict:
     """Localise one scene folder of a batch on ``device`` and write its estimate.json (worker side).
 
@@ -334,13 +345,12 @@ def localize_job(job: LocalizeJob, device: str) -> dict:
     scene = read_scene(job.scene)
     models = load_scene_models(scene)
     validate_scene(scene, models, job.scene)
-    notes = depth_notes(scene)
-    notes += missing_part_heatmaps(scene, models) if job.heatmaps == "auto" else []
+    notes = input_notes(scene, models, job.heatmaps)
     learned = _needs_network(scene, job.heatmaps)
     scene = fill_heatmaps(scene, models, job.scene, job.heatmaps, job.seg_weights, device, quiet=True)
     if learned:
         notes.append(f"heatmaps of {', '.join(learned)} from the segmentation network")
-    notes += weak_heatmaps(scene, config) + scale_notes(scene, models, config)
+    notes += heatmap_notes(scene, models, config)
     out = Path(job.out)
     out.mkdir(parents=True, exist_ok=True)
     trace = out / "trace.rrd" if job.trace else None
@@ -540,16 +550,13 @@ def run_localize(args: argparse.Namespace) -> int:
     scene = read_scene(args.scene)
     models = load_scene_models(scene)
     validate_scene(scene, models, args.scene)
-    for line in depth_notes(scene):
+    for line in input_notes(scene, models, args.heatmaps):
         print(f"note: {Path(args.scene) / line}", file=sys.stderr)
-    if args.heatmaps == "auto":
-        for line in missing_part_heatmaps(scene, models):
-            print(f"note: {Path(args.scene) / line}", file=sys.stderr)
     if args.seg_weights and not _needs_network(scene, args.heatmaps):
         unused = f"--seg-weights {args.seg_weights} unused: every object has heatmaps of its own"
         print(f"note: {unused} (give --heatmaps learned to replace them)", file=sys.stderr)
     scene = fill_heatmaps(scene, models, args.scene, args.heatmaps, args.seg_weights, device)
-    for line in weak_heatmaps(scene, config) + scale_notes(scene, models, config):
+    for line in heatmap_notes(scene, models, config):
         print(f"note: {Path(args.scene) / line}", file=sys.stderr)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
