@@ -230,7 +230,7 @@ def _scale_K(d):
 def _millimetre_mesh(d):
     """The first object's URDF copied with its meshes scaled by 1000 (a mesh in millimetres)."""
     objects = json.loads((d / "objects.json").read_text())
-    src = Path(objects[0]["urdf"])
+    src = Path(read_scene(d).objects[0].urdf)
     shutil.copytree(src.parent, d / "tool")
     urdf = d / "tool" / src.name
     text = urdf.read_text()

@@ -807,3 +807,39 @@ def test_joint_residuals_of_known_offsets(tool, rng):
     for name, (dt, dr) in res.items():
         if name != joint.name:
             assert dt < 1e-9 and dr < 1e-6
+
+
+def test_bundled_tools_are_package_references_that_travel(tmp_path):
+    """write_scene refers to a URDF shipped with wbp as package://wbp/..., so that a synthesised scene folder
+    copied elsewhere (another machine, another install) still reads; a URDF inside the folder stays relative,
+    one elsewhere absolute; another package's package:// is refused with a one-line reason."""
+    import shutil
+
+    from wbp.assets import tool_urdf
+    from wbp.synth import generate_scene
+
+    scene = generate_scene(seed=4, device="cpu").scene
+    write_scene(tmp_path / "a", scene)
+    refs = [o["urdf"] for o in json.loads((tmp_path / "a" / "objects.json").read_text())]
+    assert refs == [f"package://wbp/assets/tools/{o.name}/{o.name}.urdf" for o in scene.objects]
+    shutil.copytree(tmp_path / "a", tmp_path / "moved" / "b")
+    back = read_scene(tmp_path / "moved" / "b")
+    assert [Path(o.urdf).resolve() for o in back.objects] == [
+        tool_urdf(o.name).resolve() for o in scene.objects
+    ]
+
+    objects = json.loads((tmp_path / "a" / "objects.json").read_text())
+    name = scene.objects[0].name
+    shutil.copytree(tool_urdf(name).parent, tmp_path / "a" / "mine")
+    objects[0]["urdf"] = str(tmp_path / "a" / "mine" / f"{name}.urdf")  # absolute, inside the folder
+    (tmp_path / "a" / "objects.json").write_text(json.dumps(objects))
+    write_scene(tmp_path / "a", read_scene(tmp_path / "a"))
+    refs = [o["urdf"] for o in json.loads((tmp_path / "a" / "objects.json").read_text())]
+    assert refs[0] == f"mine/{name}.urdf" and refs[1].startswith("package://wbp/assets/tools/")
+    other = json.loads((tmp_path / "a" / "objects.json").read_text())
+    other[1]["urdf"] = "package://other_pkg/robot.urdf"
+    (tmp_path / "a" / "objects.json").write_text(json.dumps(other))
+    with pytest.raises(
+        SceneError, match=r"package://other_pkg/robot.urdf: only package://wbp/... is resolved"
+    ):
+        read_scene(tmp_path / "a")

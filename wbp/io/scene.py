@@ -19,6 +19,9 @@ from .urdf import load_object
 
 _UINT16_MAX = 65535
 _BROWSER_FILES = ("Thumbs.db", "desktop.ini")
+_WBP_DIR = Path(__file__).resolve().parents[1]
+_PACKAGE = "package://wbp/"
+"""objects.json's prefix for a URDF shipped with wbp (the bundled tools), resolved against this install."""
 _DISTORTION_KEYS = ("D", "d", "dist", "distortion", "dist_coeffs", "distortion_coefficients")
 """camera.json keys that hold lens distortion coefficients in common formats (ROS camera_info's D, OpenCV's
 distCoeffs): all zero passes, anything else is refused."""
@@ -405,8 +408,7 @@ def _read_objects(file: Path, folder: Path) -> list[SceneObject]:
         if not entry["urdf"]:
             raise SceneError(f"{file}: entry {i} ({entry['name']!r}) has an empty 'urdf'")
         _check_name(entry["name"], file, f"entry {i}:")
-        urdf = Path(entry["urdf"])
-        urdf = Path(os.path.normpath(urdf if urdf.is_absolute() else folder / urdf))
+        urdf = _urdf_from_json(entry["urdf"], folder, file)
         if not urdf.is_file():
             what = "is a folder, not a URDF file" if urdf.is_dir() else "not found"
             raise SceneError(f"{file}: URDF of object {entry['name']!r} {what}: {urdf}")
@@ -418,11 +420,26 @@ def _read_objects(file: Path, folder: Path) -> list[SceneObject]:
 
 
 def _urdf_for_json(urdf: str, folder: Path) -> str:
+    """objects.json's reference to a URDF: relative to the scene folder when inside it, ``package://wbp/...``
+    when it is one of wbp's own (the bundled tools: the folder then reads on any machine with wbp), else the
+    absolute path."""
     p = Path(urdf)
     p = Path(os.path.normpath(p if p.is_absolute() else folder / p))
     if p.is_relative_to(folder):
         return p.relative_to(folder).as_posix()
+    if p.resolve().is_relative_to(_WBP_DIR):
+        return _PACKAGE + p.resolve().relative_to(_WBP_DIR).as_posix()
     return str(p)
+
+
+def _urdf_from_json(ref: str, folder: Path, file: Path) -> Path:
+    """The URDF path of an objects.json reference (``_urdf_for_json``)."""
+    if ref.startswith("package://"):
+        if not ref.startswith(_PACKAGE):
+            raise SceneError(f"{file}: {ref}: only {_PACKAGE}... is resolved (wbp's own files); give a path")
+        return _WBP_DIR / ref[len(_PACKAGE) :]
+    urdf = Path(ref)
+    return Path(os.path.normpath(urdf if urdf.is_absolute() else folder / urdf))
 
 
 def _check_pose(T, file: Path, obj: str, part: str) -> np.ndarray:
