@@ -13,6 +13,7 @@ import pytest
 
 from wbp.apps.cli import main
 from wbp.io import load_scene_models, read_estimate, read_scene, write_scene
+from wbp.solver import STAGES
 from wbp.types import Config, JointType, WbpError
 
 
@@ -641,3 +642,51 @@ def test_joint_notes_name_the_worst_broken_joint():
         "estimate of moved: its parts lie 5.0 cm from where joint b puts them: at least one part is likely "
         "wrong (joint_residuals in estimate.json)"
     ]
+
+
+def test_localize_from_python_checks_its_arguments_before_the_set_up(scene_dir, tmp_path, monkeypatch):
+    """wbp.localize.localize: a model missing for an object, an unknown device or a trace path that cannot
+    be written is one SceneError / OSError before any solver is built; config None takes the defaults;
+    --profile with the flips off times min(20, iterations) iterations, not an object-flip period."""
+    import dataclasses
+
+    import wbp.localize
+    from wbp.io import load_scene_models
+    from wbp.localize import localize
+    from wbp.types import SceneError
+
+    scene = read_scene(scene_dir)
+    models = load_scene_models(scene)
+    built = []
+    solver_cls = wbp.localize.Solver
+    monkeypatch.setattr(wbp.localize, "Solver", lambda *a, **k: built.append(1) or solver_cls(*a, **k))
+    first = scene.objects[0].name
+    afile = tmp_path / "afile"
+    afile.write_text("")
+    tiny = Config(n_particles=8, n_iterations=2, max_rays=4)
+    for kwargs, error, message in [
+        ({"models": {k: v for k, v in models.items() if k != first}}, SceneError, f"object {first!r}"),
+        ({"device": "cuda:7"}, SceneError, "device 'cuda:7' is not available"),
+        ({"trace": afile / "t.rrd"}, OSError, str(afile)),
+    ]:
+        args = {"scene": scene, "models": models, "config": tiny, "device": "cpu", **kwargs}
+        with pytest.raises(error, match=re.escape(message)):
+            localize(**args)
+    assert not built
+    steps = []
+    row = {s: 1.0 for s in (*STAGES, "total")}
+    monkeypatch.setattr(solver_cls, "step_profiled", lambda self: steps.append(1) or row)
+    no_flips = dataclasses.replace(tiny, use_messages=False, object_flip_every=400)
+    result = localize(scene, models, no_flips, "cpu", profile=True)
+    assert len(steps) == 2 and result.profile["total"] == 1.0
+
+    class Built(Exception):
+        pass
+
+    def capture(models, frame, config, device, object_names):
+        raise Built(config)
+
+    monkeypatch.setattr(wbp.localize, "Solver", capture)
+    with pytest.raises(Built) as e:
+        localize(scene, models, None, "cpu")
+    assert e.value.args[0] == Config()  # None: the defaults

@@ -311,3 +311,30 @@ def test_snapshot_copies_the_state(device):
     sub = solver.snapshot(idx)
     np.testing.assert_array_equal(sub.poses, snap.poses[:, idx])
     np.testing.assert_array_equal(sub.log_w, snap.log_w)
+
+
+def test_calls_before_any_iteration_and_bad_arguments_are_refused_or_marked():
+    """Before any iteration the score is NaN (no weight yet; 0 would outrank every real, negative score) and
+    the object flips refuse to run (they turn each object about an estimate there is not yet); run() takes
+    a count >= 0 only; snapshot() takes 1-D integer indices in [0, N) or a mask of N."""
+    model, frame, _, _ = make_frame("longnose_pliers", seed=1, device="cpu")
+    cfg = dataclasses.replace(CONFIG, n_particles=12, n_iterations=3)
+    solver = Solver([model], frame, cfg, "cpu")
+    assert np.isnan(solver.estimate()[model.name].score)
+    with pytest.raises(RuntimeError, match="object flips follow an iteration: run step"):
+        solver.object_flips()
+    for bad in (-3, 2.7, "2", True):
+        with pytest.raises(ValueError, match="iterations must be an integer >= 0"):
+            solver.run(bad)
+    assert solver.iteration == 0
+    solver.run(np.int64(1))
+    assert solver.iteration == 1 and np.isfinite(solver.estimate()[model.name].score)
+    n = solver.n_keep
+    mask = np.zeros(n, bool)
+    mask[[5, 7, 9]] = True
+    full = solver.snapshot().poses
+    np.testing.assert_array_equal(solver.snapshot(mask).poses, full[:, [5, 7, 9]])
+    np.testing.assert_array_equal(solver.snapshot(np.array([9, 0])).poses, full[:, [9, 0]])
+    for bad in ([-1], [n], [1.0, 2.0], 5, [[0, 1]], mask[:-1]):
+        with pytest.raises(ValueError, match=r"particles must be a 1-D array of integer indices in \[0, "):
+            solver.snapshot(bad)

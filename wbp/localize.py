@@ -15,6 +15,7 @@ import numpy as np
 import warp as wp
 
 from . import metrics
+from .io import output_file, validate_scene
 from .model import ObjectModel
 from .solver import STAGES, Estimate, Solver
 from .types import Config, Scene, SceneError, WbpError
@@ -103,7 +104,7 @@ class LocalizeResult:
 def localize(
     scene: Scene,
     models: dict[str, ObjectModel],
-    config: Config,
+    config: Config | None,
     device: str,
     trace: str | Path | None = None,
     trace_every: int | None = None,
@@ -115,22 +116,33 @@ def localize(
 
     Args:
         scene: The scene (frame with heatmaps, objects, optional gt).
-        models: Object model by object name (``wbp.io.load_scene_models``).
-        config: Solver settings.
+        models: Object model by object name (``wbp.io.load_scene_models``), one for every object.
+        config: Solver settings (None: the defaults).
         device: Warp device.
-        trace: Write a Rerun recording to this path (imports ``wbp.viz`` and rerun only then).
+        trace: Write a Rerun recording to this path (imports ``wbp.viz`` and rerun only then; the path is
+            checked before the solver is set up).
         trace_every: Record every k-th iteration (and the last); None: about 50 of the run
             (``n_iterations // 50``, at least every one).
         trace_points: Cap on particles drawn per part and iteration.
         progress: Show a progress bar.
         profile: After the timed run, time ``min(20, iterations)`` extra iterations stage by stage (at least
-            one object-flip period, when flips are on), the flips apart (``object_flip``, per call).
+            one object-flip period when the solver runs flips), the flips apart (``object_flip``, per call).
 
     Returns:
         Estimates, timings and the optional per-stage profile.
+
+    Raises:
+        SceneError: The scene's frame is malformed (``Frame.check``), an object has no model or a heatmap
+            names a part its model lacks (``wbp.io.validate_scene``), or ``device`` is not available.
+        OSError: ``trace`` is a folder, or its folder cannot be made (``wbp.io.output_file``).
+        WbpError: The Rerun SDK does not import (with ``trace``).
     """
+    config = Config() if config is None else config
+    device = available_device(device)
+    validate_scene(scene, models)
     names = [o.name for o in scene.objects]
-    if trace is not None:  # before the set-up, which a broken install would otherwise waste
+    if trace is not None:  # before the set-up, which a broken install or a bad path would otherwise waste
+        trace = output_file(trace, "the trace")
         try:
             from .viz import RerunObserver  # rerun stays off the solver's import path
         except ImportError as e:
@@ -154,7 +166,9 @@ def localize(
             observer.close()
     stages = None
     if profile:
-        n = max(min(20, max(1, config.n_iterations)), config.object_flip_every)
+        n = min(20, max(1, config.n_iterations))
+        if solver.flip_buffers is not None:  # at least one call of the flips
+            n = max(n, config.object_flip_every)
         rows = [solver.step_profiled() for _ in range(n)]
         stages = {k: float(np.median([r[k] for r in rows])) for k in (*STAGES, "total")}
         flips = [r["object_flip"] for r in rows if "object_flip" in r]

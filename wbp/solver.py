@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import numbers
 import time
 from collections.abc import Callable
 
@@ -60,9 +61,9 @@ class Estimate:
     joints: dict[str, float]
     """Joint value [rad or m] by joint name, implied by the part estimates (projected into the limits)."""
     score: float
-    """Sum over the object's parts of the best particle's log weight, as of the last reweight: where an
-    object flip follows the last iteration (``n_iterations`` a multiple of ``object_flip_every``) and moves
-    the object, it is the score of the poses before the flip."""
+    """Sum over the object's parts of the best particle's log weight, as of the last reweight (NaN before any
+    iteration): where an object flip follows the last iteration (``n_iterations`` a multiple of
+    ``object_flip_every``) and moves the object, it is the score of the poses before the flip."""
     joint_residuals: dict[str, tuple[float, float]] = dataclasses.field(default_factory=dict)
     """Per joint, how far the part estimates are from obeying it at ``joints``' value: translation [m] and
     rotation [rad] of the child's estimate from where the parent's puts it (``ObjectModel.joint_residuals``;
@@ -474,6 +475,8 @@ class Solver:
         """
         if self.flip_buffers is None:
             raise RuntimeError("this solver runs no object flips (object_flip_every = 0 or no messages)")
+        if self.iteration == 0:  # the flips turn each object about its estimate: there is none yet
+            raise RuntimeError("object flips follow an iteration: run step() first")
         if not self.use_graph:
             self._object_flip()
             return
@@ -539,7 +542,11 @@ class Solver:
         Returns:
             Estimate by object name.
         """
-        iterations = self.config.n_iterations if iterations is None else int(iterations)
+        if iterations is None:
+            iterations = self.config.n_iterations
+        elif isinstance(iterations, bool) or not isinstance(iterations, numbers.Integral) or iterations < 0:
+            raise ValueError(f"iterations must be an integer >= 0, got {iterations!r}")
+        iterations = int(iterations)
         bar = None
         if progress:
             from tqdm import tqdm
@@ -574,7 +581,10 @@ class Solver:
     def estimate(self) -> dict[str, Estimate]:
         """Per object: part poses, the joint values they imply, and the score (sum of best log weights)."""
         best = self.best_poses()
-        best_logw = self.res.best_logw.numpy() if self.iteration else np.zeros(self.n_parts, np.float32)
+        # Before any iteration there is no weight: NaN, not a 0 that outranks every real (negative) score.
+        best_logw = (
+            self.res.best_logw.numpy() if self.iteration else np.full(self.n_parts, np.nan, np.float32)
+        )
         q = np.zeros(0)
         if self.joints.n_joints:
             pq = wp.array(matrix_to_pq(best).astype(np.float32), dtype=wp.transform, device=self.device)
@@ -608,7 +618,7 @@ class Solver:
         n = self.n_keep
         pq = self.poses.numpy()[:, :n]
         if particles is not None:
-            pq = pq[:, np.asarray(particles, dtype=np.int64)]
+            pq = pq[:, _particle_indices(particles, n)]
         poses = pq_to_matrix(pq.astype(np.float64))
         if self.iteration:
             idx = self.res.idx.numpy()
@@ -627,6 +637,28 @@ class Solver:
             best_log_w=best_log_w,
             ess=ess,
         )
+
+
+def _particle_indices(particles, n: int) -> np.ndarray:
+    """``Solver.snapshot``'s particle indices as a 1-D int64 array in [0, n); a boolean mask of length n gives
+    its true positions.
+
+    Raises:
+        ValueError: Not a 1-D array of integers in [0, n) (or a mask of length n).
+    """
+    a = np.asarray(particles)
+    if a.dtype == bool and a.shape == (n,):
+        return np.flatnonzero(a)
+    if (
+        a.ndim != 1
+        or not np.issubdtype(a.dtype, np.integer)
+        or (a.size and not (0 <= a.min() and a.max() < n))
+    ):
+        raise ValueError(
+            f"particles must be a 1-D array of integer indices in [0, {n}) or a boolean mask of {n}, got "
+            f"{a.dtype} of shape {a.shape}" + (f", range [{a.min()}, {a.max()}]" if a.size and a.ndim else "")
+        )
+    return a.astype(np.int64)
 
 
 def advance_seed_on(seed: wp.array, device: str) -> None:

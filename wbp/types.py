@@ -354,7 +354,8 @@ class Frame:
     """One RGB-D observation with the per-part heatmaps of every object to localise."""
 
     rgb: np.ndarray
-    """Colour image, shape (H, W, 3), uint8."""
+    """Colour image, shape (H, W, 3), uint8, channels in RGB order (``cv2.imread`` gives BGR: convert it; the
+    segmentation network's heatmaps are worthless on BGR, and nothing can tell)."""
     depth: np.ndarray
     """Depth image, shape (H, W), float32, metres; 0 marks a missing measurement."""
     K: np.ndarray
