@@ -594,7 +594,7 @@ def test_heat_scale_follows_depth_focal_length_and_mesh_size(scene_dir):
     median and a percentile extent scale with them), and about 1 on the scene as synthesised."""
     import dataclasses
 
-    from wbp.apps.localize_cmd import heat_scale
+    from wbp.checks import heat_scale
     from wbp.io import load_scene_models
 
     scene = read_scene(scene_dir)
@@ -625,7 +625,7 @@ def test_heat_scale_follows_depth_focal_length_and_mesh_size(scene_dir):
 def test_joint_notes_name_the_worst_broken_joint():
     """An estimate whose parts break a joint by more than 3 cm gets one note naming the joint broken most; one
     within 3 cm gets none, however turned (a round part's roll breaks the rotation and looks the same)."""
-    from wbp.apps.localize_cmd import joint_notes
+    from wbp.checks import joint_notes
     from wbp.solver import Estimate
 
     def est(residuals):
@@ -690,3 +690,38 @@ def test_localize_from_python_checks_its_arguments_before_the_set_up(scene_dir, 
     with pytest.raises(Built) as e:
         localize(scene, models, None, "cpu")
     assert e.value.args[0] == Config()  # None: the defaults
+
+
+def test_localize_from_python_warns_what_the_cli_notes(scene_dir):
+    """localize() issues wbp.checks' notes as SceneWarning and keeps them in its result (a depth in the
+    wrong unit, an object without heatmaps); warn=False keeps them without warning; the scene as synthesised
+    has no note on its input."""
+    import dataclasses
+    import warnings
+
+    from wbp import SceneWarning
+    from wbp.io import load_scene_models
+    from wbp.localize import localize
+
+    scene = read_scene(scene_dir)
+    models = load_scene_models(scene)
+    tiny = Config(n_particles=8, n_iterations=1, max_rays=4)
+    notes = localize(scene, models, tiny, "cpu", warn=False).notes
+    assert [
+        n for n in notes if not n.startswith("estimate of ")
+    ] == []  # a 1-iteration estimate may break joints
+    f = scene.frame
+    first = scene.objects[0].name
+    heat = {k: v for k, v in f.heatmaps.items() if k != first}
+    bad = dataclasses.replace(scene, frame=dataclasses.replace(f, depth=f.depth * 1000.0, heatmaps=heat))
+    with pytest.warns(SceneWarning) as caught:
+        result = localize(bad, models, tiny, "cpu")
+    said = [str(w.message) for w in caught]
+    assert said == result.notes[: len(said)]
+    assert any(n.startswith("depth.png: median depth ") for n in said), said
+    assert any(
+        n.startswith(f"heatmaps/{first}: none: its particles start around the image centre") for n in said
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", SceneWarning)
+        assert localize(bad, models, tiny, "cpu", warn=False).notes == result.notes

@@ -86,7 +86,7 @@ def test_method_seconds_do_not_depend_on_order(monkeypatch, order):
 
     clock = [0.0]
 
-    def solve(*args):
+    def solve(*args, **kwargs):
         clock[0] += 5.0
         return types.SimpleNamespace(estimates={})
 

@@ -1,6 +1,17 @@
 """wbp: GPU nonparametric belief propagation for articulated object localisation in RGB-D, in NVIDIA Warp."""
 
-from .types import Config, ConfigError, Frame, JointType, ModelError, Scene, SceneError, SceneObject, WbpError
+from .types import (
+    Config,
+    ConfigError,
+    Frame,
+    JointType,
+    ModelError,
+    Scene,
+    SceneError,
+    SceneObject,
+    SceneWarning,
+    WbpError,
+)
 
 __version__ = "0.1.0"
 
@@ -24,6 +35,7 @@ __all__ = [
     "ModelError",
     "Scene",
     "SceneError",
+    "SceneWarning",
     "SceneObject",
     "WbpError",
 ]

@@ -475,7 +475,7 @@ def run_method(
         out = icp_refine(scene, models, base, settings, device, meshes)
         t0 = t_icp - seconds["MP+RGB"]  # as if the solve it refines ran just before
     elif method in METHODS:
-        res = localize(scene, models, settings.solver_config(method), device)
+        res = localize(scene, models, settings.solver_config(method), device, warn=False)
         out = {o: e.parts for o, e in res.estimates.items()}
     else:
         raise ValueError(f"unknown method {method!r}; choose from {', '.join(EVAL_METHODS)}")

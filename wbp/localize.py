@@ -9,16 +9,18 @@ from __future__ import annotations
 
 import dataclasses
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
 import warp as wp
 
 from . import metrics
+from .checks import joint_notes, scene_notes
 from .io import output_file, validate_scene
 from .model import ObjectModel
 from .solver import STAGES, Estimate, Solver
-from .types import Config, Scene, SceneError, WbpError
+from .types import Config, Scene, SceneError, SceneWarning, WbpError
 
 METHODS = ("MP+RGB-D", "MP+RGB", "MP+RGB-D+Aug", "Parts-PF")
 """Solver variants by their names in the paper (DRN+ICP and MP+RGB+ICP add ICP; see ``wbp.eval``)."""
@@ -99,6 +101,13 @@ class LocalizeResult:
     """The part of ``trace_seconds`` spent rendering the estimate's mask."""
     trace_iterations: int = 0
     """Iterations recorded in the trace."""
+    notes: list[str] = dataclasses.field(default_factory=list)
+    """``wbp.checks``' notes on the scene (before the solve) and on the estimates (after it)."""
+
+
+def _warn(notes: list[str], warn: bool) -> None:
+    for note in notes if warn else ():
+        warnings.warn(note, SceneWarning, stacklevel=3)  # at localize()'s caller
 
 
 def localize(
@@ -111,6 +120,7 @@ def localize(
     trace_points: int = 300,
     progress: bool = False,
     profile: bool = False,
+    warn: bool = True,
 ) -> LocalizeResult:
     """Localise every object of ``scene`` in one solver.
 
@@ -127,6 +137,8 @@ def localize(
         progress: Show a progress bar.
         profile: After the timed run, time ``min(20, iterations)`` extra iterations stage by stage (at least
             one object-flip period when the solver runs flips), the flips apart (``object_flip``, per call).
+        warn: Issue ``wbp.checks``' notes on the scene and the estimates as ``SceneWarning`` (they are in the
+            result's ``notes`` either way; ``wbp localize`` prints its own).
 
     Returns:
         Estimates, timings and the optional per-stage profile.
@@ -140,6 +152,9 @@ def localize(
     config = Config() if config is None else config
     device = available_device(device)
     validate_scene(scene, models)
+    scene.frame.check()  # before the notes read it
+    notes = scene_notes(scene, models, config)
+    _warn(notes, warn)
     names = [o.name for o in scene.objects]
     if trace is not None:  # before the set-up, which a broken install or a bad path would otherwise waste
         trace = output_file(trace, "the trace")
@@ -164,6 +179,9 @@ def localize(
     finally:
         if observer is not None:
             observer.close()
+    estimate_notes = joint_notes(estimates)
+    _warn(estimate_notes, warn)
+    notes += estimate_notes
     stages = None
     if profile:
         n = min(20, max(1, config.n_iterations))
@@ -187,6 +205,7 @@ def localize(
         trace_seconds=None if observer is None else observer.seconds,
         trace_render_seconds=None if observer is None else observer.render_seconds,
         trace_iterations=0 if observer is None else len(observer.recorded),
+        notes=notes,
     )
 
 

@@ -37,6 +37,11 @@ class ConfigError(WbpError, ValueError):
     """A Config field is out of its range; the message names the field and the value."""
 
 
+class SceneWarning(UserWarning):
+    """Input that reads but is unlikely to be right, or an estimate whose parts break their joints
+    (``wbp.checks``; issued by ``wbp.localize.localize``)."""
+
+
 @dataclasses.dataclass
 class Config:
     """Every number of the method; defaults are the paper's (MP+RGB-D, 300 particles, 100 iterations).
@@ -379,7 +384,9 @@ class Frame:
         """Raise ``SceneError`` naming the first field that breaks the documented shapes, types and ranges.
 
         Catches what would otherwise be used silently: depth as integer units (millimetres) rather than
-        metres, NaN or negative depth, heatmaps of another size or in 0..255, a skewed or non-finite K.
+        metres, NaN or negative depth, heatmaps of another size or in 0..255, a skewed or non-finite K. Input
+        of the right types but unlikely values (float millimetres, a K of another resolution) passes here:
+        ``wbp.checks.scene_notes`` names it.
         """
         found = self.problem()
         if found:
