@@ -709,7 +709,7 @@ def _edit_heat(value):
         (_bad_depth(100.0), "depth.png", "uint16 range"),
         (_edit_heat(1.5), "heatmaps/tool/arm.png", r"\[0, 1\]"),
         (_edit_heat(-0.01), "heatmaps/tool/arm.png", r"\[0, 1\]"),
-        (_edit_heat(np.nan), "heatmaps/tool/arm.png", r"\[0, 1\]"),
+        (_edit_heat(np.nan), "heatmaps/tool/arm.png", "1 NaN values"),
         (lambda s: setattr(s, "depth_scale", 0.0), "camera.json", "depth_scale"),
         (lambda s: setattr(s.frame, "K", np.eye(4)), "camera.json", "K"),
         (lambda s: setattr(s.frame, "rgb", s.frame.rgb[:, :-1]), "rgb.png", "uint8 like the depth"),
@@ -843,3 +843,26 @@ def test_bundled_tools_are_package_references_that_travel(tmp_path):
         SceneError, match=r"package://other_pkg/robot.urdf: only package://wbp/... is resolved"
     ):
         read_scene(tmp_path / "a")
+
+
+@pytest.mark.parametrize(
+    "heatmaps, message",
+    [
+        (
+            {"a": np.ones((4, 5))},
+            r"Frame.heatmaps must be a dict \{object: \{part: \(H, W\) array\}\}, got dict of",
+        ),
+        (None, r"Frame.heatmaps must be a dict .*, got NoneType"),
+        ({3: {"p": np.ones((4, 5))}}, r"Frame.heatmaps\[3\]\['p'\] is keyed by a non-string"),
+        ({"a": {"p": np.full((4, 5), np.nan)}}, r"Frame.heatmaps\['a'\]\['p'\] has 20 NaN values"),
+    ],
+    ids=["flat dict", "None", "int key", "NaN"],
+)
+def test_frame_check_names_malformed_heatmaps(heatmaps, message):
+    """Frame.check refuses heatmaps that are no {object: {part: array}} of str keys, or hold NaN, with a
+    SceneError naming them (they failed inside the check, or a NaN read as a range within [0, 1])."""
+    depth = np.ones((4, 5), np.float32)
+    K = np.array([[5.0, 0, 2], [0, 5, 1.5], [0, 0, 1]])
+    frame = Frame(rgb=np.zeros((4, 5, 3), np.uint8), depth=depth, K=K, heatmaps=heatmaps)
+    with pytest.raises(SceneError, match=message):
+        frame.check()

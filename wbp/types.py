@@ -417,11 +417,28 @@ class Frame:
         problem = pinhole_problem(self.K)
         if problem:
             return ("K",), f"is no pinhole matrix: {problem}"
+        if not isinstance(self.heatmaps, dict) or not all(
+            isinstance(p, dict) for p in self.heatmaps.values()
+        ):
+            return ("heatmaps",), (
+                "must be a dict {object: {part: (H, W) array}}, got "
+                + type(self.heatmaps).__name__
+                + (
+                    ""
+                    if not isinstance(self.heatmaps, dict)
+                    else " of " + ", ".join(sorted({type(p).__name__ for p in self.heatmaps.values()}))
+                )
+            )
         for obj, parts in self.heatmaps.items():
             for part, h in parts.items():
+                if not isinstance(obj, str) or not isinstance(part, str):
+                    return ("heatmaps", obj, part), "is keyed by a non-string: object and part names are str"
                 h = np.asarray(h)
                 if h.shape != (H, W):
                     return ("heatmaps", obj, part), f"has shape {h.shape}, the depth is ({H}, {W})"
+                nan = int(np.count_nonzero(np.isnan(h))) if np.issubdtype(h.dtype, np.floating) else 0
+                if nan:
+                    return ("heatmaps", obj, part), f"has {nan} NaN values"
                 if h.size and not (
                     np.all(np.isfinite(h)) and float(h.min()) >= 0.0 and float(h.max()) <= 1.0
                 ):
