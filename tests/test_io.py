@@ -866,3 +866,23 @@ def test_frame_check_names_malformed_heatmaps(heatmaps, message):
     frame = Frame(rgb=np.zeros((4, 5, 3), np.uint8), depth=depth, K=K, heatmaps=heatmaps)
     with pytest.raises(SceneError, match=message):
         frame.check()
+
+
+def test_write_estimate_takes_back_what_read_estimate_gives(tmp_path):
+    """read_estimate's dicts written again give the same file; a localize result instead of its estimates
+    is a TypeError that says so."""
+    import types
+
+    from wbp.io import read_estimate, write_estimate
+    from wbp.solver import Estimate
+
+    T = np.eye(4)
+    T[:3, 3] = [0.1, -0.2, 0.7]
+    est = {
+        "pliers": Estimate(parts={"a": T}, joints={"j": 0.25}, score=-3.5, joint_residuals={"j": (0.01, 0.2)})
+    }
+    write_estimate(tmp_path / "a.json", est)
+    write_estimate(tmp_path / "b.json", read_estimate(tmp_path / "a.json"))
+    assert (tmp_path / "a.json").read_text() == (tmp_path / "b.json").read_text()
+    with pytest.raises(TypeError, match=r"a localize result's are its .estimates"):
+        write_estimate(tmp_path / "c.json", types.SimpleNamespace(estimates=est))

@@ -338,3 +338,15 @@ def test_calls_before_any_iteration_and_bad_arguments_are_refused_or_marked():
     for bad in ([-1], [n], [1.0, 2.0], 5, [[0, 1]], mask[:-1]):
         with pytest.raises(ValueError, match=r"particles must be a 1-D array of integer indices in \[0, "):
             solver.snapshot(bad)
+
+
+def test_solver_arguments_of_the_wrong_form_say_which_form():
+    """A dict of models, or one name as object_names, is a TypeError naming the forms; two instances of one
+    model without object_names get the hint."""
+    model, frame, _, _ = make_frame("longnose_pliers", seed=1, device="cpu")
+    with pytest.raises(TypeError, match="Solver takes a list of ObjectModel"):
+        Solver({model.name: model}, frame, CONFIG, "cpu")
+    with pytest.raises(TypeError, match="a list of names"):
+        Solver([model], frame, CONFIG, "cpu", object_names=model.name)
+    with pytest.raises(ValueError, match=r"two instances of one model need object_names"):
+        Solver([model, model], frame, CONFIG, "cpu")

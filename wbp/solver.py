@@ -126,12 +126,18 @@ class Solver:
     ) -> None:
         if not models:
             raise ValueError("Solver needs at least one object model")
+        if isinstance(models, dict) or isinstance(object_names, str):
+            raise TypeError(
+                "Solver takes a list of ObjectModel and a list of names (object_names), one per instance; "
+                "wbp.localize.localize takes a dict of models by name"
+            )
         self.models = list(models)
         self.object_names = list(object_names) if object_names is not None else [m.name for m in models]
         if len(self.object_names) != len(self.models) or len(set(self.object_names)) != len(
             self.object_names
         ):
-            raise ValueError(f"object_names must be unique, one per model: {self.object_names}")
+            hint = " (two instances of one model need object_names)" if object_names is None else ""
+            raise ValueError(f"object_names must be unique, one per model: {self.object_names}{hint}")
         frame.check()
         for name, model in zip(self.object_names, self.models, strict=True):
             unknown = sorted(set(frame.heatmaps.get(name, {})) - set(model.part_names))

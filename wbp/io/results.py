@@ -32,19 +32,27 @@ def write_estimate(path: str | os.PathLike, estimates: dict) -> None:
 
     Args:
         path: The JSON file to write (its folder is created).
-        estimates: ``wbp.solver.Estimate`` by object name.
+        estimates: ``wbp.solver.Estimate`` by object name, or ``read_estimate``'s dicts.
     """
-    data = {
-        name: {
-            "parts": {part: _json_numbers(np.asarray(T, dtype=np.float64)) for part, T in e.parts.items()},
-            "joints": {joint: _json_numbers(np.float64(q)) for joint, q in e.joints.items()},
-            "score": _json_numbers(np.float64(e.score)),
+    if not isinstance(estimates, dict):
+        raise TypeError(
+            f"estimates must be a dict by object name, got {type(estimates).__name__} (a localize "
+            "result's are its .estimates)"
+        )
+    data = {}
+    for name, e in estimates.items():
+        # an Estimate, or the dict read_estimate gives back
+        get = e.get if isinstance(e, dict) else lambda k, default=None, e=e: getattr(e, k, default)
+        data[name] = {
+            "parts": {
+                part: _json_numbers(np.asarray(T, dtype=np.float64)) for part, T in get("parts").items()
+            },
+            "joints": {joint: _json_numbers(np.float64(q)) for joint, q in get("joints").items()},
+            "score": _json_numbers(np.float64(get("score", np.nan))),
             "joint_residuals": {
-                j: _json_numbers(np.asarray(r, np.float64)) for j, r in e.joint_residuals.items()
+                j: _json_numbers(np.asarray(r, np.float64)) for j, r in get("joint_residuals", {}).items()
             },
         }
-        for name, e in estimates.items()
-    }
     path = output_file(path, "the estimate")
     tmp = path.with_suffix(path.suffix + ".tmp")
     tmp.write_text(json.dumps(data, indent=1, allow_nan=False))
