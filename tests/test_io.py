@@ -672,13 +672,17 @@ def test_read_empty_objects_and_skewed_K(scene_dir):
 
 
 def test_write_depth_scale_types(tmp_path, rng):
-    """write_scene takes any real depth_scale (a NumPy float too) and refuses a bool and a missing URDF."""
+    """write_scene takes any real depth_scale (a NumPy float too) up to 1 cm per unit, and refuses a bool, a
+    coarser scale (it would round the depth away) and a missing URDF."""
     scene = _random_scene(rng, tmp_path / "src")
     scene.depth_scale = np.float32(0.0005)
     write_scene(tmp_path / "a", scene)
     assert read_scene(tmp_path / "a").depth_scale == pytest.approx(0.0005)
     scene.depth_scale = True
     with pytest.raises(SceneError, match="depth_scale"):
+        write_scene(tmp_path / "b", scene)
+    scene.depth_scale = 1.0  # "the depth is metres already": depth.png would hold whole metres
+    with pytest.raises(SceneError, match=r"depth_scale 1.0 m per depth.png unit rounds every depth to that"):
         write_scene(tmp_path / "b", scene)
     scene.depth_scale = 0.0005
     scene.objects[0] = SceneObject("tool", str(tmp_path / "lost.urdf"))
@@ -858,7 +862,7 @@ def test_bundled_tools_are_package_references_that_travel(tmp_path):
     ],
     ids=["flat dict", "None", "int key", "NaN"],
 )
-def test_frame_check_names_malformed_heatmaps(heatmaps, message):
+def test_frame_check_names_malformed_heatmaps(heatmaps, message, tmp_path):
     """Frame.check refuses heatmaps that are no {object: {part: array}} of str keys, or hold NaN, with a
     SceneError naming them (they failed inside the check, or a NaN read as a range within [0, 1])."""
     depth = np.ones((4, 5), np.float32)
@@ -866,6 +870,11 @@ def test_frame_check_names_malformed_heatmaps(heatmaps, message):
     frame = Frame(rgb=np.zeros((4, 5, 3), np.uint8), depth=depth, K=K, heatmaps=heatmaps)
     with pytest.raises(SceneError, match=message):
         frame.check()
+    from wbp.assets import tool_urdf
+
+    scene = Scene(frame=frame, objects=[SceneObject("a", str(tool_urdf("hammer")))])
+    with pytest.raises(SceneError, match=r"heatmaps"):  # write_scene names the file or folder alike
+        write_scene(tmp_path / "s", scene)
 
 
 def test_write_estimate_takes_back_what_read_estimate_gives(tmp_path):

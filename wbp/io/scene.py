@@ -18,6 +18,8 @@ from ..types import Frame, Scene, SceneError, SceneObject, pinhole_problem
 from .urdf import load_object
 
 _UINT16_MAX = 65535
+_COARSEST_DEPTH_SCALE = 0.01
+"""write_scene refuses a coarser depth_scale [m per unit]: depth.png would round the depth to it."""
 _BROWSER_FILES = ("Thumbs.db", "desktop.ini")
 _WBP_DIR = Path(__file__).resolve().parents[1]
 _PACKAGE = "package://wbp/"
@@ -153,11 +155,21 @@ def write_scene(path: str | os.PathLike, scene: Scene) -> None:
             f"{folder / 'camera.json'}: depth_scale must be a positive number, got {depth_scale!r}"
         )
 
+    if depth_scale > _COARSEST_DEPTH_SCALE:
+        raise SceneError(
+            f"{folder / 'camera.json'}: depth_scale {depth_scale} m per depth.png unit rounds every depth to "
+            f"that: at most {_COARSEST_DEPTH_SCALE} (0.001 for millimetres; Frame.depth is metres either way)"
+        )
     found = frame.problem()
     if found:
         field, what = found
         file = {"depth": "depth.png", "rgb": "rgb.png", "K": "camera.json"}.get(field[0])
-        where = folder / file if file else folder / "heatmaps" / str(field[1]) / f"{field[2]}.png"
+        if file:
+            where = folder / file
+        else:  # ("heatmaps",) for the dict as a whole, else ("heatmaps", object, part)
+            where = folder.joinpath("heatmaps", *map(str, field[1:2])) / (
+                f"{field[2]}.png" if field[2:] else ""
+            )
         raise SceneError(f"{where}: {'heatmap' if file is None else field[0]} {what}")
     depth = np.asarray(frame.depth)
     height, width = depth.shape
