@@ -292,3 +292,23 @@ def test_cli_writes_scene_folders(tmp_path):
         assert set(meta["visible_fraction"]) == set(scene.gt)
         assert (out / name / "labels.png").is_file()
     assert cli_main(["synth", "--out", str(out), "--scenes", "1", "--quality", "2"]) == 2
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"width": 64.5}, "width must be an integer, got 64.5"),
+        ({"n_tools": True}, "n_tools must be an integer"),
+        ({"seed": -1}, "seed must be >= 0"),
+        ({"n_distractors": (6, 3)}, r"n_distractors must be a range \(low, high\) with 0 <= low <= high"),
+        ({"distance": (-0.1, 1.0)}, "distance must be a range"),
+    ],
+)
+def test_synth_config_refuses_what_would_fail_deep_in_numpy(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        SynthConfig(**kwargs)
+
+
+def test_generate_scene_refuses_a_negative_seed():
+    with pytest.raises(ValueError, match="seed must be >= 0, got -1"):
+        generate_scene(-1)

@@ -540,8 +540,9 @@ class Solver:
 
         Args:
             iterations: Number of iterations (default ``config.n_iterations``).
-            callback: Called after each iteration as ``callback(solver, iteration, ms)`` with the 0-based
-                index of the iteration just done and its wall time (the device is synchronised first, so
+            callback: Called after each iteration as ``callback(solver, iteration, ms)`` with the solver's
+                0-based count of the iteration just done (over its life: a second ``run`` goes on from the
+                first's) and its wall time (the device is synchronised first, so
                 a callback costs a host round trip; without one the iterations run back to back).
             progress: Show a progress bar (tqdm) on stderr.
 

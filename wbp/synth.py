@@ -34,6 +34,7 @@ import dataclasses
 import functools
 import json
 import math
+import numbers
 from pathlib import Path
 
 import cv2
@@ -139,8 +140,18 @@ class SynthConfig:
             unknown = [t for t in self.tools if t not in TOOLS]
             if unknown or len(set(self.tools)) != len(self.tools) or not self.tools:
                 raise ValueError(f"tools must be distinct names from {TOOLS}, got {self.tools}")
+        for name in ("width", "height", "n_tools", "seed"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral):
+                raise ValueError(f"{name} must be an integer, got {v!r}")
         if self.width < 8 or self.height < 8:
             raise ValueError(f"image size must be at least 8 x 8, got {self.width} x {self.height}")
+        if self.seed < 0:
+            raise ValueError(f"seed must be >= 0, got {self.seed}")
+        for name in ("distance", "elevation", "n_distractors", "depth_range"):
+            lo, hi = getattr(self, name)
+            if not 0 <= lo <= hi:
+                raise ValueError(f"{name} must be a range (low, high) with 0 <= low <= high, got {(lo, hi)}")
 
     @property
     def K(self) -> np.ndarray:
@@ -509,6 +520,8 @@ def generate_scene(
     """
     cfg = config or SynthConfig()
     seed = cfg.seed if seed is None else int(seed)
+    if seed < 0:
+        raise ValueError(f"seed must be >= 0, got {seed}")
     rng_layout, rng_rgb, rng_depth, rng_heat = (
         np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(4)
     )

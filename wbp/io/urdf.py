@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 import os
 from pathlib import Path
 
@@ -48,9 +49,10 @@ def load_object(urdf_path: str | os.PathLike, n_points: int = 500, seed: int = 0
 
     Raises:
         ModelError: The URDF or a mesh is missing or malformed; the message names the file.
+        ValueError: ``n_points`` is no integer >= 1.
     """
-    if n_points < 1:
-        raise ValueError(f"n_points must be >= 1, got {n_points}")
+    if isinstance(n_points, bool) or not isinstance(n_points, numbers.Integral) or n_points < 1:
+        raise ValueError(f"n_points must be an integer >= 1, got {n_points!r}")
     path = Path(urdf_path).absolute()
     robot = _parse_urdf(path).robot
     links, steps, chain = _link_tree(robot, path)
