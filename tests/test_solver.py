@@ -12,7 +12,7 @@ from wbp.io import load_object
 from wbp.model import axis_angle_matrix
 from wbp.render import Renderer
 from wbp.solver import Solver
-from wbp.types import Config, Frame
+from wbp.types import Config, Frame, SceneError
 
 W, H = 160, 120
 K = np.array([[131.25, 0.0, 80.0], [0.0, 131.25, 60.0], [0.0, 0.0, 1.0]])
@@ -90,8 +90,6 @@ def test_solver_refuses_a_frame_it_would_misread(what, message):
     """The Python path checks the frame as the scene reader does: what would be used silently (depth in
     sensor units, NaN, heat in 0..255, skew, a heatmap under a part name the model lacks) raises
     SceneError."""
-    from wbp.types import SceneError
-
     model, frame, _, _ = make_frame("boxcutter", seed=1, device="cpu")
     Solver([model], frame, dataclasses.replace(CONFIG, n_particles=4), "cpu")  # the clean frame is taken
     with pytest.raises(SceneError, match=message):
@@ -350,3 +348,10 @@ def test_solver_arguments_of_the_wrong_form_say_which_form():
         Solver([model], frame, CONFIG, "cpu", object_names=model.name)
     with pytest.raises(ValueError, match=r"two instances of one model need object_names"):
         Solver([model, model], frame, CONFIG, "cpu")
+
+
+def test_an_unavailable_device_is_one_scene_error():
+    """Solver on a device Warp does not have: a SceneError naming it (was Warp's own ValueError)."""
+    model, frame, _, _ = make_frame("longnose_pliers", seed=1, device="cpu")
+    with pytest.raises(SceneError, match="device 'cuda:9' is not available"):
+        Solver([model], frame, CONFIG, "cuda:9")

@@ -19,8 +19,8 @@ from . import metrics
 from .checks import joint_notes, scene_notes
 from .io import output_file, validate_scene
 from .model import ObjectModel
-from .solver import STAGES, Estimate, Solver
-from .types import Config, Scene, SceneError, SceneWarning, WbpError
+from .solver import STAGES, Estimate, Solver, available_device
+from .types import Config, Scene, SceneWarning, WbpError
 
 METHODS = ("MP+RGB-D", "MP+RGB", "MP+RGB-D+Aug", "Parts-PF")
 """Solver variants by their names in the paper (DRN+ICP and MP+RGB+ICP add ICP; see ``wbp.eval``)."""
@@ -37,18 +37,6 @@ PASS_THRESHOLD = 0.04
 def default_device() -> str:
     """``cuda:0`` when Warp sees a CUDA device, else ``cpu``."""
     return "cuda:0" if wp.is_cuda_available() else "cpu"
-
-
-def available_device(device: str) -> str:
-    """``device`` as Warp names it.
-
-    Raises:
-        SceneError: Warp has no such device (the CLI prints it on one line).
-    """
-    try:
-        return str(wp.get_device(device))
-    except (RuntimeError, ValueError) as e:
-        raise SceneError(f"device {device!r} is not available ({e})") from None
 
 
 def method_config(method: str, base: Config | None = None, iterations: int | None = None) -> Config:

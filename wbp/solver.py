@@ -111,8 +111,10 @@ class Solver:
             default True there).
 
     Raises:
-        SceneError: The frame breaks its documented shapes, types or ranges (``Frame.check``), or a heatmap
-            names a part its object's model lacks.
+        SceneError: The frame breaks its documented shapes, types or ranges (``Frame.check``), a heatmap
+            names a part its object's model lacks, or ``device`` is not available.
+        TypeError: ``models`` is a dict, or ``object_names`` one string.
+        ValueError: No model, or ``object_names`` not one distinct name per model.
     """
 
     def __init__(
@@ -157,7 +159,7 @@ class Solver:
         self.frame = frame
         # A copy, checked again: Config is not frozen, so a field set after construction skipped the checks.
         self.config = dataclasses.replace(config) if config is not None else Config()
-        self.device = str(wp.get_device(device))
+        self.device = available_device(device)
         is_cuda = wp.get_device(self.device).is_cuda
         self.use_graph = is_cuda if use_graph is None else (use_graph and is_cuda)
         cfg = self.config
@@ -644,6 +646,18 @@ class Solver:
             best_log_w=best_log_w,
             ess=ess,
         )
+
+
+def available_device(device: str) -> str:
+    """``device`` as Warp names it.
+
+    Raises:
+        SceneError: Warp has no such device (the CLI prints it on one line).
+    """
+    try:
+        return str(wp.get_device(device))
+    except (RuntimeError, ValueError) as e:
+        raise SceneError(f"device {device!r} is not available ({e})") from None
 
 
 def _particle_indices(particles, n: int) -> np.ndarray:

@@ -476,7 +476,9 @@ class SceneObject:
     name: str
     """Object instance name (key of heatmaps, gt and estimates)."""
     urdf: str
-    """Path of the object's URDF (absolute, or as written relative to the scene folder)."""
+    """Path of the object's URDF. ``read_scene`` gives it absolute; a relative one means two things, so
+    give it absolute: ``load_scene_models`` reads it against the working directory, ``write_scene`` against
+    the folder it writes."""
 
 
 @dataclasses.dataclass
