@@ -12,13 +12,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from wbp.apps.cli import check_config_items
-from wbp.checks import (
-    depth_notes,
-    joint_notes,
-    missing_part_heatmaps,
-    scale_notes,
-    weak_heatmaps,
-)
+from wbp.checks import depth_notes, heatmap_notes, joint_notes, missing_part_heatmaps
 from wbp.io import load_scene_models, output_file, read_scene, validate_scene, write_estimate
 from wbp.localize import (
     available_device,
@@ -146,11 +140,6 @@ def input_notes(scene, models, heatmaps: str) -> list[str]:
     """The notes on a scene as read, before the network fills in any heatmap: its depth and camera
     (``depth_notes``) and, with ``heatmaps="auto"``, the parts an object's heatmaps leave out."""
     return depth_notes(scene) + (missing_part_heatmaps(scene, models) if heatmaps == "auto" else [])
-
-
-def heatmap_notes(scene, models, config: Config) -> list[str]:
-    """The notes on the heatmaps the solve will use: ``weak_heatmaps`` and ``scale_notes``."""
-    return weak_heatmaps(scene, config) + scale_notes(scene, models, config)
 
 
 def localize_job(job: LocalizeJob, device: str) -> dict:

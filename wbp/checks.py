@@ -15,12 +15,13 @@ from .types import Config
 def scene_notes(scene, models, config: Config) -> list[str]:
     """Every note on a scene as the solver will see it: its depth and camera, parts without a heatmap,
     objects without any, weak or saturated heatmaps, and heat of the wrong size."""
-    return (
-        depth_notes(scene)
-        + missing_part_heatmaps(scene, models)
-        + weak_heatmaps(scene, config)
-        + scale_notes(scene, models, config)
-    )
+    return depth_notes(scene) + missing_part_heatmaps(scene, models) + heatmap_notes(scene, models, config)
+
+
+def heatmap_notes(scene, models, config: Config) -> list[str]:
+    """The notes on the heatmaps as the solver will use them: ``weak_heatmaps`` and ``scale_notes`` (``wbp
+    localize`` runs them once the network has filled in the heatmaps a scene lacks)."""
+    return weak_heatmaps(scene, config) + scale_notes(scene, models, config)
 
 
 def missing_part_heatmaps(scene, models) -> list[str]:
@@ -60,12 +61,12 @@ def weak_heatmaps(scene, config: Config) -> list[str]:
                 "learned_heatmaps gives the segmentation network's, as wbp localize does)"
             )
             continue
-        peaks = {part: float(np.max(h, initial=0.0)) for part, h in maps.items()}
-        hint = ", a 0/1 mask? heatmaps are 255 = 1.0" if 0 < max(peaks.values()) <= 1.5 / 255 else ""
-        if max(peaks.values()) <= threshold:
+        peak = max(float(np.max(h, initial=0.0)) for h in maps.values())
+        if peak <= threshold:
+            hint = ", a 0/1 mask? heatmaps are 255 = 1.0" if 0 < peak <= 1.5 / 255 else ""
             lines.append(
                 f"heatmaps/{o.name}: no pixel above init_heat_threshold {threshold} (peak "
-                f"{max(peaks.values()):.3g}{hint}); its particles start around the image centre"
+                f"{peak:.3g}{hint}); its particles start around the image centre"
             )
             continue
         for part, h in maps.items():
