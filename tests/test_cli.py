@@ -725,3 +725,74 @@ def test_localize_from_python_warns_what_the_cli_notes(scene_dir):
     with warnings.catch_warnings():
         warnings.simplefilter("error", SceneWarning)
         assert localize(bad, models, tiny, "cpu", warn=False).notes == result.notes
+
+
+def test_model_notes_name_joint_limits_in_degrees_or_millimetres():
+    """A revolute joint whose limits span more than a turn (degrees) and a prismatic one sliding more than
+    five times its tool (millimetres) each get a note with the limits converted; the bundled tools get none;
+    `wbp localize` prints them (input_notes)."""
+    import dataclasses
+    import math
+    from types import SimpleNamespace
+
+    from wbp.assets import tool_urdf
+    from wbp.checks import model_notes, model_size
+    from wbp.io.urdf import load_object
+
+    tools = ["clamp", "longnose_pliers", "hammer"]
+    models = {t: load_object(tool_urdf(t), n_points=64) for t in tools}
+    scene = SimpleNamespace(objects=[SimpleNamespace(name=t) for t in tools])
+    assert model_notes(scene, models) == []
+
+    def with_limits(model, lower, upper):
+        (k,) = [i for i, j in enumerate(model.joints) if j.type != JointType.FIXED]
+        joints = list(model.joints)
+        joints[k] = dataclasses.replace(joints[k], lower=lower, upper=upper)
+        return dataclasses.replace(model, joints=joints), joints[k].name
+
+    pliers, pj = with_limits(models["longnose_pliers"], -90.0, 90.0)
+    clamp, cj = with_limits(models["clamp"], 0.0, 200.0)
+    turn, _ = with_limits(models["longnose_pliers"], -math.pi, math.pi)  # one turn exactly: no note
+    bad = {**models, "longnose_pliers": pliers, "clamp": clamp}
+    notes = model_notes(scene, bad)
+    ratio = 200 / model_size(clamp)
+    assert 500 < ratio < 800
+    assert notes == [
+        f"objects.json: clamp's URDF: joint {cj} slides 200 (limits [0, 200]), {ratio:.0f} times the size of "
+        "its model; URDF limits are metres (read as millimetres: [0, 0.2])",
+        f"objects.json: longnose_pliers's URDF: joint {pj} has limits [-90, 90], more than a turn; URDF "
+        "limits are radians (read as degrees they would be [-1.571, 1.571])",
+    ]
+    assert model_notes(scene, {**models, "longnose_pliers": turn}) == []
+
+
+def test_localize_notes_joint_limits_in_degrees(scene_dir, tmp_path, capsys):
+    """`wbp localize` on a scene whose URDF has a revolute joint limited in degrees notes it and runs on
+    (the boxcutter's fixed blade joint made revolute, [-45, 45])."""
+    scene = read_scene(scene_dir)
+    (k,) = [i for i, o in enumerate(scene.objects) if o.name == "boxcutter"]
+    src = Path(scene.objects[k].urdf)
+    tool = tmp_path / "tool"
+    shutil.copytree(src.parent, tool)
+    urdf = tool / src.name
+    fixed = '<joint name="boxcutter_blade_joint" type="fixed">'
+    assert fixed in urdf.read_text()
+    revolute = fixed.replace("fixed", "revolute") + '<axis xyz="0 0 1"/><limit lower="-45" upper="45"/>'
+    urdf.write_text(urdf.read_text().replace(fixed, revolute))
+
+    def use_it(d):
+        objects = json.loads((d / "objects.json").read_text())
+        objects[k]["urdf"] = str(urdf)
+        (d / "objects.json").write_text(json.dumps(objects))
+
+    bad = _broken(scene_dir, tmp_path, use_it)
+    args = ["--out", str(tmp_path / "o"), "--device", "cpu", "--particles", "10", "--iterations", "1"]
+    capsys.readouterr()
+    assert main(["localize", str(bad), *args]) == 0
+    err = capsys.readouterr().err
+    note = (
+        "objects.json: boxcutter's URDF: joint boxcutter_blade_joint has limits [-45, 45], more than a turn"
+    )
+    assert f"note: {bad / note}" in err, err
+    assert main(["localize", str(scene_dir), *args]) == 0
+    assert "URDF" not in capsys.readouterr().err

@@ -7,15 +7,22 @@ about (``depth.png: ...``)."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-from .types import Config
+from .types import Config, JointType
 
 
 def scene_notes(scene, models, config: Config) -> list[str]:
     """Every note on a scene as the solver will see it: its depth and camera, parts without a heatmap,
     objects without any, weak or saturated heatmaps, and heat of the wrong size."""
-    return depth_notes(scene) + missing_part_heatmaps(scene, models) + heatmap_notes(scene, models, config)
+    return (
+        depth_notes(scene)
+        + model_notes(scene, models)
+        + missing_part_heatmaps(scene, models)
+        + heatmap_notes(scene, models, config)
+    )
 
 
 def heatmap_notes(scene, models, config: Config) -> list[str]:
@@ -105,10 +112,45 @@ def heat_scale(scene, model, name: str, threshold: float) -> float | None:
     extent_px = float(np.hypot(*(np.percentile(a, 98) - np.percentile(a, 2) + 1.0 for a in (u, v))))
     K = scene.frame.K
     extent_m = extent_px * float(np.median(depth)) / float(np.sqrt(K[0, 0] * K[1, 1]))
+    size = model_size(model)
+    return extent_m / size if size > 0 else None
+
+
+def model_size(model) -> float:
+    """The diagonal of a model's points at joint values 0 (2nd to 98th percentile per axis) [model units]."""
     poses = model.part_poses(np.eye(4))
     points = np.concatenate([p.points @ poses[p.name][:3, :3].T + poses[p.name][:3, 3] for p in model.parts])
-    size = float(np.linalg.norm(np.percentile(points, 98, axis=0) - np.percentile(points, 2, axis=0)))
-    return extent_m / size if size > 0 else None
+    return float(np.linalg.norm(np.percentile(points, 98, axis=0) - np.percentile(points, 2, axis=0)))
+
+
+PRISMATIC_RANGE_NOTE = 5.0
+"""A prismatic joint whose range exceeds this many times its model's size (``model_size``) gets a note: a
+slide longer than the tool is likely in millimetres (the bundled clamp's slide is 0.6 of its size)."""
+
+
+def model_notes(scene, models) -> list[str]:
+    """Notes on joint limits that read but are likely in the wrong unit (URDF limits are radians and metres):
+    a revolute joint whose range exceeds a turn (degrees: [-90, 90] would sample every angle, as a continuous
+    joint, and report joint values of tens of radians), and a prismatic joint whose range exceeds
+    ``PRISMATIC_RANGE_NOTE`` times its tool (millimetres: particles spread along metres of slide)."""
+    lines = []
+    for o in scene.objects:
+        model = models[o.name]
+        for j in model.joints:
+            span, limits = j.upper - j.lower, f"[{j.lower:g}, {j.upper:g}]"
+            at = f"objects.json: {o.name}'s URDF: joint {j.name}"
+            if j.type == JointType.REVOLUTE and span > 2.0 * math.pi + 1e-6:
+                as_rad = ", ".join(f"{math.radians(v):.3f}" for v in (j.lower, j.upper))
+                lines.append(
+                    f"{at} has limits {limits}, more than a turn; URDF limits are radians (read as degrees "
+                    f"they would be [{as_rad}])"
+                )
+            elif j.type == JointType.PRISMATIC and span > PRISMATIC_RANGE_NOTE * (size := model_size(model)):
+                lines.append(
+                    f"{at} slides {span:g} (limits {limits}), {span / size:.0f} times the size of its model; "
+                    f"URDF limits are metres (read as millimetres: [{j.lower / 1000:g}, {j.upper / 1000:g}])"
+                )
+    return lines
 
 
 def scale_notes(scene, models, config: Config) -> list[str]:
