@@ -12,7 +12,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from wbp.apps.cli import check_config_items
-from wbp.checks import depth_notes, heatmap_notes, joint_notes, missing_part_heatmaps, model_notes
+from wbp.checks import depth_notes, gt_notes, heatmap_notes, joint_notes, missing_part_heatmaps, model_notes
 from wbp.io import load_scene_models, output_file, read_scene, validate_scene, write_estimate
 from wbp.localize import (
     available_device,
@@ -138,9 +138,9 @@ class LocalizeJob:
 
 def input_notes(scene, models, heatmaps: str) -> list[str]:
     """The notes on a scene as read, before the network fills in any heatmap: its depth and camera
-    (``depth_notes``), its models' joint limits (``model_notes``) and, with ``heatmaps="auto"``, the parts an
-    object's heatmaps leave out."""
-    notes = depth_notes(scene) + model_notes(scene, models)
+    (``depth_notes``), its ground truth (``gt_notes``), its models' joint limits (``model_notes``) and, with
+    ``heatmaps="auto"``, the parts an object's heatmaps leave out."""
+    notes = depth_notes(scene) + gt_notes(scene) + model_notes(scene, models)
     return notes + (missing_part_heatmaps(scene, models) if heatmaps == "auto" else [])
 
 

@@ -241,6 +241,18 @@ def _millimetre_mesh(d):
     (d / "objects.json").write_text(json.dumps(objects))
 
 
+def _gt_times(factor):
+    def edit(d):
+        gt = json.loads((d / "gt.json").read_text())
+        for parts in gt.values():
+            for T in parts.values():
+                for r in range(3):
+                    T[r][3] *= factor
+        (d / "gt.json").write_text(json.dumps(gt))
+
+    return edit
+
+
 def _saturate_heatmap(d):
     scene = read_scene(d)
     obj = scene.objects[0].name
@@ -270,8 +282,27 @@ HEAT = r"heat, back-projected at the observed depth, is (?P<r>[0-9.e+-]+) times 
             r"heatmaps/\w+/\w+.png: above init_heat_threshold 0.5 on 100 % of the image",
             None,
         ),
+        (
+            _gt_times(1000.0),
+            r"gt.json: its parts lie at median z (?P<r>[0-9.e+-]+) m, the observed",
+            (500, 2000),
+        ),
+        (
+            _gt_times(-1.0),
+            r"gt.json: its parts lie at median z (?P<r>[0-9.e+-]+) m, the observed",
+            (-2, -0.5),
+        ),
     ],
-    ids=["depth x10", "depth x0.1", "depth 65535", "K of 640x480", "mesh in mm", "heatmap all 255"],
+    ids=[
+        "depth x10",
+        "depth x0.1",
+        "depth 65535",
+        "K of 640x480",
+        "mesh in mm",
+        "heatmap all 255",
+        "gt in mm",
+        "gt behind",
+    ],
 )
 def test_localize_notes_inputs_in_wrong_units(scene_dir, tmp_path, capsys, edit, pattern, ratio):
     """Input that reads but cannot be what it should (a depth, K or mesh off by a factor, depth at the

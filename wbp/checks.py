@@ -19,6 +19,7 @@ def scene_notes(scene, models, config: Config) -> list[str]:
     objects without any, weak or saturated heatmaps, and heat of the wrong size."""
     return (
         depth_notes(scene)
+        + gt_notes(scene)
         + model_notes(scene, models)
         + missing_part_heatmaps(scene, models)
         + heatmap_notes(scene, models, config)
@@ -247,3 +248,32 @@ def depth_notes(scene) -> list[str]:
             "(metres per depth.png unit; 0.001 for millimetres)"
         )
     return notes
+
+
+GT_DEPTH_RANGE = (0.2, 5.0)
+"""A gt.json whose parts' median z over the observed depth's median lies outside this range gets a note (the
+tools lie on the table, about as near as most of the image: 0.88-1.23 on the 37 scenes of ``wbp eval``'s
+benchmark)."""
+
+
+def gt_notes(scene) -> list[str]:
+    """A note when a scene's ground truth cannot be where the depth says its objects are: its parts' median
+    z [m] behind the camera or far from the observed depth's median (``GT_DEPTH_RANGE``): gt.json in
+    millimetres, or in another frame than the camera's (camera-from-part, x right, y down, z forward). Its
+    ADD would read hundreds of metres and mean nothing."""
+    if not scene.gt:
+        return []
+    z = [float(T[2, 3]) for parts in scene.gt.values() for T in parts.values()]
+    depth = scene.frame.depth
+    valid = depth[np.isfinite(depth) & (depth > 0)]
+    if not z or valid.size == 0:
+        return []
+    gt_z, seen = float(np.median(z)), float(np.median(valid))
+    lo, hi = GT_DEPTH_RANGE
+    if lo <= gt_z / seen <= hi:
+        return []
+    return [
+        f"gt.json: its parts lie at median z {gt_z:.3g} m, the observed depth's median is {seen:.3g} m: "
+        "gt.json holds camera-from-part poses in metres (x right, y down, z forward); ADD against it means "
+        "nothing"
+    ]
