@@ -70,6 +70,24 @@ def _add_run_options(p: argparse.ArgumentParser, *, device_default: str | None =
     )
 
 
+def _add_trace_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--trace-every",
+        type=int,
+        default=None,
+        metavar="K",
+        help="record every K-th iteration in the trace, the initial draw and the last too (default: about "
+        "50 of the run)",
+    )
+    p.add_argument(
+        "--trace-points",
+        type=int,
+        default=300,
+        metavar="N",
+        help="particles per part and recorded iteration in the trace, an even subsample (default: 300)",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="wbp",
@@ -81,6 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run_options(p)
     p.add_argument("--out", default="demo.rrd", help="Rerun trace to write (default: demo.rrd)")
     p.add_argument("--no-trace", action="store_true", help="do not write a Rerun trace")
+    _add_trace_options(p)
     p.add_argument("--json", default=None, help="also write the error rows and timings to this JSON file")
     p.add_argument(
         "--heatmaps",
@@ -96,6 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output folder (batch: OUT/<scene>/estimate.json)")
     _add_run_options(p)
     p.add_argument("--trace", action="store_true", help="write OUT/trace.rrd (Rerun)")
+    _add_trace_options(p)
     p.add_argument(
         "--heatmaps",
         choices=["auto", "learned"],

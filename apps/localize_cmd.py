@@ -13,7 +13,14 @@ from tqdm import tqdm
 
 from wbp.apps.cli import check_config_items
 from wbp.checks import depth_notes, gt_notes, heatmap_notes, joint_notes, missing_part_heatmaps, model_notes
-from wbp.io import load_scene_models, output_file, read_scene, validate_scene, write_estimate
+from wbp.io import (
+    check_trace_options,
+    load_scene_models,
+    output_file,
+    read_scene,
+    validate_scene,
+    write_estimate,
+)
 from wbp.localize import (
     available_device,
     default_device,
@@ -44,10 +51,34 @@ def _device(args: argparse.Namespace) -> str:
     return available_device(args.device or default_device())
 
 
-def _solve_and_report(scene, models, config: Config, device: str, trace: Path | None, profile: bool):
-    """``localize`` the scene (a progress bar on a terminal), print the run's report, return the result."""
+def trace_options(args, tracing: bool) -> dict:
+    """``localize``'s trace keywords from ``--trace-every`` and ``--trace-points``, checked before any work.
+
+    Raises:
+        SceneError: They are given without a trace to write.
+        ConfigError: Either is below 1.
+    """
+    every, points = getattr(args, "trace_every", None), getattr(args, "trace_points", 300)
+    if not tracing and (every is not None or points != 300):
+        given = "--trace-every" if every is not None else "--trace-points"
+        raise SceneError(f"{given} shapes a trace, and this run writes none")
+    check_trace_options(1 if every is None else every, points)
+    return {"trace_every": every, "trace_points": points}
+
+
+def _solve_and_report(scene, models, config: Config, device: str, trace: Path | None, profile: bool, **kw):
+    """``localize`` the scene (a progress bar on a terminal), print the run's report, return the result
+    (``kw``: ``localize``'s trace keywords)."""
     result = localize(
-        scene, models, config, device, trace=trace, progress=sys.stderr.isatty(), profile=profile, warn=False
+        scene,
+        models,
+        config,
+        device,
+        trace=trace,
+        progress=sys.stderr.isatty(),
+        profile=profile,
+        warn=False,
+        **kw,
     )
     _report(result, scene, models, config, device, sum(len(m.parts) for m in models.values()))
     return result
@@ -128,6 +159,10 @@ class LocalizeJob:
     """Iterations; None: the default of the device."""
     trace: bool = False
     """Also write ``trace.rrd``."""
+    trace_every: int | None = None
+    """Record every k-th iteration in the trace; None: about 50 of the run."""
+    trace_points: int = 300
+    """Particles per part and recorded iteration in the trace."""
     heatmaps: str = "auto"
     """``fill_heatmaps`` mode: "auto" or "learned"."""
     seg_weights: str | None = None
@@ -173,7 +208,12 @@ def localize_job(job: LocalizeJob, device: str) -> dict:
     out = Path(job.out)
     out.mkdir(parents=True, exist_ok=True)
     trace = out / "trace.rrd" if job.trace else None
-    result = localize(scene, models, config, device, trace=trace, warn=False)
+    kw = {
+        "trace_every": job.trace_every,
+        "trace_points": job.trace_points,
+        "trace_name": Path(job.scene).name,
+    }
+    result = localize(scene, models, config, device, trace=trace, warn=False, **kw)
     write_estimate(out / "estimate.json", result.estimates)
     notes += joint_notes(result.estimates)
     return {
@@ -296,6 +336,7 @@ def run_localize_batch(args: argparse.Namespace) -> int:
             particles=args.particles,
             iterations=args.iterations,
             trace=args.trace,
+            **trace_options(args, args.trace),
             heatmaps=args.heatmaps,
             seg_weights=args.seg_weights,
             config=tuple(args.config),
@@ -359,6 +400,7 @@ def run_localize(args: argparse.Namespace) -> int:
         args.device = devices[0]
     device = _device(args)
     config = _config(args, device)
+    traced = trace_options(args, args.trace)
     folder = Path(args.scene)
     if folder.is_dir() and not (folder / "camera.json").exists():
         raise SceneError(
@@ -380,7 +422,8 @@ def run_localize(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     trace = out / "trace.rrd" if args.trace else None
-    result = _solve_and_report(scene, models, config, device, trace, args.profile)
+    traced["trace_name"] = Path(args.scene).resolve().name
+    result = _solve_and_report(scene, models, config, device, trace, args.profile, **traced)
     write_estimate(out / "estimate.json", result.estimates)
     for line in joint_notes(result.estimates):
         print(f"note: {line}", file=sys.stderr)
@@ -398,8 +441,11 @@ def run_demo(args: argparse.Namespace) -> int:
     if args.no_trace and args.out != "demo.rrd":
         raise SceneError(f"--out {args.out} names the trace, and --no-trace writes none: give one of them")
     # Checked before the solve, which a path that cannot be written would otherwise waste.
-    trace = None if args.no_trace else output_file(args.out, "the trace")
+    traced = trace_options(args, not args.no_trace)
+    trace = None if args.no_trace else output_file(args.out, "the trace", suffix=".rrd")
     json_file = output_file(args.json, "the error rows") if getattr(args, "json", None) else None
+    if trace is not None and json_file is not None and json_file.resolve() == trace.resolve():
+        raise SceneError(f"--json {args.json} is the trace's file too (--out): give them two names")
     t0 = time.perf_counter()
     synth = generate_scene(seed=args.seed, config=SynthConfig(tools=TOOLS, clutter="high"), device=device)
     scene = synth.scene
@@ -407,7 +453,8 @@ def run_demo(args: argparse.Namespace) -> int:
     models = {o.name: tool_model(o.name) for o in scene.objects}
     if args.heatmaps == "learned":
         scene = fill_heatmaps(scene, models, "the demo scene", "learned", args.seg_weights, device)
-    result = _solve_and_report(scene, models, config, device, trace, args.profile)
+    traced["trace_name"] = f"demo, seed {args.seed}"
+    result = _solve_and_report(scene, models, config, device, trace, args.profile, **traced)
     if trace is not None:
         print(f"wrote {trace}; open it with: rerun {trace}")
     if json_file is not None:

@@ -14,7 +14,7 @@ import pytest
 from wbp.apps.cli import main
 from wbp.io import load_scene_models, read_estimate, read_scene, write_scene
 from wbp.solver import STAGES
-from wbp.types import Config, JointType, WbpError
+from wbp.types import Config, ConfigError, JointType, WbpError
 
 
 @pytest.fixture(scope="module")
@@ -383,13 +383,32 @@ def test_outputs_that_cannot_be_written_are_one_line(scene_dir, tmp_path, capsys
         (["demo", "--no-trace", "--json", str(afile / "x.json")], str(afile)),
         (["demo", "--out", str(tmp_path)], f"{tmp_path}: is a folder, not a file to write the trace to"),
         (["demo", "--out", str(tmp_path / "t.rrd"), "--no-trace"], "--no-trace writes none"),
+        # A trace without .rrd, which the viewer will not open; a --json that would replace the trace.
+        (["demo", "--out", str(tmp_path / "mytrace")], "the trace is written as a .rrd file"),
+        (
+            ["demo", "--out", str(tmp_path / "t.rrd"), "--json", str(tmp_path / "t.rrd")],
+            "give them two names",
+        ),
+        (
+            ["demo", "--no-trace", "--trace-every", "2"],
+            "--trace-every shapes a trace, and this run writes none",
+        ),
+        (["demo", "--trace-points", "0"], "trace_points must be an integer >= 1, got 0"),
+        (["localize", str(scene_dir), "--out", str(tmp_path / "o2"), "--trace-every", "3"], "writes none"),
+        (
+            ["localize", str(scene_dir), "--out", str(tmp_path / "o2"), "--trace", "--trace-every", "0"],
+            ">= 1",
+        ),
     ]
+    if Path("/proc").is_dir():  # no one may create a file there, root included
+        runs.append((["demo", "--out", "/proc/wbp_demo.rrd"], "/proc/wbp_demo.rrd"))
     for argv, message in runs:
         assert main([*argv, "--device", "cpu"]) == 2, argv
         captured = capsys.readouterr()
         err = captured.err.strip()
         assert len(err.splitlines()) == 1 and message in err, err
         assert "synthesised" not in captured.out, argv  # refused before the demo's scene is made
+    assert not (tmp_path / "mytrace").exists() and not (tmp_path / "o2").exists()
     out = tmp_path / "est"
     (out / "estimate.json").mkdir(parents=True)
     args = ["localize", str(scene_dir), "--out", str(out), "--device", "cpu", "--particles", "10"]
@@ -608,7 +627,10 @@ def test_localize_with_no_iterations_reports_no_iteration_time(scene_dir, tmp_pa
 
 
 def test_trace_without_rerun_is_one_line_before_the_solve(scene_dir, tmp_path, capsys, monkeypatch):
-    """--trace where the Rerun SDK does not import: a one-line error naming it, before any solver set-up."""
+    """--trace where the Rerun SDK does not import: a one-line error naming it, before any solver set-up; a
+    missing package the trace needs besides is named as itself, not as the Rerun SDK."""
+    import rerun
+
     import wbp.localize
 
     monkeypatch.setitem(sys.modules, "rerun", None)  # import rerun raises ImportError
@@ -618,6 +640,11 @@ def test_trace_without_rerun_is_one_line_before_the_solve(scene_dir, tmp_path, c
     assert main([*args, "--particles", "10", "--iterations", "1"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "a trace needs the Rerun SDK (pip install rerun-sdk)" in err, err
+    monkeypatch.setitem(sys.modules, "rerun", rerun)
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # the trace's colours: another package, named
+    assert main([*args, "--particles", "10", "--iterations", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "a trace needs matplotlib: import of matplotlib halted" in err, err
 
 
 def test_heat_scale_follows_depth_focal_length_and_mesh_size(scene_dir):
@@ -699,11 +726,14 @@ def test_localize_from_python_checks_its_arguments_before_the_set_up(scene_dir, 
         ({"models": {k: v for k, v in models.items() if k != first}}, SceneError, f"object {first!r}"),
         ({"device": "cuda:7"}, SceneError, "device 'cuda:7' is not available"),
         ({"trace": afile / "t.rrd"}, OSError, str(afile)),
+        ({"trace": tmp_path / "t.txt"}, ConfigError, "give a name ending in .rrd"),
+        ({"trace": tmp_path / "t.rrd", "trace_every": 0}, ConfigError, "trace_every must be an integer >= 1"),
+        ({"trace": tmp_path / "t.rrd", "trace_points": 2.5}, ConfigError, "trace_points must be an integer"),
     ]:
         args = {"scene": scene, "models": models, "config": tiny, "device": "cpu", **kwargs}
         with pytest.raises(error, match=re.escape(message)):
             localize(**args)
-    assert not built
+    assert not built and not (tmp_path / "t.txt").exists() and not (tmp_path / "t.rrd").exists()
     steps = []
     row = {s: 1.0 for s in (*STAGES, "total")}
     monkeypatch.setattr(solver_cls, "step_profiled", lambda self: steps.append(1) or row)

@@ -102,6 +102,8 @@ class FakeSolver:
         self.iteration = 0
         self.history: dict[int, FakeSnapshot] = {}
         self._snap = self._random_snapshot()
+        self._snap.log_w[:] = 0.0  # the initial draw: no weights yet (wbp.solver.Solver.snapshot)
+        self.initial = self._snap
         self.flips: dict[int, dict] = {}
         """Object flips by the iterations completed before them (every third iteration)."""
         self.flip_iteration: int | None = None
@@ -208,7 +210,8 @@ TEMPORAL += [f"metrics/{k}/{m}" for k in PARTS for m in ("max_log_weight", "ess"
 
 
 def test_layout_timeline_and_static(tmp_path, rng):
-    """Every documented entity exists; static ones are static, the others lie on 'iteration' at 0, 2, 4, 6."""
+    """Every documented entity exists; static ones are static, the others lie on 'iteration' at 0, 2, 4, 6,
+    the particles at -1 too (the initial draw)."""
     _, _, obs, path = _record(tmp_path, rng)
     chunks = _read(path)
     missing = sorted(set(STATIC + TEMPORAL) - set(chunks))
@@ -221,8 +224,9 @@ def test_layout_timeline_and_static(tmp_path, rng):
             f"{e} is not on the iteration timeline"
         )
         its = [it for c in chunks[e] for it in c.to_record_batch().column("iteration").to_pylist()]
-        assert sorted(its) == [0, 2, 4, 6], f"{e} recorded at {sorted(its)}"
-    assert obs.recorded == [0, 2, 4, 6]
+        want = [-1, 0, 2, 4, 6] if e.startswith("world/particles/") else [0, 2, 4, 6]
+        assert sorted(its) == want, f"{e} recorded at {sorted(its)}"
+    assert obs.recorded == [-1, 0, 2, 4, 6]
     assert len(rr.chunk.RrdReader(path).blueprints()) == 1, "the default blueprint is missing"
 
 
@@ -252,13 +256,17 @@ def test_logged_values_match_the_solver_state(tmp_path, rng):
         model = solver.models[solver.part_object[g]]
         pts = model.parts[model.part_index(part)].points
         centre = model.parts[model.part_index(part)].center
-        for it in (0, 2, 4, 6):
-            snap = solver.history[it]
+        for it in (-1, 0, 2, 4, 6):
+            snap = solver.initial if it == -1 else solver.history[it]
             got = np.asarray(points[it], dtype=np.float64)
             assert got.shape == (max_points, 3)
             want = np.einsum("nij,j->ni", snap.poses[g, sub, :3, :3], centre) + snap.poses[g, sub, :3, 3]
             np.testing.assert_allclose(got, want, rtol=0, atol=1e-6)
             lw = snap.log_w[g]
+            if it == -1:  # equal weights: all yellow; no estimate, weight, ESS or ADD before a reweight
+                np.testing.assert_array_equal(colors[it], _viridis_packed(np.ones(max_points), 0.0, 1.0))
+                assert all(it not in rows for rows in (translation, mat, max_lw, ess, add_m))
+                continue
             np.testing.assert_array_equal(colors[it], _viridis_packed(lw[sub], lw.min(), lw.max()))
             np.testing.assert_allclose(translation[it][0], snap.best[g, :3, 3], atol=1e-6)
             np.testing.assert_allclose(
@@ -283,34 +291,32 @@ def test_logged_values_match_the_solver_state(tmp_path, rng):
 
 
 def test_last_iteration_always_recorded(tmp_path, rng):
-    """With every=3 over 8 iterations the recorded set is {0, 3, 6, 7}; the context manager adds the last."""
+    """With every=3 over 8 iterations the recorded set is {-1 (the initial draw), 0, 3, 6, 7}; the context
+    manager adds the last."""
     _, _, obs, path = _record(tmp_path, rng, iterations=8, every=3, with_gt=False)
-    assert obs.recorded == [0, 3, 6, 7]
+    assert obs.recorded == [-1, 0, 3, 6, 7]
     rows = _rows(_read(path)["world/particles/clamp_1/bar"], "Points3D:positions")
-    assert sorted(rows) == [0, 3, 6, 7]
+    assert sorted(rows) == [-1, 0, 3, 6, 7]
 
     solver = FakeSolver(20, rng)
     with RerunObserver(tmp_path / "ctx.rrd", solver, every=4) as obs2:
         solver.run(6, callback=obs2)
-    assert obs2.recorded == [0, 4, 5]
+    assert obs2.recorded == [-1, 0, 4, 5]
     assert sorted(_rows(_read(tmp_path / "ctx.rrd")["metrics/iteration_ms"], "Scalars:scalars")) == [0, 4, 5]
     with pytest.raises(RuntimeError):
         obs2.log_iteration(solver, 9)
     # Without callbacks the last iteration is numbered as the callbacks number it (from 0), the initial
-    # draw -1.
-    for steps, want in ((3, [2]), (0, [-1])):
+    # draw -1: its particles alone (a solver that ran 0 iterations has no weight or ESS to show).
+    for steps, want, metrics in ((3, [2], [2]), (0, [-1], [])):
         solver = FakeSolver(20, rng)
         for _ in range(steps):
             solver.step()
         with RerunObserver(tmp_path / f"manual{steps}.rrd", solver) as obs3:
             pass
         assert obs3.recorded == want
-        assert (
-            sorted(
-                _rows(_read(tmp_path / f"manual{steps}.rrd")["metrics/clamp_1/bar/ess"], "Scalars:scalars")
-            )
-            == want
-        )
+        chunks = _read(tmp_path / f"manual{steps}.rrd")
+        assert sorted(_rows(chunks["world/particles/clamp_1/bar"], "Points3D:positions")) == want
+        assert sorted(_rows(chunks.get("metrics/clamp_1/bar/ess", []), "Scalars:scalars")) == metrics
     with pytest.raises(ValueError):
         RerunObserver(tmp_path / "bad.rrd", solver, every=0)
 
@@ -320,10 +326,10 @@ def test_file_size_of_a_large_run(tmp_path, rng):
     _, _, obs, path = _record(tmp_path, rng, n_particles=10_000, iterations=10, every=1, max_points=200)
     size = os.path.getsize(path)
     print(f"trace of 10 iterations, 3 parts x 10000 particles, max_points 200: {size} bytes")
-    assert obs.recorded == list(range(10))
+    assert obs.recorded == list(range(-1, 10))
     assert size < 5_000_000
     rows = _rows(_read(path)["world/particles/hammer_1/head"], "Points3D:positions")
-    assert sorted(rows) == list(range(10)) and all(len(p) == 200 for p in rows.values())
+    assert sorted(rows) == list(range(-1, 10)) and all(len(p) == 200 for p in rows.values())
 
 
 def test_select_particles_and_colors(rng):
@@ -433,3 +439,100 @@ def test_failed_start_closes_the_recording(tmp_path, rng, monkeypatch):
         RerunObserver(tmp_path / "fail.rrd", FakeSolver(10, rng), every=1)
     assert closed == [tmp_path / "fail.rrd"]
     assert (tmp_path / "fail.rrd").stat().st_size > 0
+
+
+def _blueprint(path) -> dict[str, dict[str, list]]:
+    """The default blueprint's components by entity path (no leading slash)."""
+    reader = rr.chunk.RrdReader(path)
+    (store,) = reader.blueprints()
+    out: dict[str, dict[str, list]] = defaultdict(dict)
+    for c in reader.store(store=store).stream():
+        rb = c.to_record_batch()
+        for name in rb.schema.names:
+            if ":" in name:
+                out[c.entity_path.lstrip("/")][name] = rb.column(name).to_pylist()
+    return out
+
+
+def _packed(rgba) -> int:
+    r, g, b, a = (int(v) for v in rgba)
+    return (r << 24) | (g << 16) | (b << 8) | a
+
+
+def test_one_colour_per_part_and_none_grey(tmp_path, rng):
+    """A part's mesh and heatmap share its colour, each part its own (meshes took the object's colour,
+    heatmaps the part's: one tool's mesh matched another's heatmap); part_colors stays distinct and away
+    from the ground truth's grey past 20 parts (tab20 repeats)."""
+    solver, _, _, path = _record(tmp_path, rng, iterations=1)
+    chunks = _read(path)
+    mesh, heat = [], []
+    for key in PARTS:
+        (m,) = [
+            c.to_record_batch().column("Mesh3D:albedo_factor").to_pylist()[0][0]
+            for c in chunks[f"world/objects/{key}/mesh"]
+        ]
+        (h,) = [
+            c.to_record_batch().column("Image:buffer").to_pylist()[0][0]
+            for c in chunks[f"world/camera/heatmaps/{key}"]
+        ]
+        mesh.append(m)
+        heat.append(_packed(list(np.asarray(h, dtype=np.uint8)[:3]) + [255]))
+    assert mesh == heat, (mesh, heat)
+    assert len(set(mesh)) == len(PARTS)
+    from wbp.viz import part_colors
+
+    c = part_colors(60).astype(np.float64) / 255.0
+    assert len({tuple(x) for x in part_colors(60)}) == 60
+    saturation = (c[:, :3].max(axis=1) - c[:, :3].min(axis=1)) / c[:, :3].max(axis=1)
+    assert saturation.min() > 0.15  # no grey (tab20's palest, light blue, 0.25; its greys 0)
+    gap = np.linalg.norm(c[:40, None, :3] - c[None, :40, :3], axis=2) + 10 * np.eye(40)
+    assert gap.min() > 0.05  # tab20's own closest pair: 0.098
+    np.testing.assert_array_equal(part_colors(5), part_colors(60)[:5])
+
+
+def test_blueprint_opens_on_iteration_and_shows_the_flips(tmp_path, rng):
+    """The default blueprint puts the time panel on the iteration timeline and has a view of the object
+    flips' metrics where the solver runs flips, none where it does not; the recording is named."""
+    solver = FakeSolver(20, rng)
+    with RerunObserver(tmp_path / "flips.rrd", solver, name="scene 7") as obs:
+        solver.run(4, callback=obs)
+    bp = _blueprint(tmp_path / "flips.rrd")
+    assert bp["time_panel"]["TimePanelBlueprint:timeline"] == [["iteration"]]
+    views = {e: v for e, v in bp.items() if "ViewBlueprint:display_name" in v}
+    (flip_view,) = [e for e, v in views.items() if v["ViewBlueprint:display_name"] == [["object flips"]]]
+    want = [f"metrics/{o}/flip_{m}" for o in solver.object_names for m in ("gain", "taken", "settled")]
+    assert bp[f"{flip_view}/ViewContents"]["ViewContents:query"] == [want]
+    names = [
+        c.to_record_batch().column("RecordingInfo:name").to_pylist()
+        for c in _read(tmp_path / "flips.rrd")["__properties"]
+        if "RecordingInfo:name" in c.to_record_batch().schema.names
+    ]
+    assert names == [[["scene 7"]]] or names == [["scene 7"]], names
+
+    solver = FakeSolver(20, rng)
+    solver.config = dataclasses.replace(solver.config, use_messages=False)
+    with RerunObserver(tmp_path / "noflips.rrd", solver) as obs:
+        solver.run(1, callback=obs)
+    bp = _blueprint(tmp_path / "noflips.rrd")
+    shown = [v["ViewBlueprint:display_name"] for v in bp.values() if "ViewBlueprint:display_name" in v]
+    assert [["object flips"]] not in shown and [["ESS"]] in shown
+
+
+def test_trace_paths_refused_before_recording(tmp_path, rng):
+    """A trace path without .rrd (the viewer will not open it), a folder, or a file that cannot be made is
+    refused with the path named before anything is logged; bad trace options are ConfigErrors."""
+    from wbp.types import ConfigError
+
+    solver = FakeSolver(10, rng)
+    with pytest.raises(ConfigError, match="give a name ending in .rrd"):
+        RerunObserver(tmp_path / "mytrace", solver)
+    assert not (tmp_path / "mytrace").exists()
+    with pytest.raises(IsADirectoryError):
+        RerunObserver(tmp_path, solver)
+    for every, points in ((0, 10), (2, 0), (1.5, 10), (True, 10)):
+        with pytest.raises(ConfigError):
+            RerunObserver(tmp_path / "t.rrd", solver, every=every, max_points=points)
+    if os.path.isdir("/proc"):  # no one may create a file there, root included
+        with pytest.raises(OSError) as e:
+            RerunObserver("/proc/wbp_trace.rrd", solver)
+        assert e.value.filename == "/proc/wbp_trace.rrd" or "/proc/wbp_trace.rrd" in str(e.value)

@@ -17,7 +17,7 @@ import warp as wp
 
 from . import metrics
 from .checks import joint_notes, scene_notes
-from .io import output_file, validate_scene
+from .io import check_trace_options, output_file, validate_scene
 from .model import ObjectModel
 from .solver import STAGES, Estimate, Solver, available_device
 from .types import Config, Scene, SceneWarning, WbpError
@@ -88,7 +88,7 @@ class LocalizeResult:
     trace_render_seconds: float | None = None
     """The part of ``trace_seconds`` spent rendering the estimate's mask."""
     trace_iterations: int = 0
-    """Iterations recorded in the trace."""
+    """Iterations recorded in the trace (the initial draw, recorded besides, not counted)."""
     notes: list[str] = dataclasses.field(default_factory=list)
     """``wbp.checks``' notes on the scene (before the solve) and on the estimates (after it)."""
 
@@ -106,6 +106,7 @@ def localize(
     trace: str | Path | None = None,
     trace_every: int | None = None,
     trace_points: int = 300,
+    trace_name: str | None = None,
     progress: bool = False,
     profile: bool = False,
     warn: bool = True,
@@ -117,11 +118,12 @@ def localize(
         models: Object model by object name (``wbp.io.load_scene_models``), one for every object.
         config: Solver settings (None: the defaults).
         device: Warp device.
-        trace: Write a Rerun recording to this path (imports ``wbp.viz`` and rerun only then; the path is
-            checked before the solver is set up).
-        trace_every: Record every k-th iteration (and the last); None: about 50 of the run
-            (``n_iterations // 50``, at least every one).
+        trace: Write a Rerun recording to this ``.rrd`` path (imports ``wbp.viz`` and rerun only then; the
+            path and the trace options are checked before the solver is set up).
+        trace_every: Record every k-th iteration (and the initial draw and the last); None: every
+            ``n_iterations // 50`` (at least every one): 50 to 99 of them.
         trace_points: Cap on particles drawn per part and iteration.
+        trace_name: The recording's name in the viewer; None: the trace file's name.
         progress: Show a progress bar.
         profile: After the timed run, time ``min(20, iterations)`` extra iterations stage by stage (at least
             one object-flip period when the solver runs flips), the flips apart (``object_flip``, per call).
@@ -134,7 +136,8 @@ def localize(
     Raises:
         SceneError: The scene's frame is malformed (``Frame.check``), an object has no model or a heatmap
             names a part its model lacks (``wbp.io.validate_scene``), or ``device`` is not available.
-        OSError: ``trace`` is a folder, or its folder cannot be made (``wbp.io.output_file``).
+        ConfigError: ``trace`` does not end in .rrd, or ``trace_every`` / ``trace_points`` is no integer >= 1.
+        OSError: ``trace`` is a folder or cannot be written (``wbp.io.output_file``).
         WbpError: The Rerun SDK does not import (with ``trace``).
     """
     config = Config() if config is None else config
@@ -145,19 +148,24 @@ def localize(
     _warn(notes, warn)
     names = [o.name for o in scene.objects]
     if trace is not None:  # before the set-up, which a broken install or a bad path would otherwise waste
-        trace = output_file(trace, "the trace")
+        trace = output_file(trace, "the trace", suffix=".rrd")
+        every = max(1, config.n_iterations // 50) if trace_every is None else trace_every
+        check_trace_options(every, trace_points)
         try:
             from .viz import RerunObserver  # rerun stays off the solver's import path
         except ImportError as e:
-            raise WbpError(f"a trace needs the Rerun SDK (pip install rerun-sdk): {e}") from e
+            missing = (e.name or "rerun").split(".")[0]
+            needs = "the Rerun SDK (pip install rerun-sdk)" if missing == "rerun" else missing
+            raise WbpError(f"a trace needs {needs}: {e}") from e
     t0 = time.perf_counter()
     solver = Solver([models[n] for n in names], scene.frame, config, device, object_names=names)
     wp.synchronize_device(solver.device)
     init_s = time.perf_counter() - t0
     observer = None
     if trace is not None:
-        every = max(1, config.n_iterations // 50) if trace_every is None else trace_every
-        observer = RerunObserver(trace, solver, every=every, max_points=trace_points, gt=scene.gt)
+        observer = RerunObserver(
+            trace, solver, every=every, max_points=trace_points, gt=scene.gt, name=trace_name
+        )
     try:
         t0 = time.perf_counter()
         estimates = solver.run(config.n_iterations, callback=observer, progress=progress)
@@ -192,7 +200,7 @@ def localize(
         ),
         trace_seconds=None if observer is None else observer.seconds,
         trace_render_seconds=None if observer is None else observer.render_seconds,
-        trace_iterations=0 if observer is None else len(observer.recorded),
+        trace_iterations=0 if observer is None else sum(i >= 0 for i in observer.recorded),
         notes=notes,
     )
 

@@ -23,7 +23,8 @@ URDF link names, escaped with ``rr.escape_entity_path_part``)::
     world/particles/<object>/<part>         per iteration: Points3D, an even subsample (<= max_points) of
                                             the resampled particles (a draw from the belief), each at its
                                             pose of the part's centre, coloured by its ancestor's log
-                                            weight min-max normalised over all the part's (viridis)
+                                            weight min-max normalised over all the part's (viridis); at
+                                            iteration -1 the initial draw (all weights equal: yellow)
     world/heat_axes/<object>/<part>         static, where the solver found one: LineStrips3D, the observed
                                             long axis the axis proposals use (heat centroid +- part radius)
     world/gt/<object>/<part>                static, only with gt: Transform3D of the ground truth
@@ -39,12 +40,17 @@ URDF link names, escaped with ``rr.escape_entity_path_part``)::
 
 Per-iteration data lies on the sequence timeline ``iteration``; at an iteration the object flips followed,
 the particles, transforms and ADD are those after the flips, the max log weight and ESS those of the
-iteration's reweight, before them. The recording carries a default blueprint: a 3D view of ``world``, a 2D
-camera view (rgb, heatmaps, estimate mask), a 2D depth view and time-series views of the metrics.
+iteration's reweight, before them. An observer made before the first iteration records the initial draw's
+particles at iteration -1 (nothing else: no estimate or weight exists before the first reweight). Each part
+has one colour (``part_colors``): its mesh, heatmap, mask class and heat axis; the ground truth is grey.
+The recording carries a default blueprint on the ``iteration`` timeline: a 3D view of ``world``, a 2D camera
+view (rgb, heatmaps, estimate mask), a 2D depth view and time-series views of the metrics (the object flips'
+among them when the solver runs flips).
 """
 
 from __future__ import annotations
 
+import colorsys
 import math
 import time
 import uuid
@@ -58,16 +64,15 @@ import rerun.blueprint as rrb
 from matplotlib import colormaps
 
 from .geometry import pixel_intrinsics
-from .io import output_file
+from .io import check_trace_options, output_file
 from .metrics import add
 from .render import Renderer
 
 TIMELINE = "iteration"
 """Name of the sequence timeline of the per-iteration data."""
 
-_OBJECT_PALETTE = "tab10"
-_PART_PALETTE = "tab20"
 _WEIGHT_COLORMAP = "viridis"
+_FLIP_METRICS = ("gain", "taken", "settled")
 _GT_COLOR = (160, 160, 160, 255)
 _POINT_RADIUS_UI = 2.0
 
@@ -77,11 +82,16 @@ def _host(a: Any) -> np.ndarray:
     return a.numpy() if hasattr(a, "numpy") else np.asarray(a)
 
 
-def _palette(name: str, n: int) -> np.ndarray:
-    """``n`` RGBA uint8 colours cycling through a qualitative matplotlib palette, shape (n, 4)."""
-    cmap = colormaps[name]
-    k = getattr(cmap, "N", 10)
-    return (np.asarray([cmap(i % k) for i in range(n)]) * 255.0).round().astype(np.uint8).reshape(n, 4)
+def part_colors(n: int) -> np.ndarray:
+    """One RGBA uint8 colour per part, shape (n, 4), no two alike and none grey (the ground truth's): the 18
+    colours of matplotlib's tab20 without its greys, then hues a golden angle apart at two brightnesses."""
+    tab20 = colormaps["tab20"]
+    first = [tab20(i) for i in range(20) if i not in (14, 15)]  # 14, 15: tab20's greys
+    more = [
+        (*colorsys.hsv_to_rgb((0.11 + 0.618034 * k) % 1.0, 0.75, 0.95 if k % 2 else 0.7), 1.0)
+        for k in range(max(0, n - len(first)))
+    ]
+    return (np.asarray((first + more)[:n]) * 255.0).round().astype(np.uint8).reshape(n, 4)
 
 
 def weight_colors(log_w: np.ndarray, over: np.ndarray | None = None) -> np.ndarray:
@@ -153,6 +163,7 @@ class RerunObserver:
         max_points: int = 500,
         gt: dict[str, dict[str, np.ndarray]] | None = None,
         application_id: str = "wbp",
+        name: str | None = None,
     ) -> None:
         """Open the recording and log the static data.
 
@@ -163,11 +174,13 @@ class RerunObserver:
             max_points: At most this many particles per part are logged per iteration (an even subsample).
             gt: Ground-truth camera-from-part poses (4x4) by object and part name; enables the ADD metrics.
             application_id: Rerun application id (the viewer groups recordings and blueprints by it).
+            name: Recording name the viewer lists it by (e.g. the scene's); None: the file's name.
+
+        Raises:
+            ConfigError: ``every`` or ``max_points`` is not an integer >= 1, or ``path`` does not end in .rrd.
+            OSError: ``path`` cannot be written (``wbp.io.output_file``).
         """
-        if every < 1:
-            raise ValueError(f"every must be >= 1, got {every}")
-        if max_points < 1:
-            raise ValueError(f"max_points must be >= 1, got {max_points}")
+        check_trace_options(every, max_points)
         self.path = Path(path)
         self.every = int(every)
         self.max_points = int(max_points)
@@ -194,8 +207,7 @@ class RerunObserver:
             f"{esc(solver.object_names[o])}/{esc(solver.part_names[g])}"
             for g, o in enumerate(self._object_of)
         ]
-        self._object_colors = _palette(_OBJECT_PALETTE, max(1, len(solver.models)))
-        self._part_colors = _palette(_PART_PALETTE, max(1, len(self._keys)))
+        self._part_colors = part_colors(len(self._keys))
         self._centre = [
             np.asarray(solver.models[o].parts[k].center, dtype=np.float64)
             for o, k in zip(self._object_of, self._local, strict=True)
@@ -203,11 +215,17 @@ class RerunObserver:
         # The solver's BVHs where it has them (no second upload of every mesh).
         self._renderer = Renderer(getattr(solver, "warp_meshes", None) or solver.part_meshes, solver.device)
 
-        output_file(self.path, "the trace")  # rerun's own error would not name a folder in the way
+        output_file(self.path, "the trace", suffix=".rrd")  # rerun's own error would not name the path
         self.rec = rr.RecordingStream(application_id, recording_id=uuid.uuid4())
-        self.rec.save(self.path, default_blueprint=self.blueprint())
         try:
+            self.rec.save(self.path, default_blueprint=self.blueprint())
+        except RuntimeError as e:  # rerun's, for a file it cannot create
+            raise OSError(f"cannot write the trace ({e})", str(self.path)) from e
+        try:
+            self.rec.send_recording_name(self.path.name if name is None else str(name))
             self.log_static()
+            if int(getattr(solver, "iteration", -1)) == 0:
+                self.log_iteration(solver, -1)
         except BaseException:
             self.close()  # the .rrd holds what was logged, complete, rather than a recording left open
             raise
@@ -246,6 +264,11 @@ class RerunObserver:
                     contents=[f"{self.entity('metrics', g)}/add_m" for g in parts],
                 )
             )
+        cfg = self.solver.config
+        if cfg.use_messages and cfg.object_flip_every > 0:  # the solver runs object flips (wbp.solver)
+            esc = rr.escape_entity_path_part
+            flips = [f"metrics/{esc(o)}/flip_{m}" for o in self.solver.object_names for m in _FLIP_METRICS]
+            series.append(rrb.TimeSeriesView(name="object flips", origin="metrics", contents=flips))
         series.append(
             rrb.TimeSeriesView(name="iteration [ms]", origin="metrics", contents=["metrics/iteration_ms"])
         )
@@ -264,6 +287,7 @@ class RerunObserver:
             rrb.Horizontal(
                 scene, rrb.Vertical(camera, depth), rrb.Vertical(*series), column_shares=[3, 2, 2]
             ),
+            rrb.TimePanel(timeline=TIMELINE),
             collapse_panels=False,
         )
 
@@ -316,7 +340,7 @@ class RerunObserver:
             mesh = solver.part_meshes[g]
             rec.log(
                 self.entity("objects", g) + "/mesh",
-                self._mesh3d(mesh, tuple(int(c) for c in self._object_colors[o])),
+                self._mesh3d(mesh, tuple(int(c) for c in self._part_colors[g])),
                 static=True,
             )
             gt_pose = self._gt_pose(g)
@@ -382,9 +406,8 @@ class RerunObserver:
             self.rec.set_time(TIMELINE, sequence=int(iteration))
             esc = rr.escape_entity_path_part
             for o, name in enumerate(solver.object_names):
-                self.rec.log(f"metrics/{esc(name)}/flip_gain", rr.Scalars(float(flip["gain"][o])))
-                self.rec.log(f"metrics/{esc(name)}/flip_taken", rr.Scalars(float(flip["taken"][o])))
-                self.rec.log(f"metrics/{esc(name)}/flip_settled", rr.Scalars(float(flip["settled"][o])))
+                for m in _FLIP_METRICS:
+                    self.rec.log(f"metrics/{esc(name)}/flip_{m}", rr.Scalars(float(flip[m][o])))
             self.seconds += time.perf_counter() - t0
 
     def finish(self, solver: Any) -> None:
@@ -404,7 +427,8 @@ class RerunObserver:
         """Record the solver's current state on the ``iteration`` timeline at ``iteration``.
 
         Logs each part's particles, its estimate's transform and metrics, the rendered estimate mask and the
-        iteration time.
+        iteration time; before the solver's first iteration, the particles alone (the initial draw: no
+        estimate or weight exists before a reweight).
         """
         if self._closed:
             raise RuntimeError(f"RerunObserver for {self.path} is closed")
@@ -416,6 +440,7 @@ class RerunObserver:
         poses = np.asarray(snap.poses)  # of the particles idx
         log_w = np.asarray(snap.log_w)
         best = np.asarray(snap.best, dtype=np.float64)
+        initial = int(snap.iteration) == 0
         for g in range(len(self._keys)):
             centre = self._centre[g]
             rec.log(
@@ -426,6 +451,8 @@ class RerunObserver:
                     radii=rr.components.Radius.ui_points(_POINT_RADIUS_UI),
                 ),
             )
+            if initial:
+                continue
             rec.log(self.entity("objects", g), self._transform(best[g]))
             metrics = self.entity("metrics", g)
             rec.log(f"{metrics}/max_log_weight", rr.Scalars(float(snap.best_log_w[g])))
@@ -437,6 +464,10 @@ class RerunObserver:
                     f"{metrics}/add_m", rr.Scalars(add(model.parts[self._local[g]].points, gt_pose, best[g]))
                 )
 
+        if initial:
+            self.recorded.append(int(iteration))
+            self.seconds += time.perf_counter() - t0
+            return
         frame = solver.frame
         t1 = time.perf_counter()
         result = self._renderer.render(best, np.asarray(frame.K, dtype=np.float64), frame.width, frame.height)

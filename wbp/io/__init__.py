@@ -9,7 +9,7 @@ and a ``Scene``. A round trip is loss-free up to the storage quantisation, which
 ``quantize_heatmap`` reproduce in memory.
 """
 
-from .results import output_file, read_estimate, write_estimate
+from .results import check_trace_options, output_file, read_estimate, write_estimate
 from .scene import (
     load_scene_models,
     quantize_depth,
@@ -21,6 +21,7 @@ from .scene import (
 from .urdf import load_object
 
 __all__ = [
+    "check_trace_options",
     "load_object",
     "load_scene_models",
     "output_file",

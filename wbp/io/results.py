@@ -1,4 +1,5 @@
-"""Estimates out and back: ``OUT/estimate.json`` of ``wbp localize`` (README, "Scene folders")."""
+"""Estimates out and back: ``OUT/estimate.json`` of ``wbp localize`` (README, "Scene folders"); output paths
+checked before the work whose result they hold."""
 
 from __future__ import annotations
 
@@ -8,22 +9,50 @@ from pathlib import Path
 
 import numpy as np
 
-from ..types import SceneError
+from ..types import ConfigError, SceneError
 
 
-def output_file(path: str | os.PathLike, what: str) -> Path:
-    """``path`` as a file to write ``what`` to, its folder created: checked before the work whose result it
-    holds, which a path that cannot be written would otherwise waste.
+def output_file(path: str | os.PathLike, what: str, suffix: str | None = None) -> Path:
+    """``path`` as a file to write ``what`` to, its folder created and the file opened for writing once (a
+    file it creates is removed again): checked before the work whose result it holds, which a path that
+    cannot be written would otherwise waste.
+
+    Args:
+        path: The file.
+        what: What it will hold, for the errors ("the trace").
+        suffix: The extension it must have (".rrd": the Rerun viewer opens a trace by its extension).
 
     Raises:
-        OSError: ``path`` is a folder, or its folder cannot be made; the error holds the path (``wbp`` prints
-            it as one line).
+        ConfigError: ``path`` is empty or lacks ``suffix``.
+        OSError: ``path`` is a folder, its folder cannot be made, or it cannot be written; the error holds
+            the path (``wbp`` prints it as one line).
     """
+    if not str(path):
+        raise ConfigError(f"no file given to write {what} to")
     p = Path(path)
     if p.is_dir():
         raise IsADirectoryError(21, f"is a folder, not a file to write {what} to", str(p))
+    if suffix is not None and p.suffix.lower() != suffix:
+        raise ConfigError(f"{p}: {what} is written as a {suffix} file; give a name ending in {suffix}")
     p.parent.mkdir(parents=True, exist_ok=True)
+    existed = p.exists()
+    with open(p, "ab"):  # appends nothing: an existing file stays as it is until written
+        pass
+    if not existed:
+        p.unlink()
     return p
+
+
+def check_trace_options(every, max_points) -> None:
+    """Check a trace's ``every`` (record every k-th iteration) and ``max_points`` (particles per part and
+    iteration): integers >= 1.
+
+    Raises:
+        ConfigError: Either is not.
+    """
+    for name, value in (("trace_every", every), ("trace_points", max_points)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+            raise ConfigError(f"{name} must be an integer >= 1, got {value!r}")
 
 
 def write_estimate(path: str | os.PathLike, estimates: dict) -> None:
