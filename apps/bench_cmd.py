@@ -34,7 +34,10 @@ def add_bench_parser(subparsers: argparse._SubParsersAction) -> argparse.Argumen
         help="time an NBP iteration per stage against the particle count (JSON rows and a plot)",
         description="Time set-up, compile, graph capture and the steady-state iteration (per stage) of the "
         "solver on synthetic scenes (the clamp alone; all eight tools in clutter), plus an Open3D peer of "
-        "the unary for the clamp; writes JSON rows and a log-log plot and prints a table.",
+        "the unary for the clamp; writes JSON rows and a log-log plot and prints a table. The rows replace "
+        "the earlier rows of the results file measured on this device (and CPU or GPU model) with the same "
+        "settings (width, height, method, --message-particles, seed), or with --merge only those of the same "
+        "object, N and stage; rows of other devices or settings are kept.",
     )
     p.add_argument("--device", default=None, help="Warp device (default: cuda:0 if present, else cpu)")
     p.add_argument(
@@ -45,26 +48,44 @@ def add_bench_parser(subparsers: argparse._SubParsersAction) -> argparse.Argumen
     )
     p.add_argument("--objects", default=None, help="comma-separated: clamp, scene8 (default: both)")
     p.add_argument("--iterations", type=int, default=None, help="timed iterations (default: 50)")
-    p.add_argument("--warmup", type=int, default=None, help="untimed steps first (default: 5 cpu, 20 cuda)")
     p.add_argument(
-        "--out", default=None, help="results JSON (default: benchmarks/results/iteration.json; plot .png)"
+        "--warmup", type=int, default=None, help="untimed steps first, >= 1 (default: 5 cpu, 20 cuda)"
+    )
+    p.add_argument(
+        "--out",
+        default=None,
+        help="results .json file (default: benchmarks/results/iteration.json); the .png plot goes beside it",
     )
     p.add_argument(
         "--peer",
         action=argparse.BooleanOptionalAction,
         default=None,
-        help="time the Open3D RaycastingScene peer of the unary (default: when open3d imports)",
-    )
-    p.add_argument("--peer-budget", type=float, default=None, help="peer seconds per N before stopping (60)")
-    p.add_argument("--budget", type=float, default=None, help="skip an N whose timing would take longer [s]")
-    p.add_argument("--message-particles", type=int, default=None, help="M = min(N, this) (default: 1000)")
-    p.add_argument("--width", type=int, default=None, help="image width [px] (default: 640)")
-    p.add_argument("--height", type=int, default=None, help="image height [px] (default: 480)")
-    p.add_argument(
-        "--merge", action="store_true", help="replace only earlier rows of the same device, object, N"
+        help="time the Open3D RaycastingScene peer of the unary, clamp only (default: when open3d imports)",
     )
     p.add_argument(
-        "--warm-cache", action="store_true", help="use the kernel cache (compile_s is a load time)"
+        "--peer-budget", type=float, default=None, help="peer seconds per N before stopping, >= 0 (60)"
+    )
+    p.add_argument(
+        "--budget",
+        type=float,
+        default=None,
+        help="skip an N whose timing would take longer [s] (0: no limit)",
+    )
+    p.add_argument(
+        "--message-particles", type=int, default=None, help="M = min(N, this); 0: M = N (default: 1000)"
+    )
+    p.add_argument("--width", type=int, default=None, help="image width [px], >= 8 (default: 640)")
+    p.add_argument("--height", type=int, default=None, help="image height [px], >= 8 (default: 480)")
+    p.add_argument(
+        "--merge",
+        action="store_true",
+        help="replace only earlier rows of the same device, settings, object, N and stage; an N skipped over "
+        "--budget keeps its earlier measured rows",
+    )
+    p.add_argument(
+        "--warm-cache",
+        action="store_true",
+        help="use the kernel cache (compile_s is a load time; default: a private one, deleted after the run)",
     )
     p.set_defaults(func=run_bench)
     return p
@@ -119,7 +140,8 @@ def run_bench(args: argparse.Namespace) -> int:
         The benchmark's exit code.
 
     Raises:
-        WbpError: An argument is out of range or the benchmark is missing.
+        WbpError: An argument is out of range, the device is not available, --out cannot take the rows (the
+            benchmark's ``check_args`` and ``check_out``, before any timing) or the benchmark is missing.
     """
     if args.iterations is not None and args.iterations < 1:
         raise WbpError(f"--iterations must be >= 1, got {args.iterations}")

@@ -22,10 +22,13 @@ up among distractors, clutter "high"), both 640x480 from ``wbp.synth`` (heatmaps
 Messages use M = min(N, --message-particles) sender particles (``Config.message_particles``): full N x N
 messages at 100k would be 1e10 pairs per message.
 
-Rows go to benchmarks/results/iteration.json (other devices' rows kept, this device's replaced; with
---merge only those of the same device, object and N): {"device" ("cpu" or the CUDA device name), "object",
-"n_parts", "n_particles", "message_particles", "stage" (augment | unary | messages | resample | total |
-unary_peer), "median_ms", "p10_ms", "p90_ms", "iterations", "graph", ...}. Stage rows: ``step_profiled``
+Rows go to benchmarks/results/iteration.json (or --out, a .json file): other devices' rows and rows of other
+settings (width, height, method, --message-particles, seed: plot_iteration.py ``SETTINGS``) are kept, this
+device's rows of these settings replaced; with --merge only those of the same object, N and stage, and an N
+skipped over --budget keeps an earlier measured row. Row fields: {"device" ("cpu" or the CUDA device name),
+"object", "n_parts", "n_particles", "message_particles" (M), "message_cap" (--message-particles), "seed",
+"stage" (augment | unary | messages | resample | total | unary_peer), "median_ms", "p10_ms", "p90_ms",
+"iterations", "graph", ...}. Stage rows: ``step_profiled``
 medians; "total": the full step (graph replay on CUDA), with "stage_sum_ms", "profiled_total_ms" and
 "mean_ms" (the mean step, the object flips amortised in it: they follow one step in object_flip_every,
 which the median leaves out) and "object_flip_ms" (median of one call, eager, from the profiled steps). wbp
@@ -50,9 +53,11 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import gc
+import json
 import os
 import pathlib
 import platform
+import shutil
 import statistics
 import sys
 import tempfile
@@ -63,7 +68,7 @@ import warp as wp
 
 from wbp.benchutil import time_calls
 from wbp.geometry import pixel_intrinsics
-from wbp.types import Config
+from wbp.types import Config, ConfigError, WbpError
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results" / "iteration.json"
@@ -601,7 +606,7 @@ def bench_wbp(
     }
     predicted = statistics.median(warm_ms) * 1e-3 * 2 * iterations
     if budget_s and predicted > budget_s:
-        shared["skipped"] = f"over budget (predicted {predicted:.0f} s > {budget_s:.0f} s)"
+        shared["skipped"] = f"over budget (predicted {predicted:.3g} s > {budget_s:.3g} s)"
         return shared, {}, None
     # Alternate full and profiled steps so both sample the same iterations: steps get cheaper as the
     # particles converge (clamp, N = 1000, CPU: unary 400 ms at iteration 8, 265 ms from iteration 40).
@@ -701,8 +706,8 @@ def build_parser() -> argparse.ArgumentParser:
     add("--particles", default="", help="comma-separated N for every object (default: see the docstring)")
     add("--objects", default=",".join(OBJECTS), help="comma-separated: clamp, scene8")
     add("--iterations", type=int, default=50, help="timed steps, and as many profiled steps (default 50)")
-    add("--warmup", type=int, default=0, help="steps before timing (default: 5 on cpu, 20 on cuda)")
-    add("--message-particles", type=int, default=1000, help="M = min(N, this) (default 1000)")
+    add("--warmup", type=int, default=None, help="steps before timing, >= 1 (default: 5 on cpu, 20 on cuda)")
+    add("--message-particles", type=int, default=1000, help="M = min(N, this); 0: M = N (default 1000)")
     add("--method", default="MP+RGB-D", help="solver variant, one of wbp.localize.METHODS")
     add("--width", type=int, default=640, help="image width [px] (default 640)")
     add("--height", type=int, default=480, help="image height [px] (default 480)")
@@ -710,47 +715,137 @@ def build_parser() -> argparse.ArgumentParser:
     add("--peer", action=argparse.BooleanOptionalAction, default=None, help="Open3D peer unary (clamp)")
     add("--peer-budget", type=float, default=60.0, help="peer seconds for one N before stopping (60)")
     add("--peer-repeats", type=int, default=3, help="peer timings per N (fewer when slow; default 3)")
-    add("--budget", type=float, default=0.0, help="skip an N whose wbp timing would take longer [s]")
-    add("--out", default=str(RESULTS), help="results JSON; the plot goes next to it as .png")
-    add("--merge", action="store_true", help="replace only earlier rows of the same device, object and N")
+    add("--budget", type=float, default=0.0, help="skip an N whose wbp timing would take longer [s]; 0: none")
+    add("--out", default=str(RESULTS), help="results .json file; the plot goes next to it as .png")
+    add(
+        "--merge",
+        action="store_true",
+        help="replace only earlier rows of the same object, N and stage (default: every earlier row of this "
+        "device and these settings: width, height, method, --message-particles, seed)",
+    )
     add("--no-plot", action="store_true", help="do not write the PNG")
     add("--warm-cache", action="store_true", help="use the shared kernel cache (compile_s ~ a load time)")
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Run the benchmark, write the JSON rows and the plot, print a table; returns the exit status."""
-    args = build_parser().parse_args(argv)
+def comma_list(flag: str, text: str, cast=str) -> list:
+    """The items of a comma-separated flag value.
+
+    Raises:
+        ConfigError: An item does not convert, or is given twice.
+    """
     try:
+        items = [cast(t.strip()) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise ConfigError(f"{flag} must be comma-separated integers, got {text!r}") from None
+    twice = sorted({str(t) for t in items if items.count(t) > 1})
+    if twice:
+        raise ConfigError(f"{flag}: {', '.join(twice)} given twice")
+    return items
+
+
+def check_args(args: argparse.Namespace) -> tuple[list[str], list[int]]:
+    """Refuse out-of-range flags before anything is timed (the device is checked once Warp starts).
+
+    Returns:
+        The objects and the particle counts asked for ([]: the defaults).
+
+    Raises:
+        ConfigError: A flag is out of range, unknown or repeated; --peer without the clamp.
+    """
+    from wbp.localize import METHODS
+
+    objects = comma_list("--objects", args.objects)
+    unknown = [o for o in objects if o not in OBJECTS]
+    if unknown or not objects:
+        raise ConfigError(f"--objects: unknown {unknown}; choose from {', '.join(OBJECTS)}")
+    counts = comma_list("--particles", args.particles, int)
+    if counts and min(counts) < 1:
+        raise ConfigError(f"--particles must be >= 1, got {args.particles!r}")
+    for flag, value, low in (
+        ("--iterations", args.iterations, 1),
+        ("--warmup", 1 if args.warmup is None else args.warmup, 1),
+        ("--message-particles", args.message_particles, 0),
+        ("--width", args.width, 8),  # wbp.synth's smallest image
+        ("--height", args.height, 8),
+        ("--seed", args.seed, 0),
+        ("--peer-repeats", args.peer_repeats, 1),
+        ("--budget", args.budget, 0),
+        ("--peer-budget", args.peer_budget, 0),
+    ):
+        if not value >= low:  # also refuses a NaN budget
+            raise ConfigError(f"{flag} must be >= {low}, got {value}")
+    if args.method not in METHODS:
+        raise ConfigError(f"--method: unknown {args.method!r}; choose from {', '.join(METHODS)}")
+    if args.peer and "clamp" not in objects:
+        raise ConfigError("--peer times the clamp's unary only: add clamp to --objects or leave --peer out")
+    return objects, counts
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the benchmark, write the JSON rows and the plot, print a table; returns the exit status.
+
+    Raises:
+        WbpError: A flag is out of range, the device is not available or --out cannot take the rows; all are
+            found before the timing.
+    """
+    args = build_parser().parse_args(argv)
+    objects, counts = check_args(args)
+    plot = _plot_module()
+    plot.check_out(args.out)
+    out = pathlib.Path(args.out)
+    try:
+        from warp._src import build as warp_build
         from warp._src import context as warp_context
     except ImportError:  # Warp before the warp._src layout
+        from warp import build as warp_build
         from warp import context as warp_context
 
     from wbp import quiet_warp
+    from wbp.solver import available_device
 
     quiet_warp()
-    cache = "warm"
-    if not args.warm_cache:
-        if getattr(warp_context, "runtime", None) is None:
-            # A private cache makes compile_s a real compile without clearing the cache other users share.
-            wp.config.kernel_cache_dir = tempfile.mkdtemp(prefix="wbp_bench_iteration_")
-            cache = "fresh"
-        else:
-            print("note: Warp is already initialised: its kernel cache is used (compile_s is a load time)")
-    wp.init()
+    cache, private, previous = "warm", None, wp.config.kernel_cache_dir
+    started = time.time()
+    try:
+        if not args.warm_cache:
+            if getattr(warp_context, "runtime", None) is None:
+                # A private cache makes compile_s a real compile without clearing the cache other users share.
+                private = tempfile.mkdtemp(prefix="wbp_bench_iteration_")
+                wp.config.kernel_cache_dir = private
+                cache = "fresh"
+            else:
+                print(
+                    "note: Warp is already initialised: its kernel cache is used (compile_s is a load time)"
+                )
+        wp.init()
+        device = wp.get_device(
+            available_device(args.device or ("cuda:0" if wp.is_cuda_available() else "cpu"))
+        )
+        return run(args, device, cache, objects, counts, out, plot)
+    except BaseException:  # an error or Ctrl-C in the timing: say where the finished rows are
+        partial = out.with_suffix(".partial.json")
+        if partial.is_file() and partial.stat().st_mtime >= started - 0.1:  # 0.1 s: coarse file clocks
+            print(f"note: the rows finished so far are in {partial}", file=sys.stderr)
+        raise
+    finally:
+        if private is not None:  # the modules this process loaded stay loaded; later ones use the usual cache
+            shutil.rmtree(private, ignore_errors=True)
+            wp.config.kernel_cache_dir = previous
+            if getattr(warp_context, "runtime", None) is not None:
+                warp_build.init_kernel_cache(previous)
+
+
+def run(args, device, cache: str, objects: list[str], counts: list[int], out: pathlib.Path, plot) -> int:
+    """The benchmark proper (``main`` after the checks and the kernel cache): time, write, plot, print."""
     from wbp.localize import method_config
 
-    device = wp.get_device(args.device or ("cuda:0" if wp.is_cuda_available() else "cpu"))
     dev_row, dev_name = device_label(device)
-    objects = [o for o in args.objects.split(",") if o]
-    unknown = [o for o in objects if o not in OBJECTS]
-    if unknown or not objects:
-        raise SystemExit(f"unknown objects {unknown}; choose from {', '.join(OBJECTS)}")
-    if args.particles:
-        plan = {o: [int(t) for t in args.particles.split(",") if t] for o in objects}
+    if counts:
+        plan = {o: counts for o in objects}
     else:
         plan = {o: CPU_PARTICLES[o] if device.is_cpu else CUDA_PARTICLES for o in objects}
-    warmup = args.warmup or (5 if device.is_cpu else 20)
+    warmup = args.warmup if args.warmup is not None else (5 if device.is_cpu else 20)
     use_peer = args.peer is not False and "clamp" in objects
     if use_peer:
         try:
@@ -770,13 +865,13 @@ def main(argv: list[str] | None = None) -> int:
         "width": args.width,
         "height": args.height,
         "method": args.method,
+        "message_cap": args.message_particles,
+        "seed": args.seed,
         "cache": cache,
         "warmup": warmup,
     }
     rows: list[dict] = []
-    out = pathlib.Path(args.out)
     partial = out.with_suffix(".partial.json")
-    plot = _plot_module()
     for obj in objects:
         t0 = time.perf_counter()
         models, frame, names = build_scene(obj, args.width, args.height, args.seed, str(device))
@@ -792,7 +887,7 @@ def main(argv: list[str] | None = None) -> int:
                 "median_ms": None,
                 "iterations": 0,
                 "graph": bool(device.is_cuda),
-                "message_particles": m,
+                "message_particles": cfg.message_particles or cfg.n_capacity,  # bench_wbp's M
             }
             if over:
                 rows += [
@@ -825,7 +920,9 @@ def main(argv: list[str] | None = None) -> int:
                 }
                 predicted = last_peer[1] * n / last_peer[0] if last_peer else 0.0
                 if peer_over or predicted > args.peer_budget:
-                    why = "over budget" if peer_over else f"over budget (predicted {predicted:.0f} s)"
+                    why = "over budget"
+                    if not peer_over:
+                        why += f" (predicted {predicted:.3g} s > {args.peer_budget:.3g} s)"
                     rows.append({**peer_head, "median_ms": None, "iterations": 0, "skipped": why})
                     peer_over = True
                 else:
@@ -838,7 +935,8 @@ def main(argv: list[str] | None = None) -> int:
                         f"    peer {peer['median_ms']:.1f} ms, wbp's unary on the same particles "
                         f"{peer['wbp_unary_ms']:.3f} ms (wbp/peer {peer['wbp_over_peer']}); {agree}"
                     )
-            plot.write_rows(rows, partial, merge=False)  # a run cut short keeps the N it finished
+            partial.parent.mkdir(parents=True, exist_ok=True)  # a run cut short keeps the N it finished
+            partial.write_text(json.dumps(rows, indent=2) + "\n")
             del solver
             gc.collect()
 
@@ -857,4 +955,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except WbpError as e:
+        print(f"bench_iteration.py: error: {e}", file=sys.stderr)
+        sys.exit(2)

@@ -2,7 +2,10 @@
 
 import importlib.util
 import json
+import os
 import pathlib
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -35,9 +38,11 @@ def test_benchmark_rows_schema_and_stage_sum(tmp_path):
         "median_ms": 1.0,
     }
     stale = {"device": "cpu", "object": "clamp", "n_particles": 999, "stage": "total", "median_ms": 1.0}
+    stale |= {"width": 160, "height": 120, "method": "MP+RGB-D"}  # this run's settings
     # another CPU model's row stays (it went before the model was in the key); a row naming none goes
     elsewhere = {**stale, "device_name": "Another CPU model"}
-    out.write_text(json.dumps([other, stale, elsewhere]))
+    other_size = {**stale, "width": 320, "height": 240}  # other settings: kept
+    out.write_text(json.dumps([other, stale, elsewhere, other_size]))
     argv = [
         "--device",
         "cpu",
@@ -54,16 +59,17 @@ def test_benchmark_rows_schema_and_stage_sum(tmp_path):
     assert bench.main(argv) == 0
 
     rows = json.loads(out.read_text())
-    assert other in rows and elsewhere in rows and stale not in rows
-    mine = [r for r in rows if r["device"] == "cpu" and r != elsewhere]
+    assert other in rows and elsewhere in rows and other_size in rows and stale not in rows
+    mine = [r for r in rows if r["device"] == "cpu" and r not in (elsewhere, other_size)]
     assert sorted(r["stage"] for r in mine) == sorted(STAGES)
     types = {"device": str, "object": str, "n_particles": int, "stage": str, "median_ms": float}
     types |= {"message_particles": int, "n_parts": int, "iterations": int, "graph": bool}
+    types |= {"message_cap": int, "seed": int, "width": int, "height": int, "method": str}
     for r in mine:
         for key, kind in types.items():
             assert isinstance(r[key], kind), (key, r[key])
         assert (r["object"], r["n_particles"], r["message_particles"], r["n_parts"]) == ("clamp", 32, 32, 4)
-        assert r["iterations"] == 5 and r["graph"] is False
+        assert r["iterations"] == 5 and r["graph"] is False and (r["message_cap"], r["seed"]) == (1000, 0)
         assert 0.0 <= r["p10_ms"] <= r["median_ms"] <= r["p90_ms"]
         assert r["rays_per_iter"] > 0 and r["pairs_per_iter"] == 6 * 32 * 32  # clamp: 3 joints, 6 messages
     by_stage = {r["stage"]: r for r in mine}
@@ -326,3 +332,189 @@ def test_wbp_bench_command_line():
     assert args.func is run_bench
     assert bench_argv(args) == [*options, "--no-peer"]
     assert bench.build_parser().parse_args(bench_argv(args)).iterations == 7
+
+
+TINY = "--device cpu --objects clamp --particles 8 --iterations 2 --warmup 1 --width 64 --height 48".split()
+TINY += ["--no-peer", "--warm-cache"]
+
+
+def _no_timing(monkeypatch):
+    """Make any scene build or timing of ``bench`` fail the test: a refusal must come before them."""
+
+    def timed(*args, **kwargs):
+        raise AssertionError("the benchmark ran before refusing")
+
+    monkeypatch.setattr(bench, "build_scene", timed)
+    monkeypatch.setattr(bench, "bench_wbp", timed)
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--device", "gpu"], "device 'gpu' is not available"),
+        (["--width", "0"], "--width must be >= 8"),
+        (["--height", "-10"], "--height must be >= 8"),
+        (["--message-particles", "-5"], "--message-particles must be >= 0"),
+        (["--warmup", "0"], "--warmup must be >= 1"),
+        (["--warmup", "-1"], "--warmup must be >= 1"),
+        (["--iterations", "0"], "--iterations must be >= 1"),
+        (["--particles", "20,20"], "--particles: 20 given twice"),
+        (["--particles", "20,x"], "--particles must be comma-separated integers"),
+        (["--objects", "clamp,clamp"], "--objects: clamp given twice"),
+        (["--budget", "-1"], "--budget must be >= 0"),
+        (["--peer-budget", "-1"], "--peer-budget must be >= 0"),
+        (["--method", "nope"], "--method: unknown"),
+        (["--objects", "scene8", "--peer"], "--peer times the clamp's unary only"),
+    ],
+)
+def test_bad_flags_refused_before_timing(tmp_path, monkeypatch, extra, message):
+    """Out-of-range, unknown or repeated flags, and an unavailable device, are one-line errors (WbpError)
+    raised before any scene is built; nothing is written."""
+    from wbp.types import WbpError
+
+    _no_timing(monkeypatch)
+    out = tmp_path / "rows.json"
+    with pytest.raises(WbpError, match=message.replace("+", r"\+")):
+        bench.main([*TINY, "--out", str(out), *extra])
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("kind", ["png", "empty", "folder", "garbage", "not a list", "not rows"])
+def test_bad_out_refused_before_timing(tmp_path, monkeypatch, kind):
+    """--out must be a .json file holding a list of benchmark rows (or none yet): a .png (which the plot would
+    overwrite), "", a folder, garbage or another JSON is refused, naming the path, before timing; the file is
+    left as it was."""
+    from wbp.types import WbpError
+
+    _no_timing(monkeypatch)
+    out = tmp_path / ("x.png" if kind == "png" else "x.json")
+    content = {"garbage": "{not json", "not a list": '"rows"', "not rows": "[1, 2]"}.get(kind)
+    if kind == "folder":
+        out.mkdir()
+    elif content is not None:
+        out.write_text(content)
+    arg = "" if kind == "empty" else str(out)
+    with pytest.raises(
+        WbpError, match="--out must be a .json file" if kind in ("png", "empty") else "x.json"
+    ):
+        bench.main([*TINY, "--out", arg])
+    assert out.is_dir() if kind == "folder" else (out.read_text() == content if content else not out.exists())
+
+
+def test_wbp_bench_errors_are_one_line(tmp_path, capsys):
+    """Through the ``wbp`` CLI a bad flag or device exits 2 with one line on stderr, no traceback."""
+    from wbp.apps.cli import main as cli_main
+
+    base = ["bench", *TINY, "--out", str(tmp_path / "rows.json")]
+    for extra in (
+        ["--width", "0"],
+        ["--device", "gpu"],
+        ["--warmup", "0"],
+        ["--out", str(tmp_path / "x.png")],
+    ):
+        assert cli_main([*base, *extra]) == 2, extra
+        err = capsys.readouterr().err.strip().splitlines()
+        assert err[-1].startswith("wbp bench: error: ") and not any("Traceback" in e for e in err), err
+    assert not list(tmp_path.iterdir())
+
+
+def test_private_kernel_cache_removed(tmp_path):
+    """The private kernel cache a run makes (without --warm-cache) is deleted when it ends, here on a refusal
+    of the device after Warp started; the script prints the error on one line and exits 2."""
+    env = {**os.environ, "TMPDIR": str(tmp_path)}
+    script = ROOT / "benchmarks" / "bench_iteration.py"
+    argv = [sys.executable, str(script), "--device", "gpu", "--out", str(tmp_path / "rows.json")]
+    done = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 2, done.stderr
+    assert done.stderr.strip().splitlines()[-1].startswith("bench_iteration.py: error: device 'gpu'")
+    assert not list(tmp_path.glob("wbp_bench_iteration_*"))
+
+
+def test_settings_key_and_peer_rows(tmp_path):
+    """Rows of other settings (image size, method, message cap, seed) are neither replaced, nor replace: the
+    default replaces only this device's rows of these settings; --merge also keeps a stage this run did not
+    measure (the peer row of a --no-peer rerun)."""
+    plot = _load("plot_iteration")
+    path = tmp_path / "rows.json"
+
+    def row(stage, n=20, width=160, **kw):
+        base = {"device": "cpu", "device_name": "CPU X", "object": "clamp", "n_particles": n, "stage": stage}
+        return {**base, "width": width, "height": 120, "method": "MP+RGB-D", "median_ms": 1.0, **kw}
+
+    old = [row("total"), row("unary_peer"), row("total", width=320), row("total", seed=3)]
+    old += [row("total", n=2000, message_particles=500), row("total", n=40)]
+    path.write_text(json.dumps(old))
+    merged = plot.write_rows([row("total", median_ms=2.0)], path, merge=True)
+    assert merged == old[1:] + [row("total", median_ms=2.0)]  # the peer row and other settings stay
+    # Without --merge: every row of these settings goes (the peer row and N = 40 too), no other.
+    # Rows before "message_cap" count as the cap 1000 (or their M below N: 500), before "seed" as seed 0.
+    new = [row("total", median_ms=3.0, message_cap=1000, seed=0)]
+    assert plot.write_rows(new, path) == [old[2], old[3], old[4], *new]
+    capped = row("total", n=2000, message_cap=500, seed=0)
+    assert plot.write_rows([capped], path) == [old[2], old[3], *new, capped]  # replaces old[4] only
+
+
+def test_merge_keeps_measured_rows_over_budget(tmp_path, capsys):
+    """An N skipped over --budget keeps the earlier measured rows of that N on --merge (and says so), and the
+    skip names the prediction and the budget with their digits."""
+    out = tmp_path / "rows.json"
+    settings = {"width": 64, "height": 48, "method": "MP+RGB-D", "message_cap": 1000, "seed": 0}
+    measured = [
+        {"device": "cpu", "object": "clamp", "n_particles": 8, "stage": st, "median_ms": 1.5, **settings}
+        for st in STAGES
+    ]
+    out.write_text(json.dumps(measured))
+    assert bench.main([*TINY, "--out", str(out), "--merge", "--budget", "1e-9", "--no-plot"]) == 0
+    printed = capsys.readouterr().out
+    assert "s > 1e-09 s)" in printed and "> 0 s" not in printed
+    assert "kept the earlier measured rows of clamp N=8" in printed
+    assert json.loads(out.read_text()) == measured
+
+
+def test_interrupted_run_says_where_the_rows_are(tmp_path, monkeypatch, capsys):
+    """A run cut short (Ctrl-C in the second N) leaves the finished N in <out>.partial.json and says so."""
+    out = tmp_path / "rows.json"
+    real, calls = bench.bench_wbp, []
+
+    def bench_wbp(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(bench, "bench_wbp", bench_wbp)
+    with pytest.raises(KeyboardInterrupt):
+        bench.main([*TINY, "--particles", "8,12", "--out", str(out), "--no-plot"])
+    partial = out.with_suffix(".partial.json")
+    assert str(partial) in capsys.readouterr().err
+    assert {r["n_particles"] for r in json.loads(partial.read_text())} == {8} and not out.exists()
+
+
+def test_plot_and_table_tell_settings_apart(tmp_path, monkeypatch):
+    """The plot draws one curve per settings (never one through two image sizes) and names what all curves
+    share in its title; the table has a block per settings, marks the CPU's process RSS, and notes a stage
+    median above the total with the total's spread."""
+    pytest.importorskip("matplotlib")
+    import matplotlib.pyplot as plt
+
+    plot = _load("plot_iteration")
+
+    def row(stage, n, width, ms, **kw):
+        base = {"device": "cpu", "device_name": "CPU X", "object": "clamp", "n_particles": n, "stage": stage}
+        return {**base, "width": width, "height": width * 3 // 4, "method": "MP+RGB-D", "median_ms": ms, **kw}
+
+    rows = [row("total", 20, 160, 4.0), row("total", 60, 320, 9.0), row("total", 100, 160, 8.0)]
+    figures = []
+    monkeypatch.setattr(plt, "close", figures.append)
+    plot.plot_rows(rows, tmp_path / "p.png")
+    lines = figures[0].axes[0].get_lines()
+    assert sorted(tuple(line.get_xdata()) for line in lines) == [(20, 100), (60,)]
+    assert sorted(line.get_label() for line in lines) == ["total (160x120)", "total (320x240)"]
+    assert "MP+RGB-D, M <= 1000, seed 0" in figures[0].texts[0].get_text()
+
+    mem = {"mem_mb": 290.0, "mem_kind": "process rss", "buffers_mb": 0.43, "iterations": 3}
+    spread = [row("total", 20, 160, 4.18, p10_ms=3.5, p90_ms=7.5, **mem), row("unary", 20, 160, 6.54)]
+    table = plot.format_table(spread + [row("total", 60, 320, 9.0)])
+    assert "(160x120, MP+RGB-D, M <= 1000, seed 0)" in table and "(320x240, MP+RGB-D" in table
+    assert "290*" in table and "RSS" in table and "0.4" in table
+    assert "stage median above the total (clamp N=20: total p10-p90 3.50-7.50 ms over 3 steps)" in table
