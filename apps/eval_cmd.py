@@ -28,7 +28,7 @@ def add_eval_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
         help="evaluate the methods on the synthetic benchmark: Tables 1 and 2, pass-rate plot",
         description="Writes OUT/table1.md|json, table2.md|json, pass_rate.png, results.jsonl (one row per "
         "instance; results.partial.jsonl while it runs) and run.json (the settings, for --resume and "
-        "--merge).",
+        "--merge); failures.txt when a scene failed (its traceback).",
     )
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--methods", default=None, help="comma-separated methods (default: all six)")
@@ -65,8 +65,8 @@ def add_eval_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
     p.add_argument(
         "--resume",
         action="store_true",
-        help="continue the run of the same methods and settings cut short in --out: the scenes it finished "
-        "are kept, the others run",
+        help="continue the run of the same methods and settings cut short in --out, on the same CPU or GPU "
+        "model: the scenes it finished are kept, the others run",
     )
     p.add_argument(
         "--merge",
@@ -108,12 +108,22 @@ def run_eval_cmd(args: argparse.Namespace) -> int:
         The exit code (0).
 
     Raises:
-        WbpError: An argument is out of range or a method is unknown.
+        WbpError: An argument is out of range or a method is unknown, a run to resume was made otherwise,
+            or a scene failed (``run_eval``: the scenes finished are kept for ``--resume``).
     """
     from wbp.distributed import parse_devices
-    from wbp.eval import EVAL_METHODS, EvalSettings, benchmark_scenes, check_methods, run_eval
+    from wbp.eval import (
+        EVAL_METHODS,
+        EvalSettings,
+        benchmark_scenes,
+        check_methods,
+        check_resume,
+        run_eval,
+    )
     from wbp.localize import available_device, default_device
 
+    if not args.out.strip():  # "" would be the current folder
+        raise WbpError("--out is empty: give the output folder")
     if args.merge:
         return _merge(args)
 
@@ -126,6 +136,12 @@ def run_eval_cmd(args: argparse.Namespace) -> int:
         raise WbpError(f"--quality must lie in [0, 1], got {args.quality}")
     if args.particles < 1 or (args.iterations is not None and args.iterations < 0):
         raise WbpError("--particles must be >= 1 and --iterations >= 0")
+    if args.icp_iterations < 1 or args.icp_points < 1:
+        raise WbpError(
+            f"--icp-iterations and --icp-points must be >= 1, got {args.icp_iterations} and {args.icp_points}"
+        )
+    if args.seg_weights is not None and args.heatmaps != "learned":
+        raise WbpError("--seg-weights is for --heatmaps learned: with simulated heatmaps it has no effect")
     u, c = _split(args)
     try:
         devices = parse_devices(args.devices)
@@ -168,6 +184,8 @@ def run_eval_cmd(args: argparse.Namespace) -> int:
     )
     check_config_items(args.config)
     settings.solver_config("MP+RGB-D")  # a bad --config stops here, before any scene is generated
+    if args.resume:  # a run made otherwise is refused before its scenes are generated too
+        check_resume(methods, settings, args.out, f"{args.width}x{args.height}", device, devices, args.ray)
     scenes = benchmark_scenes(cache, u, c, args.quality, args.width, args.height, device, progress)
     start = time.perf_counter()
     result = run_eval(
@@ -182,13 +200,14 @@ def run_eval_cmd(args: argparse.Namespace) -> int:
         resume=args.resume,
     )
     seconds = time.perf_counter() - start
-    where = f"ray {args.ray}" if args.ray else ", ".join(devices) if devices else device
     n_inst = sum(1 for r in result["rows"] if r["method"] == methods[0])
+    ran = len(scenes) - result["resumed"]  # the scenes kept from the run resumed took no time here
+    rate = f"{ran / seconds:.2f} scenes/s" if ran else "no scene left to run"
     print(
         f"wbp eval: {len(scenes)} scenes ({u} uncluttered, {c} cluttered), {n_inst} instances "
         f"({result['excluded']} with no visible part left out), heatmaps {args.heatmaps}"
         f"{'' if args.heatmaps == 'learned' else f' (quality {args.quality})'}, "
-        f"{where}, {seconds:.1f} s ({len(scenes) / seconds:.2f} scenes/s)"
+        f"{result['device']}, {seconds:.1f} s ({rate})"
         + (f"; {result['resumed']} scenes kept from the run resumed" if result["resumed"] else "")
     )
     _print_table1(result["table1"], args.out)

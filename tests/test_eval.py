@@ -173,9 +173,8 @@ def test_merge_of_runs_apart_equals_one_run(tmp_path, capsys):
         == 0
     )
     assert main(["eval", "--merge", str(first), str(other), "--out", str(tmp_path / "y")]) == 2
-    assert (
-        "other settings (seed: 0 vs 1, solver seed: 0 vs 1 (all solver methods))" in capsys.readouterr().err
-    )
+    # DRN+ICP runs no solver: the solvers' seeds are not compared, the seed itself is
+    assert capsys.readouterr().err.strip().endswith("were run with other settings (seed: 0 vs 1)")
     # the same settings, another solver (other code, or a --config): refused
     run_file = first / "run.json"
     made = json.loads(run_file.read_text())
@@ -187,7 +186,7 @@ def test_merge_of_runs_apart_equals_one_run(tmp_path, capsys):
         config["object_flip_roll"] = 0.25
     run_file.write_text(json.dumps(made))
     assert main(["eval", "--merge", str(first), str(cut), "--out", str(tmp_path / "z")]) == 2
-    expected = f"solver object_flip_roll: 0.25 vs {Config.object_flip_roll!r} (all solver methods)"
+    expected = f"solver object_flip_roll: 0.25 vs {Config.object_flip_roll!r} (Parts-PF)"
     assert expected in capsys.readouterr().err
     # other defaults but the same solvers: merged; without the solvers on record, the defaults must agree
     made["solver_configs"] = solvers
@@ -282,7 +281,7 @@ def test_resume_runs_only_the_scenes_left(tmp_path, capsys):
     assert "; 2 scenes kept" in capsys.readouterr().out
     assert main(["eval", "--out", str(cut), "--resume", "--config", "object_flip_roll=0.25", *common]) == 2
     err = capsys.readouterr().err
-    assert f"solver object_flip_roll: {Config.object_flip_roll!r} vs 0.25 (all solver methods)" in err
+    assert f"solver object_flip_roll: {Config.object_flip_roll!r} vs 0.25 (Parts-PF)" in err
     made = json.loads((cut / "run.json").read_text())
     del made["solver_configs"]  # a run that did not record its solvers: refused, its defaults the same or not
     (cut / "run.json").write_text(json.dumps(made))
@@ -377,7 +376,7 @@ def test_benchmark_scenes_cached_and_manifest_written_only_on_change(tmp_path):
     """Scene i keeps its seed whatever the count asked for (a prefix of the full benchmark); a second call
     with nothing new leaves the manifest untouched (runs sharing the cache read it concurrently), and a
     change rewrites it whole, with no temporary file left behind."""
-    from wbp.eval import BENCH_SEED, benchmark_scenes
+    from wbp.eval import BENCH_SEED, CACHE_FORMAT, benchmark_scenes
     from wbp.synth import scene_seed
 
     one = benchmark_scenes(tmp_path, 1, 0, width=64, height=48, progress=False)
@@ -400,7 +399,366 @@ def test_benchmark_scenes_cached_and_manifest_written_only_on_change(tmp_path):
     camera.write_text(camera.read_text().replace("31.5", "32.0"))
     benchmark_scenes(tmp_path, 2, 0, width=64, height=48, progress=False)
     assert json.loads(camera.read_text())["K"][0][2] == 31.5
-    assert json.loads(manifest.read_text())["format"] == 2
+    assert json.loads(manifest.read_text())["format"] == CACHE_FORMAT
+
+
+def _tamper(folder: Path, file: str, data: bytes) -> None:
+    """Write ``data`` over a cached scene's file and record its hash in the manifest, as if generated so: a
+    damage the cache's own check cannot see."""
+    import hashlib
+
+    (folder / file).write_bytes(data)
+    manifest_file = folder.parent / "manifest.json"
+    manifest = json.loads(manifest_file.read_text())
+    manifest["scenes"][folder.name]["files"][file] = hashlib.sha256(data).hexdigest()
+    manifest_file.write_text(json.dumps(manifest))
+
+
+def _heat_bytes(folder: Path) -> dict[str, bytes]:
+    return {
+        f.relative_to(folder).as_posix(): f.read_bytes() for f in sorted((folder / "heatmaps").rglob("*.png"))
+    }
+
+
+def test_benchmark_cache_never_reuses_scenes_of_other_settings(tmp_path, capsys):
+    """A scene is reused only when it was made with the same settings: a quality that rounds to the same two
+    decimals gets a folder of its own (its heatmaps differ), and a scene whose manifest entry records other
+    settings (a cache an older wbp mixed) is generated again."""
+    from wbp.eval import benchmark_scenes
+
+    kw = dict(width=160, height=120, progress=False)
+    a = benchmark_scenes(tmp_path, 1, 0, quality=0.504, **kw)[0]
+    b = benchmark_scenes(tmp_path, 1, 0, quality=0.5, **kw)[0]
+    assert a.folder != b.folder and "0.504" in a.folder.parent.name
+    assert _heat_bytes(a.folder) != _heat_bytes(b.folder)
+    assert benchmark_scenes(tmp_path, 1, 0, quality=0.504, **kw)[0].folder == a.folder  # reused
+    # The 0.5 folder holding a 0.504 scene (as the old cache's reuse left it): regenerated at 0.5.
+    fresh = _heat_bytes(b.folder)
+    for f, data in _heat_bytes(a.folder).items():
+        (b.folder / f).write_bytes(data)
+    manifest_file = b.folder.parent / "manifest.json"
+    manifest = json.loads(manifest_file.read_text())
+    manifest["scenes"][b.name]["synth_config"]["quality"] = 0.504
+    manifest["scenes"][b.name]["files"] = json.loads((a.folder.parent / "manifest.json").read_text())[
+        "scenes"
+    ][a.name]["files"]
+    manifest_file.write_text(json.dumps(manifest))
+    capsys.readouterr()
+    benchmark_scenes(tmp_path, 1, 0, quality=0.5, **kw)
+    assert "was made with other settings: generating it again" in capsys.readouterr().err
+    assert _heat_bytes(b.folder) == fresh
+    manifest = json.loads(manifest_file.read_text())
+    assert manifest["scenes"][b.name]["synth_config"]["quality"] == 0.5
+    # A manifest whose header says other settings is not trusted for any scene either.
+    manifest["quality"] = 0.504
+    manifest_file.write_text(json.dumps(manifest))
+    benchmark_scenes(tmp_path, 1, 0, quality=0.5, **kw)
+    assert "other settings: generating them again" in capsys.readouterr().err
+    assert json.loads(manifest_file.read_text())["quality"] == 0.5
+
+
+def test_benchmark_cache_regenerates_damaged_scenes(tmp_path, capsys, monkeypatch):
+    """A cached scene missing a heatmap, with a truncated image or a garbled gt.json is generated again (said
+    on stderr), as is every scene of a manifest that does not parse; the manifest is written after each scene
+    made, so that a generation cut short keeps those it made."""
+    import wbp.synth
+    from wbp.eval import benchmark_scenes
+
+    kw = dict(width=160, height=120, progress=False)
+    scene = benchmark_scenes(tmp_path, 1, 0, **kw)[0]
+    folder = scene.folder
+    whole = {f: (folder / f).read_bytes() for f in ("rgb.png", "gt.json")} | {"heat": _heat_bytes(folder)}
+    damages = [
+        lambda: shutil.rmtree(next((folder / "heatmaps").iterdir())),
+        lambda: (folder / "rgb.png").write_bytes(whole["rgb.png"][:100]),
+        lambda: (folder / "gt.json").write_text("{garbled"),
+    ]
+    said_for = ("is incomplete (heatmaps/", "is damaged (rgb.png", "is damaged (gt.json")
+    for damage, said in zip(damages, said_for, strict=True):
+        damage()
+        capsys.readouterr()
+        assert benchmark_scenes(tmp_path, 1, 0, **kw)[0].folder == folder
+        assert said in capsys.readouterr().err
+        assert {f: (folder / f).read_bytes() for f in ("rgb.png", "gt.json")} | {
+            "heat": _heat_bytes(folder)
+        } == whole
+    manifest_file = folder.parent / "manifest.json"
+    for garbage in ("", "garbage", "[1, 2]", '{"scenes": 3}'):
+        manifest_file.write_text(garbage)
+        benchmark_scenes(tmp_path, 1, 0, **kw)
+        err = capsys.readouterr().err
+        assert f"{manifest_file} does not read" in err and len(err.strip().splitlines()) == 1, err
+        assert json.loads(manifest_file.read_text())["scenes"]["uncluttered_000"]["seed"] == scene.seed
+    # Cut short while making the third scene: the second is on record, and not made again.
+    generate = wbp.synth.generate_scene
+    made = []
+
+    def cut_at_third(seed, *args):
+        if len(made) == 1:
+            raise KeyboardInterrupt
+        made.append(seed)
+        return generate(seed, *args)
+
+    with monkeypatch.context() as m:
+        m.setattr(wbp.synth, "generate_scene", cut_at_third)
+        with pytest.raises(KeyboardInterrupt):
+            benchmark_scenes(tmp_path, 3, 0, **kw)
+    assert sorted(json.loads(manifest_file.read_text())["scenes"]) == ["uncluttered_000", "uncluttered_001"]
+    stamp = (folder.parent / "uncluttered_001" / "synth.json").stat().st_mtime_ns
+    made.clear()
+    monkeypatch.setattr(
+        wbp.synth, "generate_scene", lambda seed, *args: made.append(seed) or generate(seed, *args)
+    )
+    three = benchmark_scenes(tmp_path, 3, 0, **kw)
+    assert made == [three[2].seed]  # only the scene not made yet
+    assert (folder.parent / "uncluttered_001" / "synth.json").stat().st_mtime_ns == stamp
+
+
+def test_damaged_scene_fails_in_one_line_and_resume_continues(tmp_path, capsys):
+    """A scene that does not read (a damage the cache's check cannot see) or misses heat fails with a one-line
+    error naming it, the file and the cache folder to delete, the finished scenes' partial file, --resume and
+    --merge; its traceback goes to failures.txt. Once the scene is whole again, --resume runs it alone."""
+    from wbp.eval import benchmark_scenes
+
+    cache = tmp_path / "c"
+    scenes = benchmark_scenes(cache, 2, 0, width=160, height=120, progress=False)
+    rgb = scenes[1].folder / "rgb.png"
+    _tamper(scenes[1].folder, "rgb.png", rgb.read_bytes()[:100])
+    out = tmp_path / "out"
+    args = ["eval", "--out", str(out), "--uncluttered", "2", "--cluttered", "0", "--methods", "Parts-PF"]
+    args += [
+        "--particles",
+        "10",
+        "--iterations",
+        "2",
+        "--width",
+        "160",
+        "--height",
+        "120",
+        "--cache",
+        str(cache),
+    ]
+    args += ["--device", "cpu", "--quiet"]
+    capsys.readouterr()
+    assert main(args) == 2
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(err) == 1 and err[0].startswith(
+        "wbp eval: error: 1 of 2 scene(s) failed: uncluttered_001 ("
+    ), err
+    for said in (
+        str(rgb),
+        f"delete {scenes[1].folder.parent}",
+        f"{out / 'results.partial.jsonl'}",
+        "--resume",
+    ):
+        assert said in err[0], said
+    assert f"wbp eval --merge {out} --out OTHER" in err[0] and str(out / "failures.txt") in err[0]
+    assert "Traceback" in (out / "failures.txt").read_text()
+    partial = [json.loads(x) for x in (out / "results.partial.jsonl").read_text().splitlines()]
+    assert {r["scene"] for r in partial} == {"uncluttered_000"} and not (out / "table1.json").exists()
+    # A scene without the heatmaps of an object fails so too, rather than run with no heat.
+    heat = scenes[1].folder / "heatmaps"
+    shutil.rmtree(scenes[1].folder)
+    benchmark_scenes(cache, 2, 0, width=160, height=120, progress=False)  # whole again
+    obj = next(heat.iterdir())
+    saved = {f: f.read_bytes() for f in obj.iterdir()}
+    shutil.rmtree(obj)
+    manifest_file = cache / scenes[1].folder.parent.name / "manifest.json"
+    manifest = json.loads(manifest_file.read_text())
+    files = manifest["scenes"]["uncluttered_001"]["files"]
+    manifest["scenes"]["uncluttered_001"]["files"] = {
+        f: h for f, h in files.items() if not f.startswith(f"heatmaps/{obj.name}/")
+    }
+    manifest_file.write_text(json.dumps(manifest))
+    assert main([*args, "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert f"is incomplete (no heatmap {obj.name}/" in err and "1 of 1 scene(s) failed" in err, err
+    obj.mkdir()
+    for f, data in saved.items():
+        f.write_bytes(data)  # the manifest no longer lists them: the scene is generated again
+    assert main([*args, "--resume"]) == 0
+    assert "; 1 scenes kept from the run resumed" in capsys.readouterr().out
+    assert {r["scene"] for r in read_rows(out)} == {"uncluttered_000", "uncluttered_001"}
+    assert not (out / "failures.txt").exists()
+
+
+@pytest.mark.parametrize(
+    "extra, said",
+    [
+        (["--icp-iterations", "0"], "--icp-iterations and --icp-points must be >= 1, got 0 and 1000"),
+        (["--icp-iterations", "-5"], "--icp-iterations and --icp-points must be >= 1, got -5 and 1000"),
+        (["--icp-points", "0"], "--icp-iterations and --icp-points must be >= 1, got 25 and 0"),
+        (["--seg-weights", "/nonexistent.pt"], "--seg-weights is for --heatmaps learned"),
+        (["--out", ""], "--out is empty"),
+        (["--out", " ", "--merge", "x"], "--out is empty"),
+    ],
+)
+def test_cli_eval_refuses_bad_arguments_before_any_work(tmp_path, capsys, extra, said):
+    """Out-of-range ICP settings, segmentation weights without learned heatmaps and an empty --out are
+    refused with one line and exit code 2 before any scene is generated."""
+    args = [
+        "eval",
+        "--out",
+        str(tmp_path / "o"),
+        "--scenes",
+        "1",
+        "--methods",
+        "MP+RGB+ICP",
+        "--device",
+        "cpu",
+    ]
+    args += ["--width", "160", "--height", "120", "--cache", str(tmp_path / "c"), "--quiet", *extra]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert said in err and len(err.splitlines()) == 1, err
+    assert not (tmp_path / "c").exists() and not (tmp_path / "o").exists()
+
+
+def _strict_json(file: Path):
+    """The file read as standard JSON (no NaN or Infinity, as JSON.parse)."""
+
+    def refuse(name):
+        raise ValueError(f"{file}: {name} is not JSON")
+
+    return json.loads(file.read_text(), parse_constant=refuse)
+
+
+def test_resume_refuses_another_device_and_other_settings_before_generating(tmp_path, capsys):
+    """A run resumed on another device is refused with one line saying the seconds would mix, its record left
+    as it was; so is a resume with another image size or quality, before that size's scenes are generated. A
+    run recorded before the hardware was resumes on the device its line names. A finished run resumed runs
+    nothing and reports no scene rate; the tables are standard JSON (an empty split is null) and table2.json
+    carries the settings too."""
+    cache = tmp_path / "c"
+    common = ["--uncluttered", "1", "--cluttered", "0", "--methods", "Parts-PF", "--particles", "10"]
+    common += ["--iterations", "2", "--cache", str(cache), "--device", "cpu", "--quiet"]
+    out = tmp_path / "o"
+    assert main(["eval", "--out", str(out), "--width", "160", "--height", "120", *common]) == 0
+    t1, t2 = (_strict_json(out / f) for f in ("table1.json", "table2.json"))
+    assert t1["methods"]["Parts-PF"]["cluttered"] == {"add_cm": [None, None], "adds_cm": [None, None], "n": 0}
+    assert t2["settings"] == t1["settings"] and t2["device"] == t1["device"]
+    capsys.readouterr()
+    size = ["--width", "160", "--height", "120"]
+    assert main(["eval", "--out", str(out), "--resume", *size, *common]) == 0
+    said = capsys.readouterr().out
+    assert "(no scene left to run); 1 scenes kept" in said and "scenes/s" not in said
+    run_file = out / "run.json"
+    made = json.loads(run_file.read_text())
+    assert made["hardware"] == [f"cpu ({device_name('cpu').split(' (', 1)[1]}"]
+    gpu = {**made, "device": "cuda:0 (NVIDIA H100 80GB HBM3)", "hardware": ["cuda (NVIDIA H100 80GB HBM3)"]}
+    run_file.write_text(json.dumps(gpu))
+    before = {f.name: f.read_bytes() for f in out.iterdir()}
+    assert main(["eval", "--out", str(out), "--resume", *size, *common]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "it ran on cuda:0 (NVIDIA H100 80GB HBM3)" in err, err
+    assert "seconds would mix two devices" in err and "another --out" in err
+    assert {f.name: f.read_bytes() for f in out.iterdir()} == before
+    legacy = {k: v for k, v in made.items() if k != "hardware"}  # as wbp wrote it before
+    run_file.write_text(json.dumps({**legacy, "device": gpu["device"]}))
+    assert main(["eval", "--out", str(out), "--resume", *size, *common]) == 2
+    assert "seconds would mix" in capsys.readouterr().err
+    run_file.write_text(json.dumps(legacy))
+    assert main(["eval", "--out", str(out), "--resume", *size, *common]) == 0
+    for other, what in (
+        (["--width", "96", "--height", "72"], "image: '160x120' vs '96x72'"),
+        (["--quality", "0.25", *size], "quality: 0.5 vs 0.25"),
+    ):
+        assert main(["eval", "--out", str(out), "--resume", *other, *common]) == 2
+        assert what in capsys.readouterr().err
+    assert sorted(p.name for p in cache.iterdir()) == ["bench_q0.50_160x120"]  # nothing generated for them
+
+
+def test_run_headers_name_the_device_and_the_workers(tmp_path, monkeypatch):
+    """With --devices the header says how many worker processes ran, with a local Ray instance the kind and
+    model of the device its tasks ran on (the scenes run here in process: only the records are checked)."""
+    import warp as wp
+
+    import wbp.distributed
+    from wbp.eval import benchmark_scenes
+
+    real = wbp.distributed.map_scenes
+    monkeypatch.setattr(
+        wbp.distributed,
+        "map_scenes",
+        lambda fn, jobs, devices, ray, progress, on_result: real(fn, jobs, ["cpu"], None, False, on_result),
+    )
+    scenes = benchmark_scenes(tmp_path / "c", 1, 0, width=160, height=120, progress=False)
+    settings = EvalSettings(particles=10, iterations=2)
+    here = device_name("cuda:0" if wp.is_cuda_available() else "cpu")
+    for kw, line in (
+        ({"devices": ["cpu", "cpu"]}, f"{device_name('cpu')}, 2 worker processes"),
+        ({"ray_address": "local"}, f"ray local: Ray tasks on {here}"),
+        ({"ray_address": "local", "devices": ["cpu"]}, f"ray local: Ray tasks on {device_name('cpu')}"),
+    ):
+        out = tmp_path / f"o{len(list(tmp_path.iterdir()))}"
+        result = run_eval(["Parts-PF"], scenes, "cpu", settings, out, progress=False, **kw)
+        assert result["device"] == line
+        assert f"Device: {line}\n" in (out / "table1.md").read_text()
+        assert json.loads((out / "run.json").read_text())["device"] == line
+
+
+def test_merge_and_resume_compare_only_the_settings_the_methods_use(tmp_path, capsys):
+    """Runs that differ only in settings none of their methods use go together: MP+RGB-D runs of other
+    --icp-points, DRN+ICP runs of other --particles, a DRN+ICP run beside an MP+RGB-D run of other particles
+    (each setting of the merged tables then as the run that uses it ran it); a real difference is refused,
+    between any two of the runs merged. A resume with other ICP points of a run without ICP goes on."""
+    cache = tmp_path / "c"
+    size = ["--width", "160", "--height", "120", "--cache", str(cache), "--device", "cpu", "--quiet"]
+    size += ["--iterations", "2", "--icp-iterations", "5"]
+    u, c = ["--uncluttered", "1", "--cluttered", "0"], ["--uncluttered", "0", "--cluttered", "1"]
+
+    def run(name: str, *extra: str) -> str:
+        assert main(["eval", "--out", str(tmp_path / name), *size, *extra]) == 0
+        return str(tmp_path / name)
+
+    def merge(*folders: str) -> int:
+        return main(
+            ["eval", "--merge", *folders, "--out", str(tmp_path / f"m{len(list(tmp_path.iterdir()))}")]
+        )
+
+    mp = ["--methods", "MP+RGB-D", "--particles", "10"]
+    mp_u = run("mp_u", *u, *mp, "--icp-points", "100")
+    mp_c = run("mp_c", *c, *mp, "--icp-points", "200")
+    drn = ["--methods", "DRN+ICP", "--icp-points", "150"]
+    drn_u = run("drn_u", *u, *drn, "--particles", "10")
+    drn_c = run("drn_c", *c, *drn, "--particles", "30")
+    capsys.readouterr()
+    assert merge(mp_u, mp_c) == 0
+    assert merge(drn_u, drn_c) == 0
+    assert merge(drn_c, mp_u) == 0
+    merged = json.loads((tmp_path / f"m{len(list(tmp_path.iterdir())) - 1}" / "table1.json").read_text())
+    assert merged["settings"]["particles"] == 10 and merged["settings"]["icp_points"] == 150
+    # Real differences: ICP points between ICP runs, particles between solver runs (through a third run).
+    drn_other = run("drn_o", *u, "--methods", "DRN+ICP", "--icp-points", "120")
+    mp_other = run("mp_o", *c, "--methods", "MP+RGB-D", "--particles", "12")
+    capsys.readouterr()
+    assert merge(drn_c, drn_other) == 2
+    assert "icp_points: 150 vs 120" in capsys.readouterr().err
+    assert merge(drn_c, mp_u, mp_other) == 2  # the two that differ, neither the first
+    err = capsys.readouterr().err.strip()
+    assert "particles: 10 vs 12" in err and len(err.splitlines()) == 1, err
+    # Resume: ICP points mean nothing to MP+RGB-D.
+    assert main(["eval", "--out", mp_u, "--resume", *size, *u, *mp, "--icp-points", "300"]) == 0
+    assert "1 scenes kept" in capsys.readouterr().out
+    assert (
+        main(
+            [
+                "eval",
+                "--out",
+                drn_u,
+                "--resume",
+                *size,
+                *u,
+                *drn[:2],
+                "--icp-points",
+                "300",
+                "--particles",
+                "10",
+            ]
+        )
+        == 2
+    )
+    assert "icp_points: 150 vs 300" in capsys.readouterr().err
 
 
 def test_part_clouds_back_project_heat_pixel_centres(rng):

@@ -23,9 +23,11 @@
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 import os
+import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -42,7 +44,7 @@ from .localize import METHODS, PASS_THRESHOLD, localize, method_config
 from .metrics import add, add_s, object_errors, pass_rate, pass_rate_curve
 from .model import ObjectModel
 from .render import build_warp_mesh
-from .types import Config, ConfigError, JointType, Scene
+from .types import Config, ConfigError, JointType, Scene, SceneError, WbpError
 
 __all__ = [
     "BENCH_SEED",
@@ -53,6 +55,7 @@ __all__ = [
     "add",
     "add_s",
     "benchmark_scenes",
+    "check_resume",
     "drn_icp",
     "eval_scene",
     "fill_missing_parts",
@@ -72,18 +75,25 @@ __all__ = [
 EVAL_METHODS = ("DRN+ICP", "Parts-PF", "MP+RGB", "MP+RGB+ICP", "MP+RGB-D+Aug", "MP+RGB-D")
 """Every method of the paper's Table 1, by name."""
 
-CACHE_FORMAT = 2
-"""Version of the cached scene folders: 2 = camera.json's K in OpenCV's pixel convention (1, before: the
-principal point in pixel-area coordinates). A cache of another version is regenerated."""
+CACHE_FORMAT = 3
+"""Version of the cached scene folders: 3 = each scene's manifest entry records the ``SynthConfig`` it was
+made with and the SHA-256 of its files (a scene of other settings, or one missing, changed or added since, is
+generated again), and the folder's name holds the exact quality; 2 = camera.json's K in OpenCV's pixel
+convention (1, before: the principal point in pixel-area coordinates). A cache of another version is
+regenerated."""
 
 BENCH_SEED = 2019
 """Data-set seed of the benchmark (fixed: every run evaluates the same scenes)."""
 
 RUN_FILE = "run.json"
-"""What ``run_eval`` writes first under its output folder: {"device", "settings", "methods", "excluded":
-{scene: objects left out}, "solver_defaults": the ``Config`` defaults of the code that ran,
+"""What ``run_eval`` writes first under its output folder: {"device": the headers' device line, "hardware":
+["kind (model)"] the rows' seconds are measured on (``--resume`` needs the same), "settings", "methods",
+"excluded": {scene: objects left out}, "solver_defaults": the ``Config`` defaults of the code that ran,
 "solver_configs": {solver method: the ``Config`` it ran with} (``solver_configs``)}, so that a run cut short
 still says how it was made (``merge_runs``)."""
+
+FAILURES_FILE = "failures.txt"
+"""What ``run_eval`` writes under its output folder when a scene failed: each failure and its traceback."""
 
 MERGE_FREE = ("scenes", "excluded_instances")
 """Settings that may differ between merged or resumed runs (they are recounted for the merge)."""
@@ -147,15 +157,44 @@ class BenchScene:
     """Objects with no visible part, left out of the evaluation."""
 
     def load(self) -> tuple[Scene, dict[str, ObjectModel]]:
-        """The scene without its excluded objects, and its object models."""
-        scene = read_scene(self.folder)
+        """The scene without its excluded objects, and its object models.
+
+        Raises:
+            SceneError: The cached scene does not read (the message names the file and says to delete the
+                cache folder, so that the next run generates it again).
+        """
+        try:
+            scene = read_scene(self.folder)
+        except (WbpError, OSError, ValueError) as e:  # a damaged cache (JSONDecodeError is a ValueError)
+            raise SceneError(
+                f"cached benchmark scene {self.folder} does not read ({e}): delete {self.folder.parent} "
+                "and run again to generate it anew"
+            ) from None
         keep = [o for o in scene.objects if o.name not in self.excluded]
         heat = {k: v for k, v in scene.frame.heatmaps.items() if k not in self.excluded}
         gt = {k: v for k, v in scene.gt.items() if k not in self.excluded} if scene.gt else scene.gt
         scene = dataclasses.replace(
             scene, objects=keep, gt=gt, frame=dataclasses.replace(scene.frame, heatmaps=heat)
         )
-        return scene, load_scene_models(scene)
+        models = load_scene_models(scene)
+        for o in keep:
+            if o.name not in (gt or {}):
+                self._incomplete(f"no ground truth of {o.name} in gt.json")
+        return scene, models
+
+    def check_heat(self, scene: Scene, models: dict[str, ObjectModel]) -> None:
+        """Raise SceneError unless the scene (``load``) has a heatmap of every part of every object: one
+        missing from a cached scene would be a part with no heat, silently."""
+        for o in scene.objects:
+            for part in models[o.name].parts:
+                if part.name not in scene.frame.heatmaps.get(o.name, {}):
+                    self._incomplete(f"no heatmap {o.name}/{part.name}.png")
+
+    def _incomplete(self, what: str) -> None:
+        raise SceneError(
+            f"cached benchmark scene {self.folder} is incomplete ({what}): delete {self.folder.parent} and "
+            "run again to generate it anew"
+        )
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -166,6 +205,73 @@ class BenchScene:
 def _invisible(folder: Path) -> list[str]:
     meta = json.loads((folder / "synth.json").read_text())
     return sorted(o for o, parts in meta["visible_fraction"].items() if all(v == 0 for v in parts.values()))
+
+
+def _quality_label(quality: float) -> str:
+    """The quality in a cache folder's name: two decimals where they give it exactly (``0.50``, the name of
+    caches before), else its shortest exact form (``0.504``), so that no two qualities share a folder."""
+    two = f"{quality:.2f}"
+    return two if float(two) == quality else repr(float(quality))
+
+
+def _read_manifest(file: Path) -> dict:
+    """A cache's ``manifest.json``, or an empty one when there is none; one that does not parse (or is not
+    a manifest) is reported on stderr and taken as empty, so that every scene is generated again."""
+    if not file.exists():
+        return {"scenes": {}}
+    try:
+        manifest = json.loads(file.read_text())
+        if not isinstance(manifest, dict) or not isinstance(manifest.get("scenes"), dict):
+            raise ValueError("not a manifest")
+        if not all(isinstance(e, dict) for e in manifest["scenes"].values()):
+            raise ValueError("not a manifest")
+    except (OSError, ValueError) as e:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
+        print(
+            f"wbp eval: {file} does not read ({e}): generating the scenes of {file.parent} again",
+            file=sys.stderr,
+        )
+        return {"scenes": {}}
+    return manifest
+
+
+def _write_manifest(file: Path, manifest: dict) -> None:
+    """Write a cache's manifest atomically: runs sharing the cache read it while others write."""
+    tmp = file.with_name(f"{file.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(manifest, indent=1))
+    os.replace(tmp, file)
+
+
+def _scene_files(folder: Path) -> dict[str, str]:
+    """SHA-256 of every file of a scene folder, by path relative to it (what the manifest records)."""
+    return {
+        f.relative_to(folder).as_posix(): hashlib.sha256(f.read_bytes()).hexdigest()
+        for f in sorted(folder.rglob("*"))
+        if f.is_file()
+    }
+
+
+def _scene_damage(folder: Path, entry: dict, seed: int, made_with: dict) -> str | None:
+    """Why a cached scene cannot stand for the benchmark scene of ``seed`` made with ``made_with`` (the
+    ``SynthConfig`` as JSON stores it), or None when it can: other settings, or a file of the folder
+    missing, changed or added since it was generated (a scene must be whole: a missing heatmap would
+    silently be a part with no heat)."""
+    if entry.get("seed") != seed or entry.get("synth_config") != made_with:
+        return "was made with other settings"
+    files = entry.get("files")
+    if not isinstance(files, dict) or not files:
+        return "has no record of its files"
+    try:
+        now = _scene_files(folder) if folder.is_dir() else {}
+    except OSError as e:
+        return f"does not read ({e})"
+    missing = sorted(set(files) - set(now))
+    if missing:
+        more = f", and {len(missing) - 1} more" if len(missing) > 1 else ""
+        return f"is incomplete ({missing[0]} is missing{more})"
+    changed = sorted(f for f in files if now[f] != files[f]) + sorted(set(now) - set(files))
+    if changed:
+        return f"is damaged ({changed[0]} differs from the file generated)"
+    return None
 
 
 def benchmark_scenes(
@@ -183,7 +289,10 @@ def benchmark_scenes(
     Scene i of each kind always has the same seed (``scene_seed(BENCH_SEED, i)`` uncluttered,
     ``scene_seed(BENCH_SEED, 1000 + i)`` cluttered), so asking for fewer scenes gives a prefix of the full
     benchmark. The folder ``cache_dir/bench_q{quality}_{W}x{H}`` holds the scenes and ``manifest.json``
-    (seeds, clutter, tools, excluded objects).
+    (seeds, clutter, tools, excluded objects, and each scene's ``SynthConfig`` and the SHA-256 of its
+    files), written after each scene made (a generation cut short keeps those it made). A cached scene is
+    reused only when it was made with the same ``SynthConfig`` and its files are those generated; else it
+    is generated again (said on stderr), as is every scene of a manifest that does not parse.
 
     Args:
         cache_dir: Cache folder (created if missing; not part of the repository).
@@ -200,16 +309,14 @@ def benchmark_scenes(
     """
     from .synth import SynthConfig, generate_scene, scene_seed, write_synth_extras
 
-    root = Path(cache_dir) / f"bench_q{quality:.2f}_{width}x{height}"
+    root = Path(cache_dir) / f"bench_q{_quality_label(quality)}_{width}x{height}"
     root.mkdir(parents=True, exist_ok=True)
     todo = [
         ("uncluttered", "none", UNCLUTTERED_TOOLS, i, scene_seed(BENCH_SEED, i)) for i in range(n_uncluttered)
     ]
     todo += [("cluttered", "high", 8, i, scene_seed(BENCH_SEED, 1000 + i)) for i in range(n_cluttered)]
     manifest_file = root / "manifest.json"
-    manifest = json.loads(manifest_file.read_text()) if manifest_file.exists() else {"scenes": {}}
-    if manifest.get("format") != CACHE_FORMAT:
-        manifest["scenes"] = {}  # written by an older wbp: regenerate every scene
+    manifest = _read_manifest(manifest_file)
     header = {
         "format": CACHE_FORMAT,
         "bench_seed": BENCH_SEED,
@@ -217,17 +324,31 @@ def benchmark_scenes(
         "width": width,
         "height": height,
     }
-    changed = any(manifest.get(k) != v for k, v in header.items())
-    manifest.update(header)
+    if any(manifest.get(k) != v for k, v in header.items()):
+        # Written by an older wbp or for other settings: no scene of it is known to be one of these.
+        if manifest["scenes"]:
+            print(
+                f"wbp eval: the benchmark scenes in {root} were made by another wbp or with other settings: "
+                "generating them again",
+                file=sys.stderr,
+            )
+        manifest = {**header, "scenes": {}}
+        _write_manifest(manifest_file, manifest)
     out = []
     for kind, clutter, n_tools, i, seed in tqdm(todo, desc="benchmark scenes", disable=not progress):
         name = f"{kind}_{i:03d}"
         folder = root / name
+        cfg = SynthConfig(
+            width=width, height=height, clutter=clutter, n_tools=n_tools, quality=quality, seed=seed
+        )
+        made_with = json.loads(json.dumps(dataclasses.asdict(cfg)))
         entry = manifest["scenes"].get(name)
-        if entry is None or entry["seed"] != seed or not (folder / "synth.json").exists():
-            cfg = SynthConfig(
-                width=width, height=height, clutter=clutter, n_tools=n_tools, quality=quality, seed=seed
-            )
+        damage = None if entry is None else _scene_damage(folder, entry, seed, made_with)
+        if damage:
+            tqdm.write(f"wbp eval: benchmark scene {folder} {damage}: generating it again", file=sys.stderr)
+        if entry is None or damage:
+            if manifest["scenes"].pop(name, None) is not None:
+                _write_manifest(manifest_file, manifest)  # the scene is rewritten: no entry stands for it
             result = generate_scene(seed, cfg, device)
             write_scene(folder, result.scene)
             write_synth_extras(folder, result)
@@ -236,15 +357,13 @@ def benchmark_scenes(
                 "clutter": kind,
                 "tools": [o.name for o in result.scene.objects],
                 "excluded": _invisible(folder),
+                "synth_config": made_with,
+                "files": _scene_files(folder),
             }
             manifest["scenes"][name] = entry
-            changed = True
+            # After each scene: a generation cut short keeps the scenes it made.
+            _write_manifest(manifest_file, manifest)
         out.append(BenchScene(name=name, folder=folder, clutter=kind, seed=seed, excluded=entry["excluded"]))
-    if changed:
-        # Written only when it changed, and atomically: runs sharing the cache read it while others write.
-        tmp = manifest_file.with_name(f"{manifest_file.name}.{os.getpid()}.tmp")
-        tmp.write_text(json.dumps(manifest, indent=1))
-        os.replace(tmp, manifest_file)
     return out
 
 
@@ -609,6 +728,43 @@ def device_name(device: str) -> str:
     return f"{d.alias} ({benchutil.device_name(d)})"
 
 
+def _run_devices(
+    device: str, devices: list[str] | None, ray_address: str | None, legacy: bool = False
+) -> tuple[str, list[str]]:
+    """Where a run's scenes run: the device line of its headers, and its hardware (sorted "kind (model)",
+    e.g. ``["cpu (AMD EPYC 7B13)"]``: what its rows' seconds were measured on; a Ray cluster other than a
+    local one is known by its address alone).
+
+    The line names the device and its model, with the number of worker processes of ``devices`` where
+    there are several, or the local Ray instance's kind of task. ``legacy``: the line as wbp wrote it before
+    the hardware was on record (a run made then is resumed when its line is that one).
+    """
+
+    def hardware(d: str) -> str:
+        return f"{'cuda' if wp.get_device(d).is_cuda else 'cpu'} ({benchutil.device_name(d)})"
+
+    if ray_address is not None:
+        remote = f"ray {ray_address}" + (f" ({', '.join(devices)})" if devices else "")
+        if legacy or ray_address != "local":
+            return remote, [remote]
+        # A local instance runs its tasks here: GPU tasks when a CUDA device is asked for (or, with none,
+        # when there is one), else CPU tasks (wbp.distributed).
+        gpu = any(d.startswith("cuda") for d in devices) if devices else wp.is_cuda_available()
+        d = "cuda:0" if gpu else "cpu"
+        if gpu and not wp.is_cuda_available():  # refused by the run itself
+            return remote, [remote]
+        return f"ray local: Ray tasks on {device_name(d)}", [hardware(d)]
+    on = devices or [device]
+    kinds = sorted({hardware(d) for d in on})
+    if legacy:
+        line = ", ".join(device_name(d) for d in on) if len(set(on)) > 1 else device_name(on[0])
+        return line, kinds
+    line = ", ".join(dict.fromkeys(device_name(d) for d in on))
+    if len(on) > 1:
+        line += f", {len(on)} worker processes"
+    return line, kinds
+
+
 @dataclasses.dataclass
 class SceneJob:
     """The per-scene work of ``run_eval``: one benchmark scene and the methods to run on it (picklable)."""
@@ -628,7 +784,9 @@ def eval_scene(job: SceneJob, device: str) -> list[dict]:
     """
     bs = job.scene
     scene, models = bs.load()
-    if job.settings.heatmaps == "learned":
+    if job.settings.heatmaps != "learned":
+        bs.check_heat(scene, models)
+    else:
         from .seg import learned_heatmaps, torch_device
 
         heat = learned_heatmaps(scene.frame.rgb, models, job.settings.seg_weights, torch_device(device))
@@ -683,8 +841,9 @@ def run_eval(
     Writes under ``out_dir``: ``run.json`` first (``RUN_FILE``), ``table1.md``, ``table1.json`` ({"device",
     "settings", "methods": {method:
     {split: {"add_cm": [mean, std], "adds_cm": [mean, std], "n"}}}}), ``table2.md``, ``table2.json``
-    ({"device", "classes": {class: {method: fraction under 4 cm}}, "screwdriver_adds_cm",
+    ({"device", "settings", "classes": {class: {method: fraction under 4 cm}}, "screwdriver_adds_cm",
     "screwdriver_adds_pass"}), ``pass_rate.png`` and ``results.jsonl`` (one row per method and instance).
+    The JSON is standard: a figure of no instances (an empty split, no screwdriver) is null.
     While it runs, ``results.partial.jsonl`` collects the rows of each scene as it finishes (completion
     order); it is removed once ``results.jsonl`` is written, and kept when a scene failed.
 
@@ -705,11 +864,14 @@ def run_eval(
             ``scenes`` may add scenes to it, not leave any out).
 
     Returns:
-        ``{"table1": ..., "table2": ..., "rows": [...], "excluded": n, "resumed": scenes kept}``.
+        ``{"table1": ..., "table2": ..., "rows": [...], "excluded": n, "resumed": scenes kept, "device":
+        the device line of the headers}``.
 
     Raises:
         ValueError: A method is unknown or given twice.
-        RuntimeError: A scene failed (after all the others ran); the message lists each failure.
+        WbpError: A scene failed (after all the others ran): one line naming the failed scenes and their
+            errors (the tracebacks are in ``FAILURES_FILE``) and how to go on; the rows of the scenes that
+            finished are kept in ``results.partial.jsonl``.
         ConfigError: ``resume`` with a run in ``out_dir`` of other methods or settings, of scenes not in
             ``scenes``, or whose ``RUN_FILE`` has no solver configurations on record; without ``resume``,
             an ``out_dir`` that holds the rows of an earlier run (nothing is overwritten).
@@ -719,17 +881,13 @@ def run_eval(
     check_methods(methods)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    if ray_address is not None:
-        dev = f"ray {ray_address}" + (f" ({', '.join(devices)})" if devices else "")
-    elif devices and len(set(devices)) > 1:
-        dev = ", ".join(device_name(d) for d in devices)
-    else:
-        dev = device_name(devices[0] if devices else device)
+    dev, hardware = _run_devices(device, devices, ray_address)
     sett = dataclasses.asdict(settings)
     excluded = sum(len(s.excluded) for s in scenes)
     sett.update({"image": _image_size(scenes), "scenes": len(scenes), "excluded_instances": excluded})
     run = {
         "device": dev,
+        "hardware": hardware,
         "settings": sett,
         "methods": list(methods),
         "excluded": {bs.name: len(bs.excluded) for bs in scenes},
@@ -738,7 +896,7 @@ def run_eval(
     }
     partial, complete = out / "results.partial.jsonl", out / "results.jsonl"
     if resume:
-        kept = _resumable_rows(out, run, scenes)
+        kept = _resumable_rows(out, run, scenes, _run_devices(device, devices, ray_address, legacy=True)[0])
     else:
         earlier = [f.name for f in (complete, partial) if f.is_file() and f.stat().st_size]
         if earlier:
@@ -769,10 +927,23 @@ def run_eval(
         else []
     )
     failed = [r for r in results if not r.ok]
+    failures = out / FAILURES_FILE
     if failed:
-        lines = [f"{r.item.scene.name} on {r.device}: {r.one_line()}" for r in failed]
-        first = f"\nfirst failure:\n{failed[0].traceback}" if failed[0].traceback else ""
-        raise RuntimeError(f"{len(failed)} of {len(results)} scene(s) failed:\n" + "\n".join(lines) + first)
+        failures.write_text(
+            "".join(
+                f"{r.item.scene.name} on {r.device}: {r.one_line()}\n{r.traceback or ''}\n" for r in failed
+            )
+        )
+        lines = [f"{r.item.scene.name} ({r.one_line()})" for r in failed[:3]]
+        more = f" and {len(failed) - 3} more" if len(failed) > 3 else ""
+        finished = len(done) + len(results) - len(failed)
+        raise WbpError(
+            f"{len(failed)} of {len(results)} scene(s) failed: {'; '.join(lines)}{more} (tracebacks in "
+            f"{failures}); the {finished} scene(s) finished are kept in {partial}: `--resume` (same "
+            f"arguments) runs the others, `wbp eval --merge {out} --out OTHER` writes the tables of those "
+            "finished"
+        )
+    failures.unlink(missing_ok=True)
     rows: list[dict] = kept + [row for r in results for row in r.value]
     if kept:  # the order of one run: scene order, then method order (objects as they came)
         scene_at = {bs.name: i for i, bs in enumerate(scenes)}
@@ -782,21 +953,34 @@ def run_eval(
             f.write(json.dumps(row) + "\n")
     partial.unlink()
     t1, t2 = write_tables(rows, methods, out, dev, sett)
-    return {"table1": t1, "table2": t2, "rows": rows, "excluded": excluded, "resumed": len(done)}
+    return {
+        "table1": t1,
+        "table2": t2,
+        "rows": rows,
+        "excluded": excluded,
+        "resumed": len(done),
+        "device": dev,
+    }
 
 
-def _resumable_rows(out: Path, run: dict, scenes: Sequence[BenchScene]) -> list[dict]:
-    """The rows of an earlier run in ``out`` to keep when resuming with ``run`` (see ``run_eval``): those of
-    its complete ``results.jsonl``, else of its ``results.partial.jsonl``, for the scenes of ``scenes``
-    with a row for every method and instance (a scene cut off in the middle of its rows runs again);
-    [] when ``out`` holds no earlier run."""
+def _check_resumable(out: Path, run: dict, legacy_device: str = "") -> bool:
+    """Raise ConfigError unless the run in ``out`` may be resumed as ``run`` (its ``RUN_FILE`` contents; the
+    scene count aside): the same methods, the settings and solvers they use (``_run_diff``), and the same
+    hardware (its ``"hardware"``, or for a run that did not record it, its device line equal to
+    ``legacy_device``, this run's as wbp wrote it then: the rows' seconds would mix two machines'
+    otherwise). Returns whether ``out`` holds an earlier run."""
     if not (out / RUN_FILE).is_file():
         if any((out / f).is_file() for f in ("results.jsonl", "results.partial.jsonl")):
             raise ConfigError(
                 f"cannot resume the run in {out}: it has rows but no {RUN_FILE} saying how they were made"
             )
-        return []
-    prev = json.loads((out / RUN_FILE).read_text())
+        return False
+    try:
+        prev = json.loads((out / RUN_FILE).read_text())
+        if not isinstance(prev, dict) or not {"methods", "settings"} <= set(prev):
+            raise ValueError("not a run record")
+    except ValueError as e:
+        raise ConfigError(f"cannot resume the run in {out}: {out / RUN_FILE} does not read ({e})") from None
     if "solver_configs" not in prev:
         # Resuming would write this code's configurations over the record of rows made under unknown ones.
         raise ConfigError(
@@ -809,6 +993,58 @@ def _resumable_rows(out: Path, run: dict, scenes: Sequence[BenchScene]) -> list[
         diff.insert(0, f"methods: {prev['methods']} vs {run['methods']}")
     if diff:
         raise ConfigError(f"cannot resume the run in {out}: it was made otherwise ({', '.join(diff)})")
+    same = prev["hardware"] == run["hardware"] if "hardware" in prev else prev.get("device") == legacy_device
+    if not same:
+        raise ConfigError(
+            f"cannot resume the run in {out} on {run['device']}: it ran on {prev.get('device')}, and the "
+            "rows' seconds would mix two devices; resume it with its own --device/--devices/--ray, or run "
+            "afresh into another --out"
+        )
+    return True
+
+
+def check_resume(
+    methods: Sequence[str],
+    settings: EvalSettings,
+    out_dir: str | Path,
+    image: str,
+    device: str = "cpu",
+    devices: list[str] | None = None,
+    ray_address: str | None = None,
+) -> None:
+    """Raise ConfigError where ``run_eval(..., resume=True)`` would refuse the run in ``out_dir`` for its
+    methods, settings or device: a check to make before the scenes are generated (``benchmark_scenes``),
+    the scenes themselves being checked by ``run_eval``.
+
+    Args:
+        methods: As for ``run_eval``.
+        settings: As for ``run_eval``.
+        out_dir: As for ``run_eval``.
+        image: The scenes' image size, ``"WxH"``.
+        device: As for ``run_eval``.
+        devices: As for ``run_eval``.
+        ray_address: As for ``run_eval``.
+    """
+    dev, hardware = _run_devices(device, devices, ray_address)
+    run = {
+        "device": dev,
+        "hardware": hardware,
+        "settings": {**dataclasses.asdict(settings), "image": image},
+        "methods": list(methods),
+        "solver_configs": solver_configs(settings),
+    }
+    _check_resumable(Path(out_dir), run, _run_devices(device, devices, ray_address, legacy=True)[0])
+
+
+def _resumable_rows(
+    out: Path, run: dict, scenes: Sequence[BenchScene], legacy_device: str = ""
+) -> list[dict]:
+    """The rows of an earlier run in ``out`` to keep when resuming with ``run`` (see ``run_eval``): those of
+    its complete ``results.jsonl``, else of its ``results.partial.jsonl``, for the scenes of ``scenes``
+    with a row for every method and instance (a scene cut off in the middle of its rows runs again);
+    [] when ``out`` holds no earlier run. The run must be resumable as ``run`` (``_check_resumable``)."""
+    if not _check_resumable(out, run, legacy_device):
+        return []
     for name in ("results.jsonl", "results.partial.jsonl"):
         if not (out / name).is_file():
             continue
@@ -872,7 +1108,7 @@ def write_tables(
         methods: Methods in table order.
         out_dir: Output folder (exists).
         device: Device line of the headers.
-        settings: Settings line of the headers and ``table1.json["settings"]``.
+        settings: Settings line of the headers and ``table1.json["settings"]`` (and ``table2.json``'s).
         notes: Extra header lines of the Markdown tables (e.g. what a merge was made of).
 
     Returns:
@@ -881,10 +1117,8 @@ def write_tables(
     out = Path(out_dir)
     t1 = table1(rows, methods)
     t2 = table2(rows, methods)
-    (out / "table1.json").write_text(
-        json.dumps({"device": device, "settings": settings, "methods": t1}, indent=1)
-    )
-    (out / "table2.json").write_text(json.dumps({"device": device, **t2}, indent=1))
+    (out / "table1.json").write_text(_json({"device": device, "settings": settings, "methods": t1}))
+    (out / "table2.json").write_text(_json({"device": device, "settings": settings, **t2}))
     shown = {m: dict(splits) for m, splits in t1.items()}
     for m in methods:  # the md also shows the pass rate; the json keeps the required shape
         for split in shown[m]:
@@ -896,6 +1130,22 @@ def write_tables(
     (out / "table2.md").write_text(_table2_md(t2, methods, device, settings, notes))
     _plot(rows, methods, out / "pass_rate.png", device)
     return t1, t2
+
+
+def _json(value) -> str:
+    """``value`` as standard JSON (indented): a NaN (the mean of no instances) is null, as ``JSON.parse`` and
+    other strict readers take it."""
+
+    def clean(v):
+        if isinstance(v, float) and not math.isfinite(v):
+            return None
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [clean(x) for x in v]
+        return v
+
+    return json.dumps(clean(value), indent=1, allow_nan=False)
 
 
 def _run_of(folder: Path) -> tuple[dict, list[dict], bool]:
@@ -957,38 +1207,81 @@ def _settings_diff(a: dict, b: dict, free: Sequence[str] = MERGE_FREE) -> list[s
 
 def _configs_diff(a: dict[str, dict], b: dict[str, dict]) -> list[str]:
     """ "solver name: a vs b (methods)" for every ``Config`` field on which two runs' ``solver_configs``
-    differ, with the methods it differs for ("all solver methods" when every one)."""
+    differ, with the methods it differs for ("all solver methods" when every one of ``METHODS``)."""
     by_field: dict[str, list[str]] = {}
     for m in sorted(set(a) | set(b), key=lambda m: METHODS.index(m) if m in METHODS else len(METHODS)):
         ca, cb = a.get(m) or {}, b.get(m) or {}
         for k in sorted(set(ca) | set(cb)):
             if ca.get(k) != cb.get(k):
                 by_field.setdefault(f"solver {k}: {ca.get(k)!r} vs {cb.get(k)!r}", []).append(m)
-    n = len(set(a) | set(b))
     return [
-        f"{line} ({'all solver methods' if len(ms) == n else ', '.join(ms)})" for line, ms in by_field.items()
+        f"{line} ({'all solver methods' if set(ms) == set(METHODS) else ', '.join(ms)})"
+        for line, ms in by_field.items()
     ]
+
+
+SOLVER_SETTINGS = ("particles", "iterations", "max_rays", "config")
+"""Settings only the solver methods use (``METHODS``, and MP+RGB+ICP through the MP+RGB it refines)."""
+
+ICP_SETTINGS = ("icp_iterations", "icp_points", "heat_threshold", "min_points")
+"""Settings only the ICP methods use (DRN+ICP, MP+RGB+ICP); ``n_proposals`` is DRN+ICP's alone."""
+
+
+def _solvers(methods: Sequence[str]) -> list[str]:
+    """The solver methods (``METHODS``) whose ``Config`` the methods run, in ``METHODS`` order."""
+    ran = set(methods) | ({"MP+RGB"} if "MP+RGB+ICP" in methods else set())
+    return [m for m in METHODS if m in ran]
+
+
+def _used_settings(methods: Sequence[str]) -> set[str]:
+    """The settings of ``SOLVER_SETTINGS``, ``ICP_SETTINGS`` and ``n_proposals`` that some of the methods
+    use (every other setting, the seed and the heatmaps', every method uses)."""
+    used = set(SOLVER_SETTINGS) if _solvers(methods) else set()
+    if {"DRN+ICP", "MP+RGB+ICP"} & set(methods):
+        used |= set(ICP_SETTINGS)
+    if "DRN+ICP" in methods:
+        used.add("n_proposals")
+    return used
+
+
+def _unused_settings(a: dict, b: dict) -> set[str]:
+    """The settings that two runs (their ``RUN_FILE`` contents) need not share: those the methods of one
+    of them do not use, and the segmentation weights unless both ran on learned heatmaps."""
+    free = {*SOLVER_SETTINGS, *ICP_SETTINGS, "n_proposals"} - (
+        _used_settings(a["methods"]) & _used_settings(b["methods"])
+    )
+    if a["settings"].get("heatmaps") != "learned" or b["settings"].get("heatmaps") != "learned":
+        free.add("seg_weights")  # simulated heatmaps on one side: the heatmaps setting differs, or none ran
+    return free
 
 
 def _run_diff(a: dict, b: dict) -> list[str]:
     """How two runs (their ``RUN_FILE`` contents) were made otherwise, one item per difference; [] when
-    their rows may go together (``merge_runs``, ``--resume``). Where both recorded their solver methods'
-    configurations, those are compared, not the ``--config`` overrides and defaults that made them (a
-    ``NAME=VALUE`` that a later default equals is the same run); else the settings and the defaults."""
+    their rows may go together (``merge_runs``, ``--resume``). Only what the methods of both use is
+    compared (``_unused_settings``: runs of MP+RGB-D that differ in ``icp_points`` go together, as DRN+ICP
+    runs that differ in ``particles``; solvers only where both ran one). Where both recorded their solver
+    methods' configurations, those are compared (of the solver methods either ran), not the ``--config``
+    overrides and defaults that made them (a ``NAME=VALUE`` that a later default equals is the same run);
+    else the settings and the defaults."""
+    free = (*MERGE_FREE, *sorted(_unused_settings(a, b)))
+    solvers = (
+        _solvers([*a["methods"], *b["methods"]]) if _solvers(a["methods"]) and _solvers(b["methods"]) else []
+    )
     if "solver_configs" in a and "solver_configs" in b:
-        return _settings_diff(a["settings"], b["settings"], (*MERGE_FREE, "config")) + _configs_diff(
-            a["solver_configs"], b["solver_configs"]
+        return _settings_diff(a["settings"], b["settings"], (*free, "config")) + _configs_diff(
+            {m: a["solver_configs"].get(m) for m in solvers}, {m: b["solver_configs"].get(m) for m in solvers}
         )
-    return _settings_diff(a["settings"], b["settings"]) + _defaults_diff(a, b)
+    return _settings_diff(a["settings"], b["settings"], free) + (_defaults_diff(a, b) if solvers else [])
 
 
 def merge_runs(folders: Sequence[str | Path], out_dir: str | Path) -> dict:
     """Tables of several ``run_eval`` outputs together: methods run apart, or scenes run apart (a run cut
     short contributes its ``results.partial.jsonl``, the scenes it finished).
 
-    The runs must share every setting but the scene count (``MERGE_FREE``) and, where they recorded them,
-    their solver methods' configurations (``solver_configs``: ``--config`` overrides that spell the same
-    solver otherwise are no difference), and no (method, scene, object) may come twice. Writes the tables,
+    Every two runs must share every setting but the scene count (``MERGE_FREE``) that the methods of both
+    use (``_run_diff``) and, where they recorded them, their solver methods' configurations
+    (``solver_configs``: ``--config`` overrides that spell the same solver otherwise are no difference),
+    and no (method, scene, object) may come twice. Writes the tables,
     the plot and ``results.jsonl`` of the union under ``out_dir``, with a header line naming each input, how
     many scenes it gave each of its methods and its ``--config``.
 
@@ -1006,11 +1299,17 @@ def merge_runs(folders: Sequence[str | Path], out_dir: str | Path) -> dict:
     if not folders:
         raise ValueError("nothing to merge")
     runs = [(Path(f), *_run_of(Path(f))) for f in folders]
-    for folder, run, _, _ in runs[1:]:
-        diff = _run_diff(runs[0][1], run)
-        if diff:
-            raise ValueError(f"{runs[0][0]} and {folder} were run with other settings ({', '.join(diff)})")
-    base = {k: v for k, v in runs[0][1]["settings"].items() if k not in MERGE_FREE}
+    for i, (first, run_a, _, _) in enumerate(runs):  # every pair: what two runs share, a third may not use
+        for folder, run, _, _ in runs[i + 1 :]:
+            diff = _run_diff(run_a, run)
+            if diff:
+                raise ValueError(f"{first} and {folder} were run with other settings ({', '.join(diff)})")
+    # Each setting as the first run that uses it ran it (those no method uses: the first run's).
+    base = {
+        k: next((r["settings"].get(k, v) for _, r, _, _ in runs if k in _used_settings(r["methods"])), v)
+        for k, v in runs[0][1]["settings"].items()
+        if k not in MERGE_FREE
+    }
     rows: list[dict] = []
     seen: dict[tuple, Path] = {}
     notes = []
@@ -1060,10 +1359,15 @@ def merge_runs(folders: Sequence[str | Path], out_dir: str | Path) -> dict:
         f.writelines(json.dumps(r) + "\n" for r in rows)
     dev = " + ".join(devices)
     merged = {"device": dev, "settings": sett, "methods": methods, "excluded": excluded}
-    for key in ("solver_defaults", "solver_configs"):  # kept where every input agrees on them
-        recorded = [run[key] for _, run, _, _ in runs if key in run]
-        if len(recorded) == len(runs) and all(r == recorded[0] for r in recorded):
-            merged[key] = recorded[0]
+    solving = [run for _, run, _, _ in runs if _solvers(run["methods"])] or [run for _, run, _, _ in runs]
+    recorded = [run["solver_defaults"] for run in solving if "solver_defaults" in run]
+    if len(recorded) == len(solving) and all(r == recorded[0] for r in recorded):
+        merged["solver_defaults"] = recorded[0]  # kept where every input that ran a solver agrees on them
+    if all("solver_configs" in run for _, run, _, _ in runs):  # each solver's as the run of it ran it
+        merged["solver_configs"] = {
+            m: next((r for r in solving if m in _solvers(r["methods"])), solving[0])["solver_configs"][m]
+            for m in runs[0][1]["solver_configs"]
+        }
     (out / RUN_FILE).write_text(json.dumps(merged, indent=1))
     t1, t2 = write_tables(rows, methods, out, dev, sett, ["Merged from:", *notes])
     return {"table1": t1, "table2": t2, "rows": rows, "excluded": n_excluded}
