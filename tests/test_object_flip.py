@@ -1026,3 +1026,40 @@ def test_bundled_tools_leave_out_their_long_axis_where_round(device):
         7,
         7,
     ]
+
+
+@wp.kernel
+def _decide_of(
+    margin: float,
+    settle: int,
+    turn: wp.array(dtype=wp.transform),
+    turn_score: wp.array(dtype=float),
+    stay: wp.array(dtype=wp.transform),
+    stay_score: wp.array(dtype=float),
+    base: wp.array(dtype=float),
+    flip_out: wp.array(dtype=wp.transform),
+    flip_on_out: wp.array(dtype=int),
+    gain_out: wp.array(dtype=float),
+):
+    o = wp.tid()
+    flip_k.decide(
+        o, margin, settle, turn, turn_score, stay, stay_score, base, flip_out, flip_on_out, gain_out
+    )
+
+
+def test_a_tie_at_the_default_margin_turns_nothing(device):
+    """At the default object_flip_margin (0), a turn that only ties the stay, and a stay that only ties the
+    estimate, are not taken (an object out of view scores every candidate alike); one 1e-3 better is."""
+    assert Config().object_flip_margin == 0.0
+    t = wp.array(
+        [wp.transform(wp.vec3(0.1, 0.0, 0.0), wp.quat_identity())], dtype=wp.transform, device=device
+    )
+    for turn, stay, base, want in ((-3.0, -3.0, -3.0, 0), (-2.999, -3.0, -3.0, 1), (-3.0, -3.0, -3.001, 2)):
+        scores = [wp.array([v], dtype=float, device=device) for v in (turn, stay, base)]
+        flip = wp.zeros(1, dtype=wp.transform, device=device)
+        on = wp.full(1, 7, dtype=int, device=device)
+        gain = wp.zeros(1, dtype=float, device=device)
+        inputs = [0.0, 1, t, scores[0], t, scores[1], scores[2]]
+        wp.launch(_decide_of, dim=1, inputs=inputs, outputs=[flip, on, gain], device=device)
+        assert on.numpy()[0] == want, (turn, stay, base)
+        assert gain.numpy()[0] == pytest.approx(turn - stay, abs=1e-6)

@@ -356,3 +356,41 @@ def test_flip_axes_uniform(device, rng):
     n_total = n_parts * n
     sd = np.sqrt(n_total * (1 / 3) * (2 / 3))
     assert np.all(np.abs(counts - n_total / 3) < 6 * sd), counts
+
+
+@wp.kernel
+def _systematic_of(cdf: wp.array2d(dtype=float), n_draws: int, u0: float, out: wp.array(dtype=int)):
+    i = wp.tid()
+    out[i] = res_k.systematic_index(cdf, 0, i, n_draws, u0)
+
+
+def test_systematic_draw_on_a_cdf_value_skips_zero_weights(device):
+    """Offset 0 puts the draws exactly on cdf values: weights (0, 0, 1, 0, 1) give particles 2 and 4, never
+    a zero-weight one (the half-open intervals [cdf[k-1], cdf[k]); a random offset never lands there)."""
+    cdf = wp.array(np.array([[0.0, 0.0, 1.0, 1.0, 2.0]], dtype=np.float32), dtype=float, device=device)
+    out = wp.zeros(2, dtype=int, device=device)
+    wp.launch(_systematic_of, dim=2, inputs=[cdf, 2, 0.0], outputs=[out], device=device)
+    assert out.numpy().tolist() == [2, 4]
+
+
+def test_row_max_in_the_last_slot_of_a_chunk(device):
+    """A row's only maximum in the last slot of a scan chunk (63, 127) or of the row is found, and the cdf
+    normalised by it (random rows put their maximum there in about one seed of four)."""
+    n_parts, n_cap = 3, 200
+    log_w = np.zeros((n_parts, n_cap), dtype=np.float32)
+    log_w[0, 63] = log_w[1, 127] = log_w[2, n_cap - 1] = 5.0
+    buf = R.ResampleBuffers.allocate(n_parts, n_cap, 10, device)
+    R.normalize_weights(wp.array(log_w, dtype=float, device=device), buf, device)
+    assert buf.best_idx.numpy().tolist() == [63, 127, n_cap - 1]
+    np.testing.assert_array_equal(buf.best_logw.numpy(), 5.0)
+    np.testing.assert_allclose(buf.cdf.numpy()[:, -1], 1.0 + (n_cap - 1) * np.exp(-5.0), rtol=1e-5)
+
+
+def test_pixel_cdf_weighs_heat_strictly_above_the_threshold():
+    """Pixels at heat exactly the threshold get no proposal weight: the cdf steps only at the one above."""
+    heat = np.zeros((1, 4, 4), dtype=np.float32)
+    heat[0, 0, :2] = 0.5
+    heat[0, 1, 1] = 0.75
+    cdf, ok = R.build_pixel_cdf(heat, np.ones((4, 4), np.float32), 0.5)
+    assert ok[0]
+    np.testing.assert_array_equal(np.flatnonzero(np.diff(np.concatenate([[0.0], cdf[0]]))), [5])

@@ -13,6 +13,7 @@ from reference import raycast_pixels_reference, raycast_reference
 from wbp.assets import TOOLS, tool_urdf
 from wbp.geometry import bounding_box, bounding_sphere, matrix_to_pq, pixel_intrinsics, pq_to_matrix
 from wbp.io import load_object
+from wbp.kernels.unary import ray_strides
 from wbp.model import axis_angle_matrix
 from wbp.types import Config
 from wbp.unary import compute_unary, launch_unary
@@ -709,3 +710,46 @@ def test_launch_rejects_mismatched_shapes(device):
     for name, value in bad:
         with pytest.raises(ValueError):
             launch_unary(**(one | {name: value}), device=device)
+
+
+@wp.kernel
+def _ray_strides_of(
+    box: wp.array(dtype=wp.vec2i), area: wp.array(dtype=float), max_rays: int, out: wp.array(dtype=wp.vec2i)
+):
+    i = wp.tid()
+    out[i] = ray_strides(box[i][0], box[i][1], area[i], max_rays)
+
+
+def test_ray_strides_of_a_thin_box_go_to_its_long_side(device):
+    """A box thin along x (20 x 600 px, S = 32): its stride along x is cut to 1, so the one along y grows to
+    ceil(A / (S^2 kx)) = 12 and the cells keep about S^2 rays; a box thin along y is the transpose (no other
+    test has a part thin along the image's x, where a lost branch cast 3x the rays unseen)."""
+    boxes = [(20, 600), (600, 20), (40, 900), (900, 40), (300, 250)]
+    box = wp.array([wp.vec2i(w, h) for w, h in boxes], dtype=wp.vec2i, device=device)
+    area = wp.array([float(w * h) for w, h in boxes], dtype=float, device=device)
+    out = wp.zeros(len(boxes), dtype=wp.vec2i, device=device)
+    wp.launch(_ray_strides_of, dim=len(boxes), inputs=[box, area, 32], outputs=[out], device=device)
+    k = out.numpy()
+    assert tuple(k[0]) == (1, 12) and tuple(k[1]) == (12, 1)
+    np.testing.assert_array_equal(k[2], k[3][::-1])
+    for (w, h), (kx, ky) in zip(boxes, k, strict=True):
+        assert kx * ky >= w * h / 32**2
+
+
+def test_depth_overlap_needs_heat_strictly_above_the_threshold(device):
+    """Heat exactly at heat_threshold (a quantised or 0/1 heatmap) is not above it: a box's pixels at heat
+    0.5 with threshold 0.5 overlap nowhere and add no depth error; at 0.5 + 1 ulp every hit pixel with depth
+    overlaps (random heat never lands on the threshold)."""
+    width, height = 40, 30
+    K = np.array([[60.0, 0.0, 20.0], [0.0, 60.0, 15.0], [0.0, 0.0, 1.0]])
+    mesh = warp_mesh(trimesh.creation.box(extents=(0.08, 0.08, 0.08)), device)
+    pose = np.eye(4)
+    pose[2, 3] = 0.5
+    depth = np.full((height, width), 0.45, dtype=np.float32)
+    cfg = Config(max_rays=0, heat_threshold=0.5, occlusion_margin=0.0, depth_max_error=0.04)
+    heat = np.full((1, height, width), 0.5, dtype=np.float32)
+    _, st = compute_unary([mesh], pose[None, None], heat, depth, K, cfg, device=device)
+    assert st[0, 0, 0] > 50 and st[0, 0, 3] == 0.0 and st[0, 0, 2] == 0.0
+    heat[:] = np.nextafter(np.float32(0.5), np.float32(1.0))
+    _, st = compute_unary([mesh], pose[None, None], heat, depth, K, cfg, device=device)
+    assert st[0, 0, 3] == st[0, 0, 0]
