@@ -204,7 +204,8 @@ def localize_job(job: LocalizeJob, device: str) -> dict:
     scene = fill_heatmaps(scene, models, job.scene, job.heatmaps, job.seg_weights, device, quiet=True)
     if learned:
         notes.append(f"heatmaps of {', '.join(learned)} from the segmentation network")
-    notes += heatmap_notes(scene, models, config)
+        notes += [n for n in [training_scene_note(job.scene, job.seg_weights)] if n]
+    notes += learned_heat_notes(heatmap_notes(scene, models, config), learned, job.seg_weights)
     out = Path(job.out)
     out.mkdir(parents=True, exist_ok=True)
     trace = out / "trace.rrd" if job.trace else None
@@ -254,8 +255,8 @@ def fill_heatmaps(
         The scene, its frame's heatmaps completed.
 
     Raises:
-        SceneError: Heatmaps are needed but there are no weights, or an object is a tool the network does not
-            know.
+        SceneError: Heatmaps are needed but there are no weights, they are no usable checkpoint (one line
+            naming the file), or an object is a tool the network does not know.
     """
     todo = _needs_network(scene, heatmaps)
     if not todo:
@@ -285,6 +286,59 @@ def fill_heatmaps(
         )
     frame = dataclasses.replace(scene.frame, heatmaps={**scene.frame.heatmaps, **heat})
     return dataclasses.replace(scene, frame=frame)
+
+
+LEARNED = "learned heatmaps of "
+"""How ``learned_heat_notes`` starts a note on the network's heatmaps (no file of the scene folder)."""
+
+
+def learned_heat_notes(lines: list[str], learned: list[str], weights: str | None) -> list[str]:
+    """``heatmap_notes`` with the notes on objects whose heatmaps came from the network (``learned``) naming
+    the network instead of the scene's ``heatmaps/<object>`` files, which were not used."""
+    from wbp.seg import WEIGHTS_PATH
+
+    name = Path(weights).name if weights else WEIGHTS_PATH.name
+    out = []
+    for line in lines:
+        for obj in learned:
+            head = f"heatmaps/{obj}"
+            rest = line[len(head) :]
+            if line.startswith(head) and rest[:1] in (":", "/"):
+                part = rest[1:].split(":", 1)[0].removesuffix(".png") if rest.startswith("/") else ""
+                line = f"{LEARNED}{obj}{'/' + part if part else ''} ({name}):" + rest.split(":", 1)[1]
+                break
+        out.append(line)
+    return out
+
+
+def training_scene_note(folder, weights: str | None) -> str | None:
+    """A note when a scene folder that ``wbp synth`` (or ``wbp eval``) wrote is one the segmentation weights
+    were trained or validated on: its synth.json's seed is one of their scenes' (``wbp.seg.training_seeds``,
+    from the weights' record). Their heatmaps are then optimistic. None when it is not, or nothing tells."""
+    from wbp.seg import WEIGHTS_PATH, scene_clutter, scene_tools, training_seeds
+
+    try:
+        meta = json.loads((Path(folder) / "synth.json").read_text())
+        seed = meta["seed"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    seeds = training_seeds(weights)
+    if not isinstance(seed, int) or isinstance(seed, bool) or not seeds or seed not in seeds:
+        return None
+    name = Path(weights).name if weights else WEIGHTS_PATH.name
+    clutter = "high" if "distractor" in meta.get("legend", []) else "none"
+    tools = len(meta.get("joint_values") or {})
+    if clutter == scene_clutter(seed) and tools == scene_tools(seed):
+        return (
+            f"synth.json: seed {seed}: this scene is one the segmentation weights ({name}) were trained or "
+            "validated on (the same tools, poses and textures): their heatmaps are optimistic here; test "
+            "them on scenes of another wbp synth --seed"
+        )
+    return (
+        f"synth.json: seed {seed} is that of a scene the segmentation weights ({name}) were trained or "
+        f"validated on, with other clutter or tools ({scene_clutter(seed)}, {scene_tools(seed)} tools; this "
+        "one another layout)"
+    )
 
 
 def _devices(args: argparse.Namespace) -> list[str] | None:
@@ -416,9 +470,13 @@ def run_localize(args: argparse.Namespace) -> int:
     if args.seg_weights and not _needs_network(scene, args.heatmaps):
         unused = f"--seg-weights {args.seg_weights} unused: every object has heatmaps of its own"
         print(f"note: {unused} (give --heatmaps learned to replace them)", file=sys.stderr)
+    learned = _needs_network(scene, args.heatmaps)
     scene = fill_heatmaps(scene, models, args.scene, args.heatmaps, args.seg_weights, device)
-    for line in heatmap_notes(scene, models, config):
-        print(f"note: {Path(args.scene) / line}", file=sys.stderr)
+    seen = training_scene_note(args.scene, args.seg_weights) if learned else None
+    if seen:
+        print(f"note: {Path(args.scene) / seen}", file=sys.stderr)
+    for line in learned_heat_notes(heatmap_notes(scene, models, config), learned, args.seg_weights):
+        print(f"note: {line if line.startswith(LEARNED) else Path(args.scene) / line}", file=sys.stderr)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     trace = out / "trace.rrd" if args.trace else None

@@ -37,15 +37,19 @@ def add_train_seg_parser(subparsers: argparse._SubParsersAction) -> argparse.Arg
     )
     p.add_argument("--scenes", type=int, default=300, help="synthetic scenes to generate (default: 300)")
     p.add_argument("--epochs", type=int, default=10, help="training epochs (default: 10)")
-    p.add_argument("--out", required=True, help="weights file to write (.pt)")
-    p.add_argument("--device", default="cpu", help="torch device, cpu or cuda (default: cpu)")
+    p.add_argument(
+        "--out", required=True, help="weights file to write (.pt; its record goes beside it, .json)"
+    )
+    p.add_argument("--device", default="cpu", help="torch device: cpu, cuda[:i] or mps (default: cpu)")
     p.add_argument("--width-mult", type=float, default=0.25, help="channel multiplier (default: 0.25)")
     p.add_argument("--res", type=_parse_res, default=(160, 120), help="training crop WxH (default: 160x120)")
     p.add_argument("--frame-scale", type=float, default=1.5, help="frames are rendered at this x res (1.5)")
     p.add_argument("--batch", type=int, default=8, help="crops per step (default: 8)")
     p.add_argument("--lr", type=float, default=3e-3, help="peak learning rate (default: 3e-3)")
-    p.add_argument("--seed", type=int, default=0, help="base seed (default: 0)")
-    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default: 2)")
+    p.add_argument(
+        "--seed", type=int, default=0, help="base seed; the scenes are none of wbp synth's (default: 0)"
+    )
+    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (default: 2; 0: torch's own)")
     p.add_argument(
         "--workers", type=int, default=0, help="processes generating scenes (default: 0, this one)"
     )
@@ -67,23 +71,13 @@ def run_train_seg(args: argparse.Namespace) -> int:
         The exit code (0).
 
     Raises:
-        WbpError: An argument is out of range.
+        WbpError: An argument is out of range or names a device that is not here (checked before any scene is
+            generated), or ``--out`` is the shipped weights or does not end in .pt.
     """
-    from wbp.seg import TrainConfig, train_seg
+    from pathlib import Path
 
-    if args.scenes < 10:
-        raise WbpError(f"--scenes must be >= 10 (one in ten validates), got {args.scenes}")
-    if args.epochs < 1 or args.batch < 1:
-        raise WbpError(f"--epochs and --batch must be >= 1, got {args.epochs}, {args.batch}")
-    if args.width_mult <= 0 or args.frame_scale < 1.0:
-        raise WbpError(
-            f"--width-mult must be > 0 and --frame-scale >= 1, got {args.width_mult}, {args.frame_scale}"
-        )
-    if args.device.startswith("cuda"):
-        import torch
+    from wbp.seg import WEIGHTS_PATH, TrainConfig, train_seg
 
-        if not torch.cuda.is_available():
-            raise WbpError(f"--device {args.device}: torch sees no CUDA device")
     cfg = TrainConfig(
         scenes=args.scenes,
         epochs=args.epochs,
@@ -99,6 +93,12 @@ def run_train_seg(args: argparse.Namespace) -> int:
         workers=args.workers,
         max_minutes=args.max_minutes,
     )
+    cfg.check(lambda field: "--" + field.replace("_", "-"))
+    if Path(args.out).resolve() == WEIGHTS_PATH.resolve():
+        raise WbpError(
+            f"--out {args.out} is the shipped weights: train into another file (and copy it there, with its "
+            ".json record, if it is to replace them)"
+        )
     start = time.perf_counter()
     command = "wbp " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else "wbp train-seg"
     record = train_seg(cfg, args.out, command=command)

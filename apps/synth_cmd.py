@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import sys
 import time
 from pathlib import Path
 
@@ -37,12 +38,20 @@ def add_synth_parser(subparsers: argparse._SubParsersAction) -> argparse.Argumen
     p.add_argument("--width", type=int, default=640, help="image width [px] (default: 640; K scales with it)")
     p.add_argument("--height", type=int, default=480, help="image height [px] (default: 480)")
     p.add_argument("--device", default=None, help="Warp device to render on (default: cuda when present)")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep the scene folders an earlier run with the same options left in OUT, write the others",
+    )
     p.set_defaults(func=run_synth)
     return p
 
 
 def run_synth(args: argparse.Namespace) -> int:
     """Run ``wbp synth``: generate the scenes and print where they went.
+
+    Every scene folder is written whole or not at all (``wbp.synth.generate_dataset``); on an interrupt or a
+    failed layout, the scenes before stay and the message says how many.
 
     Args:
         args: Parsed arguments of the ``synth`` subcommand.
@@ -51,9 +60,10 @@ def run_synth(args: argparse.Namespace) -> int:
         The exit code (0).
 
     Raises:
-        WbpError: An argument is out of range, or ``--out`` already holds scene folders.
+        WbpError: An argument is out of range, the device is not here, ``--out`` already holds scene
+            folders (without ``--resume``), or a scene could not be laid out.
     """
-    from wbp.synth import SynthConfig, generate_dataset
+    from wbp.synth import MAX_IMAGE_SIDE, SynthConfig, generate_dataset, render_device
 
     if args.scenes < 1:
         raise WbpError(f"--scenes must be >= 1, got {args.scenes}")
@@ -63,22 +73,34 @@ def run_synth(args: argparse.Namespace) -> int:
         raise WbpError(f"--tools must lie in [1, 8], got {args.tools}")
     if args.quality is not None and not 0.0 <= args.quality <= 1.0:
         raise WbpError(f"--quality must lie in [0, 1], got {args.quality}")
-    if args.width < 8 or args.height < 8:
-        raise WbpError(f"--width and --height must be >= 8, got {args.width} x {args.height}")
-    earlier = sorted(p.name for p in Path(args.out).glob("scene_*") if p.is_dir())
-    if earlier:  # new scenes would replace some of them and leave the others: a mixed data set
+    if not (8 <= args.width <= MAX_IMAGE_SIDE and 8 <= args.height <= MAX_IMAGE_SIDE):
+        raise WbpError(
+            f"--width and --height must lie in [8, {MAX_IMAGE_SIDE}], got {args.width} x {args.height}"
+        )
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise WbpError(f"--out {args.out}: is a file, not a folder to write into")
+    earlier = sorted(p.name for p in out.glob("scene_*") if p.is_dir())
+    if earlier and not args.resume:  # new scenes would replace some of them and leave the others
         more = ", ..." if len(earlier) > 3 else ""
         raise WbpError(
             f"--out {args.out} already holds {len(earlier)} scene folder(s) ({', '.join(earlier[:3])}{more})"
-            ": give a new or empty folder"
+            ": give a new or empty folder, or --resume to complete a run of the same options"
         )
-    device = args.device
-    if device is None:
+    if args.device is None:
         import warp as wp
 
         device = "cuda:0" if wp.is_cuda_available() else "cpu"
+    else:
+        device = render_device(args.device, "--device")
     config = dataclasses.replace(SynthConfig(), width=args.width, height=args.height)
     start = time.perf_counter()
+
+    def complete() -> int:
+        return sum(1 for i in range(args.scenes) if (out / f"scene_{i:04d}").is_dir())
+
+    kept = complete() if args.resume else 0
+
     try:
         folders = generate_dataset(
             args.out,
@@ -89,9 +111,19 @@ def run_synth(args: argparse.Namespace) -> int:
             quality=args.quality,
             config=config,
             device=device,
+            progress=sys.stderr.isatty(),  # no bar in a log file
+            resume=args.resume,
         )
+    except KeyboardInterrupt:
+        print(
+            f"wbp synth: {complete()} of {args.scenes} scene folders in {args.out} are complete; the same "
+            "command with --resume writes the others",
+            file=sys.stderr,
+        )
+        raise
     except ValueError as e:
         raise WbpError(str(e)) from e
     seconds = time.perf_counter() - start
-    print(f"wbp synth: wrote {len(folders)} scenes to {args.out} in {seconds:.1f} s on {device}")
+    note = f" ({kept} kept from before)" if kept else ""
+    print(f"wbp synth: wrote {len(folders) - kept} scenes{note} to {args.out} in {seconds:.1f} s on {device}")
     return 0

@@ -1,7 +1,8 @@
 """Per-part IoU of segmentation weights on held-out synthetic scenes (seeds the training never saw).
 
-The test scenes come from base seed ``--seed`` (training uses ``TrainConfig.seed``, 0 by default),
-uncluttered or cluttered by seed parity (``wbp.seg.scene_clutter``), with 2-8 tools, rendered at the
+The test scenes come from base seed ``--seed`` (``wbp.synth.scene_seed``; training uses ``TrainConfig.seed``,
+0 by default, and the record's ``scene_stream``: any test seed among the training or validation scenes stops
+the run), uncluttered or cluttered by seed parity (``wbp.seg.scene_clutter``), with 2-8 tools, rendered at the
 weights' training frame size. IoU is taken at threshold 0.5, with intersections and unions summed over all
 scenes of a split; the mean runs over the part classes present in the split. Writes ``<out>.json`` and
 ``<out>.md``.
@@ -20,7 +21,7 @@ import time
 import torch
 
 from wbp import quiet_warp
-from wbp.seg import WEIGHTS_PATH, evaluate, load_weights, make_scenes, scene_clutter, split_seeds
+from wbp.seg import WEIGHTS_PATH, evaluate, load_weights, make_scenes, scene_clutter, training_seeds
 from wbp.synth import scene_seed
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -45,9 +46,8 @@ def main(argv: list[str] | None = None) -> int:
     record = json.loads(record_path.read_text()) if record_path.is_file() else {}
     model, _, (w, h) = load_weights(weights, args.device)
     seeds = [scene_seed(args.seed, i) for i in range(args.scenes)]
-    train_base = record.get("seed", 0)
-    n_gen = record.get("scenes", {}).get("generated", 0)
-    seen = set(sum(split_seeds(n_gen, train_base), [])) if n_gen else set()
+    # The training and validation seeds of the stream the record names (wbp synth's for a record without one).
+    seen = training_seeds(weights) or set()
     overlap = len(seen.intersection(seeds))
     if overlap:
         raise SystemExit(f"{overlap} test seeds were training or validation scenes: pick another --seed")

@@ -474,6 +474,55 @@ def test_rewrite_removes_stale_scene_files(tmp_path, rng):
     assert set(back.frame.heatmaps) == {"tool"} and back.gt is None
 
 
+@pytest.mark.parametrize("error", [KeyboardInterrupt, SceneError])
+def test_interrupted_write_of_a_new_folder_leaves_nothing(tmp_path, rng, monkeypatch, error):
+    """A write into a new folder that stops midway (Ctrl-C, or a full disk's SceneError) leaves no folder and
+    no hidden partial one: it was a folder with camera.json, rgb, depth and objects.json but no heatmaps or
+    gt.json, which read_scene took for a complete scene without ground truth."""
+    import wbp.io.scene
+
+    scene = _random_scene(rng, tmp_path / "src")
+    real = wbp.io.scene._write_image
+
+    def stop(file, image):
+        if "heatmaps" in str(file):
+            raise error("disk full") if error is SceneError else error
+        return real(file, image)
+
+    monkeypatch.setattr(wbp.io.scene, "_write_image", stop)
+    with pytest.raises(error):
+        write_scene(tmp_path / "new", scene)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["src"]
+    monkeypatch.setattr(wbp.io.scene, "_write_image", real)
+    write_scene(tmp_path / "new", scene)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["new", "src"]
+    assert read_scene(tmp_path / "new").gt is not None
+
+
+def test_write_scene_writes_camera_json_last(tmp_path, rng, monkeypatch):
+    """camera.json, which makes a folder a scene (read_scene, localize's batch), is written last: a process
+    killed outright mid-write leaves a folder that does not read as a scene."""
+    import wbp.io.scene
+
+    order = []
+    for name in ("_write_image", "_write_json"):
+        real = getattr(wbp.io.scene, name)
+        monkeypatch.setattr(wbp.io.scene, name, lambda f, x, real=real: (order.append(f.name), real(f, x))[1])
+    scene = _random_scene(rng, tmp_path / "src")
+    write_scene(tmp_path / "new", scene)
+    assert order[-1] == "camera.json" and order.count("camera.json") == 1 and "gt.json" in order
+    order.clear()
+    write_scene(tmp_path / "new", scene)  # into an existing folder, in place
+    assert order[-1] == "camera.json"
+
+
+def test_write_scene_refuses_a_file_for_a_folder(tmp_path, rng):
+    scene = _random_scene(rng, tmp_path / "src")
+    (tmp_path / "f").write_text("")
+    with pytest.raises(SceneError, match="is a file, not a scene folder"):
+        write_scene(tmp_path / "f", scene)
+
+
 def test_quantize_known_values():
     """quantize_depth rounds to multiples of depth_scale, quantize_heatmap to multiples of 1/255."""
     d = np.array([[0.0, 0.0012, 0.0016, 1.2344]], dtype=np.float32)

@@ -1,6 +1,8 @@
 """Tests of the learned part heatmaps (wbp.seg): network shapes, the soft Jaccard loss, training, weights."""
 
 import json
+import os
+import re
 import shutil
 from pathlib import Path
 
@@ -363,6 +365,7 @@ def test_train_seg_budget_and_record(tmp_path):
     record = train_seg(cfg, tmp_path / "w.pt", command="test", progress=False)
     assert record["epochs"] == 1 and record["epochs_asked"] == 4 and len(record["history"]) == 1
     assert record["scenes"]["train"] + record["scenes"]["val"] <= 10 and record["frame_res"] == [96, 72]
+    assert record["scene_stream"] == "train-seg" and record["history"][0]["bce_weight"] == cfg.bce_weight
     saved = json.loads((tmp_path / "w.json").read_text())
     assert saved["history"] == record["history"] and saved["command"] == "test"
     model, classes, frame = load_weights(tmp_path / "w.pt")
@@ -374,6 +377,346 @@ def test_train_seg_needs_validation_scenes(tmp_path):
     than record a validation IoU it never measured."""
     from wbp.seg import TrainConfig, train_seg
 
-    with pytest.raises(ValueError, match="at least 10 scenes"):
+    with pytest.raises(ValueError, match=r"scenes must be an integer >= 10 \(one in ten validates\)"):
         train_seg(TrainConfig(scenes=9), tmp_path / "w.pt", progress=False)
     assert not list(tmp_path.iterdir())
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Review findings: seeds, output paths, devices, arguments, checkpoints, interrupts
+# ---------------------------------------------------------------------------------------------------------
+
+
+def test_training_scenes_are_none_of_wbp_synths():
+    """train-seg's scene seeds come from a stream of their own: none is the seed of a `wbp synth` scene of
+    the same (or a nearby) base seed, so that `wbp synth --seed 0` holds no training image of `wbp train-seg
+    --seed 0`. The old stream (records without scene_stream, the shipped weights) is still what it was."""
+    from wbp.seg import split_seeds, train_scene_seed
+    from wbp.synth import scene_seed
+
+    train, val = split_seeds(300, 0)
+    synth = {scene_seed(base, i) for base in range(3) for i in range(300)}
+    assert not synth & (set(train) | set(val))
+    assert len(set(train) | set(val)) == 300
+    old_train, old_val = split_seeds(20, 0, "synth")
+    assert old_train + old_val == [scene_seed(0, i) for i in range(20) if i % 10 != 9] + [
+        scene_seed(0, 9),
+        scene_seed(0, 19),
+    ]
+    assert train_scene_seed(0, 3) != scene_seed(0, 3)
+    with pytest.raises(ValueError, match="unknown scene stream"):
+        train_scene_seed(0, 1, "other")
+
+
+def test_training_seeds_follow_the_record(tmp_path):
+    """training_seeds reads the stream a record names, and the old one from a record without (the shipped
+    weights': their seeds are `wbp synth --seed 0`'s scenes)."""
+    from wbp.seg import split_seeds, training_seeds
+    from wbp.synth import scene_seed
+
+    weights = tmp_path / "w.pt"
+    record = {"seed": 4, "scenes": {"generated": 20}}
+    weights.with_suffix(".json").write_text(json.dumps(record))
+    assert training_seeds(weights) == {scene_seed(4, i) for i in range(20)}
+    weights.with_suffix(".json").write_text(json.dumps({**record, "scene_stream": "train-seg"}))
+    os.utime(weights.with_suffix(".json"), ns=(1, 1))  # a rewrite the cache must see
+    assert training_seeds(weights) == set(sum(split_seeds(20, 4), []))
+    assert training_seeds(tmp_path / "none.pt") is None
+    if WEIGHTS_PATH.with_suffix(".json").is_file():
+        assert scene_seed(0, 3) in training_seeds()  # README: the shipped weights saw wbp synth --seed 0's
+
+
+def test_localize_notes_a_training_scene(scene_without_heatmaps, tiny_weights, tmp_path, capsys):
+    """`wbp localize --heatmaps learned` notes a scene whose synth.json seed is one the weights trained on
+    (read from their record, old stream), and not once the record's stream is train-seg's."""
+    from wbp.apps.cli import main
+
+    weights = tmp_path / "old.pt"
+    shutil.copy(tiny_weights, weights)
+    # The fixture is scene 0 of `wbp synth --seed 3`: scene 0 of an old-stream `train-seg --seed 3`.
+    weights.with_suffix(".json").write_text(json.dumps({"seed": 3, "scenes": {"generated": 10}}))
+    run = [
+        "localize",
+        str(scene_without_heatmaps),
+        "--device",
+        "cpu",
+        "--particles",
+        "20",
+        "--iterations",
+        "1",
+    ]
+    run += ["--heatmaps", "learned", "--seg-weights", str(weights)]
+    assert main([*run, "--out", str(tmp_path / "a")]) == 0
+    err = capsys.readouterr().err
+    meta = json.loads((scene_without_heatmaps / "synth.json").read_text())
+    assert f"synth.json: seed {meta['seed']}" in err and "trained or validated on" in err
+    record = {"seed": 3, "scenes": {"generated": 10}, "scene_stream": "train-seg"}
+    weights.with_suffix(".json").write_text(json.dumps(record))
+    os.utime(weights.with_suffix(".json"), ns=(2, 2))
+    assert main([*run, "--out", str(tmp_path / "b")]) == 0
+    assert "trained or validated on" not in capsys.readouterr().err
+
+
+def test_learned_heat_notes_name_the_network_not_the_folder():
+    """Notes on learned heatmaps name the network's weights, not the scene's heatmaps/ files (unused);
+    an object with its own heatmaps keeps its file names, and a name that only starts alike is not taken."""
+    from wbp.apps.localize_cmd import learned_heat_notes
+
+    lines = [
+        "heatmaps/hammer: no pixel above init_heat_threshold 0.5 (peak 0.2); its particles start around",
+        "heatmaps/hammer/hammer_head.png: above init_heat_threshold 0.5 on 80 % of the image",
+        "heatmaps/hammer2: no pixel above init_heat_threshold 0.5 (peak 0.1); its particles start around",
+        "camera.json: principal point outside",
+    ]
+    out = learned_heat_notes(lines, ["hammer"], "w/mid.pt")
+    assert out[0] == (
+        "learned heatmaps of hammer (mid.pt): no pixel above init_heat_threshold 0.5 (peak 0.2); its "
+        "particles start around"
+    )
+    assert out[1].startswith("learned heatmaps of hammer/hammer_head (mid.pt): above init_heat_threshold")
+    assert out[2:] == lines[2:]
+    assert "seg_weights.pt" in learned_heat_notes(lines, ["hammer"], None)[0]
+
+
+def test_train_seg_refuses_a_json_out_and_the_shipped_weights(tmp_path, capsys):
+    """--out a.json would be replaced by its own record (a.json): refused with one line, before any scene;
+    so is --out on the shipped weights. save_weights refuses a .json path too."""
+    from wbp.apps.cli import main
+
+    base = ["train-seg", "--scenes", "10", "--epochs", "1", "--res", "32x24"]
+    for out in (tmp_path / "a.json", tmp_path / "m.pt.json", WEIGHTS_PATH):
+        assert main([*base, "--out", str(out)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and str(out) in err, err
+    assert not list(tmp_path.iterdir())
+    with pytest.raises(ValueError, match="cannot be a .json file"):
+        save_weights(DRNSeg(19, 0.125), tmp_path / "w.json", {"frame_res": [64, 48]})
+
+
+@pytest.fixture
+def no_scenes(monkeypatch):
+    """make_scenes fails the test if called: what is checked up front must fail before any scene."""
+
+    def fail(*args, **kwargs):
+        raise AssertionError("scenes were generated before the check")
+
+    monkeypatch.setattr("wbp.seg.make_scenes", fail)
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--device", "mps"], "--device mps: torch sees no MPS device"),
+        (["--device", "gpu"], "--device 'gpu': not a torch device"),
+        (["--device", "CUDA"], "--device 'CUDA': not a torch device"),
+        (["--device", "meta"], "--device meta: wbp trains on cpu"),
+        (["--synth-device", "bogus"], "--synth-device 'bogus' is not available"),
+        (["--lr", "-1"], "--lr must be a finite number > 0, got -1.0"),
+        (["--lr", "0"], "--lr must be a finite number > 0"),
+        (["--frame-scale", "nan"], "--frame-scale must be a finite number >= 1"),
+        (["--width-mult", "nan"], "--width-mult must be a finite number > 0"),
+        (["--seed", "-1"], "--seed must be an integer >= 0, got -1"),
+        (["--threads", "-3"], "--threads must be an integer >= 0"),
+        (["--workers", "-2"], "--workers must be an integer >= 0"),
+        (["--max-minutes", "-1"], "--max-minutes must be a finite number >= 0"),
+        (["--res", "4000x3000"], "frames of 6000x4500 px exceed the 4096 px"),
+    ],
+)
+def test_train_seg_checks_arguments_before_any_scene(extra, message, no_scenes, tmp_path, capsys):
+    """Bad devices and arguments stop train-seg with one line (exit 2) before it generates any scene, instead
+    of a traceback after them or a silent fall-back."""
+    from wbp.apps.cli import main
+
+    args = ["train-seg", "--scenes", "10", "--epochs", "1", "--res", "32x24", "--out", str(tmp_path / "w.pt")]
+    assert main([*args, *extra]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and message in err, err
+    assert not list(tmp_path.iterdir())
+
+
+def test_train_seg_without_a_gpu_says_so(no_scenes, tmp_path, capsys):
+    """--synth-device cuda on a machine without one says that Warp sees no CUDA device (it was a Warp
+    traceback after the scenes)."""
+    import warp as wp
+
+    from wbp.apps.cli import main
+
+    if wp.is_cuda_available():
+        pytest.skip("this machine has a CUDA device")
+    args = ["train-seg", "--scenes", "10", "--out", str(tmp_path / "w.pt"), "--synth-device", "cuda"]
+    assert main(args) == 2
+    assert "Warp sees no CUDA device" in capsys.readouterr().err
+
+
+def test_train_seg_sets_threads_on_any_cpu_name(tmp_path, monkeypatch):
+    """--device cpu:0 is the CPU too: the thread count is set (it was skipped for any name but "cpu")."""
+    import wbp.seg
+    from wbp.seg import TrainConfig, train_seg
+
+    threads = []
+
+    class Stop(Exception):
+        pass
+
+    def stop(*args, **kwargs):
+        raise Stop
+
+    monkeypatch.setattr(wbp.seg.torch, "set_num_threads", threads.append)
+    monkeypatch.setattr(wbp.seg, "make_scenes", stop)
+    with pytest.raises(Stop):
+        train_seg(TrainConfig(scenes=10, device="cpu:0", threads=1), tmp_path / "w.pt", progress=False)
+    assert threads == [1]
+
+
+def test_make_scenes_skips_only_layout_failures():
+    """A scene that fails for another reason than its layout (an unknown Warp device) raises that error; it
+    was taken for a failed layout ("no scene of the 1 seeds could be laid out")."""
+    with pytest.raises(ValueError, match="Invalid device identifier"):
+        make_scenes([3], 64, 48, "bogus", progress=False)
+
+
+def test_train_seg_checks_out_before_any_scene(no_scenes, tmp_path):
+    """An --out that cannot be written fails before the scenes are made, naming the path."""
+    from wbp.seg import TrainConfig, train_seg
+
+    (tmp_path / "file").write_text("")
+    with pytest.raises(OSError) as e:
+        train_seg(TrainConfig(scenes=10), tmp_path / "file" / "w.pt", progress=False)
+    assert "file" in str(e.value.filename)
+
+
+def test_save_weights_write_error_is_an_oserror(tmp_path, monkeypatch):
+    """torch.save's RuntimeError on a full or read-only disk becomes an OSError naming the weights file (the
+    CLI prints it as one line), and no temporary file stays."""
+    import wbp.seg
+
+    def full(obj, f, *args, **kwargs):
+        raise RuntimeError("[enforce fail at inline_container.cc:603] . unexpected pos 64 vs 0")
+
+    monkeypatch.setattr(wbp.seg.torch, "save", full)
+    with pytest.raises(OSError, match="cannot write the weights") as e:
+        save_weights(DRNSeg(19, 0.125), tmp_path / "w.pt", {"frame_res": [64, 48]})
+    assert e.value.filename == str(tmp_path / "w.pt")
+    assert not list(tmp_path.iterdir())
+
+
+def test_train_seg_says_which_scenes_it_left_out(tmp_path, monkeypatch, capsys):
+    """Scenes whose layout fails are left out with a line on stderr and a count in the record."""
+    import wbp.seg
+    from wbp.seg import TrainConfig, split_seeds, train_seg
+
+    train_seeds, _ = split_seeds(10, 0)
+    real = wbp.seg._scene_sample
+    monkeypatch.setattr(wbp.seg, "_scene_sample", lambda a: None if a[0] in train_seeds[:3] else real(a))
+    cfg = TrainConfig(scenes=10, epochs=1, res=(32, 24), width_mult=0.125, batch=4)
+    record = train_seg(cfg, tmp_path / "w.pt", progress=False)
+    assert "3 of 10 scenes could not be laid out at 48x36" in capsys.readouterr().err
+    assert record["scenes"] == {"generated": 10, "train": 6, "val": 1, "skipped": 3}
+
+
+def test_interrupted_train_seg_records_the_epoch_it_kept(tmp_path, monkeypatch, capsys):
+    """Ctrl-C in epoch 2 of 3 keeps epoch 1's weights, and the record says 1 epoch (it said 3), and so does
+    the message."""
+    import wbp.seg
+    from wbp.seg import TrainConfig, train_seg
+
+    calls = []
+    real = wbp.seg.evaluate
+
+    def evaluate(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(wbp.seg, "evaluate", evaluate)
+    cfg = TrainConfig(scenes=10, epochs=3, res=(32, 24), width_mult=0.125, batch=4)
+    with pytest.raises(KeyboardInterrupt):
+        train_seg(cfg, tmp_path / "w.pt", progress=False)
+    record = json.loads((tmp_path / "w.json").read_text())
+    assert record["epochs"] == 1 and record["epochs_planned"] == 3 and len(record["history"]) == 1
+    assert f"{tmp_path / 'w.pt'} holds epoch 1's weights" in capsys.readouterr().err
+
+
+def _edited_checkpoint(src: Path, dst: Path, edit) -> Path:
+    payload = torch.load(src, weights_only=True)
+    edit(payload)
+    torch.save(payload, dst)
+    return dst
+
+
+@pytest.mark.parametrize(
+    "name, edit, message",
+    [
+        ("wrongwidth", lambda p: p.update(width_mult=0.25), "its tensors do not fit its header"),
+        ("fewclasses", lambda p: p.update(classes=p["classes"][:-2]), "its tensors do not fit its header"),
+        ("nores", lambda p: p.pop("frame_res"), "frame_res must be"),
+        ("zerores", lambda p: p.update(frame_res=[0, 0]), "frame_res must be"),
+        ("nokey", lambda p: p["state_dict"].pop("head.bias"), "its tensors do not fit its header"),
+        ("badclasses", lambda p: p.update(classes=["background", "hammer"]), "classes are 'background'"),
+    ],
+)
+def test_checkpoint_not_matching_its_header(tiny_weights, tmp_path, name, edit, message):
+    """A checkpoint whose tensors or fields do not match its header gives a one-line SceneError naming the
+    file in localize's fill_heatmaps (it was a RuntimeError, KeyError or interpolate error traceback)."""
+    from wbp.apps.localize_cmd import fill_heatmaps
+    from wbp.seg import WeightsError, load_weights
+    from wbp.types import Frame, Scene, SceneError, SceneObject, WbpError
+
+    path = _edited_checkpoint(tiny_weights, tmp_path / f"{name}.pt", edit)
+    with pytest.raises(WeightsError, match=re.escape(str(path)) + ".*" + re.escape(message)) as e:
+        load_weights(path)
+    assert isinstance(e.value, WbpError) and isinstance(e.value, ValueError)
+    assert "\n" not in str(e.value)
+    hammer = tool_model("hammer")
+    frame = Frame(rgb=np.zeros((48, 64, 3), np.uint8), depth=np.ones((48, 64), np.float32), K=np.eye(3))
+    scene = Scene(frame=frame, objects=[SceneObject("hammer", "x.urdf")])
+    with pytest.raises(SceneError, match=re.escape(str(path))):
+        fill_heatmaps(scene, {"hammer": hammer}, "f", "learned", str(path), "cpu", quiet=True)
+
+
+def test_load_weights_reads_a_replaced_file_again(tmp_path):
+    """The cache is keyed on the file's modification time and size too: weights replaced in place (a new
+    training run) are read again, not served from the cache."""
+    from wbp.seg import load_weights
+
+    path = tmp_path / "w.pt"
+    torch.manual_seed(1)
+    save_weights(DRNSeg(19, 0.125).eval(), path, {"frame_res": [64, 48]})
+    os.utime(path, ns=(10**9, 10**9))
+    first = load_weights(path)[0].head.weight.detach().clone()
+    assert load_weights(path)[0].head.weight.data_ptr() == load_weights(path)[0].head.weight.data_ptr()
+    model = DRNSeg(19, 0.125).eval()
+    with torch.no_grad():
+        model.head.weight.fill_(0.5)
+    save_weights(model, path, {"frame_res": [64, 48]})
+    os.utime(path, ns=(2 * 10**9, 2 * 10**9))
+    again = load_weights(path)[0].head.weight
+    assert not torch.equal(first, again) and float(again.detach().abs().max() - 0.5) < 1e-3
+
+
+def test_bench_seg_checks_overlap_in_the_records_stream(tiny_weights, tmp_path, monkeypatch):
+    """bench_seg refuses test seeds the weights trained on, in the stream their record names: an old record
+    (no scene_stream) of base seed 1000 holds bench_seg's default test seeds; a train-seg one does not."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "wbp_test_bench_seg", Path(__file__).resolve().parents[1] / "benchmarks" / "bench_seg.py"
+    )
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    weights = tmp_path / "w.pt"
+    shutil.copy(tiny_weights, weights)
+    weights.with_suffix(".json").write_text(json.dumps({"seed": 1000, "scenes": {"generated": 20}}))
+    with pytest.raises(SystemExit, match="test seeds were training or validation scenes"):
+        bench.main(["--weights", str(weights), "--scenes", "2", "--out", str(tmp_path / "r")])
+    record = {"seed": 1000, "scenes": {"generated": 20}, "scene_stream": "train-seg"}
+    weights.with_suffix(".json").write_text(json.dumps(record))
+    os.utime(weights.with_suffix(".json"), ns=(3, 3))
+
+    def stop(*args, **kwargs):
+        raise SystemExit("past the overlap check")
+
+    monkeypatch.setattr(bench, "make_scenes", stop)
+    with pytest.raises(SystemExit, match="past the overlap check"):
+        bench.main(["--weights", str(weights), "--scenes", "2", "--out", str(tmp_path / "r")])

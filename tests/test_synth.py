@@ -13,7 +13,7 @@ from reference import raycast_reference
 from wbp.apps.cli import main as cli_main
 from wbp.io import load_object, read_scene, write_scene
 from wbp.render import Renderer
-from wbp.synth import SynthConfig, generate_scene
+from wbp.synth import LayoutError, SynthConfig, generate_scene, scene_seed
 from wbp.synth_sensor import simulate_depth, simulate_heatmaps
 
 W, H = 160, 120
@@ -284,12 +284,15 @@ def test_cli_writes_scene_folders(tmp_path):
     assert cli_main(args) == 0
     folders = sorted(p.name for p in out.iterdir())
     assert folders == ["scene_0000", "scene_0001"]
-    for name in folders:
+    for i, name in enumerate(folders):
         scene = read_scene(out / name)
         assert scene.gt is not None and set(scene.gt) == {o.name for o in scene.objects}
         assert len(scene.objects) == 3 and scene.frame.rgb.shape == (H, W, 3)
         meta = json.loads((out / name / "synth.json").read_text())
         assert set(meta["visible_fraction"]) == set(scene.gt)
+        assert meta["seed"] == scene_seed(5, i)
+        assert meta["dataset"]["seed"] == 5 and meta["dataset"]["index"] == i
+        assert meta["dataset"]["config"]["clutter"] == "high" and meta["dataset"]["config"]["n_tools"] == 3
         assert (out / name / "labels.png").is_file()
     assert cli_main(["synth", "--out", str(out), "--scenes", "1", "--quality", "2"]) == 2
 
@@ -312,3 +315,119 @@ def test_synth_config_refuses_what_would_fail_deep_in_numpy(kwargs, message):
 def test_generate_scene_refuses_a_negative_seed():
     with pytest.raises(ValueError, match="seed must be >= 0, got -1"):
         generate_scene(-1)
+
+
+def _synth_args(out, scenes=3, seed=5):
+    return ["synth", "--out", str(out), "--scenes", str(scenes), "--tools", "2", "--seed", str(seed)] + [
+        "--width",
+        "64",
+        "--height",
+        "48",
+        "--device",
+        "cpu",
+    ]
+
+
+def test_interrupted_synth_leaves_complete_scenes_and_resumes(tmp_path, monkeypatch, capsys):
+    """Ctrl-C while scene 1's heatmaps are written leaves scene_0000 whole and no scene_0001 (it was a folder
+    without heatmaps or gt.json that localize read as valid), says how many are complete; --resume writes
+    the rest, the same bytes as an uninterrupted run, and refuses a folder of other settings."""
+    import wbp.io.scene
+
+    out, fresh = tmp_path / "part", tmp_path / "fresh"
+    real = wbp.io.scene._write_image
+    written = []
+
+    def interrupt(file, image):
+        if "heatmaps" in str(file) and "scene_0001" in str(file):
+            raise KeyboardInterrupt  # as Ctrl-C arriving after objects.json
+        written.append(file)
+        return real(file, image)
+
+    monkeypatch.setattr(wbp.io.scene, "_write_image", interrupt)
+    assert cli_main(_synth_args(out)) == 130
+    err = capsys.readouterr().err
+    assert "1 of 3 scene folders" in err and "--resume" in err
+    assert sorted(p.name for p in out.iterdir()) == ["scene_0000"]  # no half scene, no hidden leftover
+    read_scene(out / "scene_0000")
+    monkeypatch.setattr(wbp.io.scene, "_write_image", real)
+    assert cli_main(_synth_args(out)) == 2  # without --resume: refused, as before
+    assert "--resume" in capsys.readouterr().err
+    kept = (out / "scene_0000" / "rgb.png").stat().st_mtime_ns
+    assert cli_main([*_synth_args(out), "--resume"]) == 0
+    assert "wrote 2 scenes (1 kept from before)" in capsys.readouterr().out
+    assert (out / "scene_0000" / "rgb.png").stat().st_mtime_ns == kept
+    assert cli_main(_synth_args(fresh)) == 0
+    for name in ("scene_0000", "scene_0001", "scene_0002"):
+        for f in ("rgb.png", "depth.png", "gt.json", "synth.json"):
+            assert (out / name / f).read_bytes() == (fresh / name / f).read_bytes(), (name, f)
+    assert cli_main([*_synth_args(out, seed=6), "--resume"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]  # after the progress bar
+    assert err.endswith(
+        "scene_0000/synth.json: made with seed 5 (this run: 6): resume with the options of the run "
+        "that made it"
+    ), err
+
+
+def test_failed_layout_names_the_scene_and_what_was_written(tmp_path, monkeypatch, capsys):
+    """A scene whose layout fails stops the run with one line naming it, its seed and the complete folders
+    before it (it named neither)."""
+    import wbp.synth
+
+    real = wbp.synth.generate_scene
+    bad = scene_seed(5, 1)
+
+    def layout(seed, cfg, device):
+        if seed == bad:
+            raise LayoutError(
+                f"could not lay out ['a', 'b'] (clutter 'none') in a {cfg.width}x{cfg.height} view"
+            )
+        return real(seed, cfg, device)
+
+    monkeypatch.setattr(wbp.synth, "generate_scene", layout)
+    out = tmp_path / "d"
+    assert cli_main(_synth_args(out)) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1
+    assert f"scene_0001 (seed {bad}): could not lay out" in err and "the 1 scene folder(s) before it" in err
+    assert sorted(p.name for p in out.iterdir()) == ["scene_0000"]
+
+
+def test_layout_failure_is_a_layout_error():
+    """generate_scene raises LayoutError (a ValueError) when the tools do not fit, so that callers can tell it
+    from a bad device or setting."""
+    with pytest.raises(LayoutError, match="could not lay out"):
+        generate_scene(0, SynthConfig(width=640, height=8, n_tools=8))
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--device", "bogus"], "--device 'bogus' is not available"),
+        (["--width", "20000", "--height", "15000"], "--width and --height must lie in [8, 4096]"),
+    ],
+)
+def test_synth_checks_device_and_size_up_front(tmp_path, capsys, extra, message):
+    """An unknown Warp device or a huge image stops `wbp synth` with one line before any scene (they were
+    Warp tracebacks), and nothing is written."""
+    out = tmp_path / "d"
+    assert cli_main(["synth", "--out", str(out), "--scenes", "1", *extra]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and message in err, err
+    assert not out.exists()
+
+
+def test_synth_without_a_gpu_says_so(tmp_path, capsys):
+    """--device cuda (or cuda:0) on a machine without one says that Warp sees no CUDA device."""
+    import warp as wp
+
+    if wp.is_cuda_available():
+        pytest.skip("this machine has a CUDA device")
+    for device in ("cuda", "cuda:0"):
+        assert cli_main(["synth", "--out", str(tmp_path / "d"), "--scenes", "1", "--device", device]) == 2
+        assert "Warp sees no CUDA device" in capsys.readouterr().err
+
+
+def test_synth_config_refuses_huge_images():
+    with pytest.raises(ValueError, match="at most 4096 px a side"):
+        SynthConfig(width=20000, height=15000)

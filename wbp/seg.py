@@ -12,17 +12,28 @@ part gets a heatmap in [0, 1] (the parts are not forced to compete).
 Training data is generated on the fly with ``wbp.synth`` (half the scenes cluttered), targets are the
 visible masks, and augmentation (crop / zoom, rotation, flips, colour jitter) runs as batched torch ops.
 The loss is the soft Jaccard loss over the part channels plus a binary cross-entropy term that is strong
-for the first epochs (warm-up) and weak afterwards. ``segment`` runs a trained model on an RGB image.
+for the first epochs (warm-up) and weak afterwards, so the per-epoch loss of the record (``history``, which
+holds each epoch's ``bce_weight``) drops where the warm-up ends without the network having learnt anything:
+compare epochs on the same side of it. ``segment`` runs a trained model on an RGB image.
+
+The training scenes draw their seeds from a stream of their own (``train_scene_seed``), apart from the
+scenes of ``wbp synth`` (``wbp.synth.scene_seed``), so that a ``wbp synth`` data set does not hold training
+images; the training record names the stream (``scene_stream``). Weights trained before (their record has
+no ``scene_stream``, like the shipped ones) used ``wbp synth``'s: scene i of ``wbp train-seg --seed S`` was
+scene i of ``wbp synth --seed S`` where their clutter and tool counts agree (``training_seeds`` reads
+either).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import datetime
+import errno
 import functools
 import json
 import math
 import multiprocessing
+import numbers
 import os
 import sys
 import time
@@ -38,6 +49,7 @@ from tqdm import tqdm
 from .assets import TOOLS
 from .io import output_file
 from .model import ObjectModel
+from .types import ConfigError, WbpError
 
 DRN_D_22_CHANNELS = (16, 32, 64, 128, 256, 512, 512, 512)
 """Output channels of the eight DRN-D-22 stages at ``width_mult = 1``."""
@@ -50,6 +62,16 @@ BACKGROUND = "background"
 
 WEIGHTS_PATH = Path(__file__).resolve().parent / "assets" / "seg_weights.pt"
 """The shipped weights (a small CPU-trained model); its training record lies next to it (``.json``)."""
+
+TRAIN_SCENE_STREAM = "train-seg"
+"""``scene_stream`` of the records ``train_seg`` writes: scene i of base seed S has seed
+``train_scene_seed(S, i)``."""
+SYNTH_SCENE_STREAM = "synth"
+"""``scene_stream`` of a record without one (weights trained before the streams were separated, such as the
+shipped ones): scene i of base seed S had ``wbp.synth.scene_seed(S, i)``, that of ``wbp synth``'s scene i."""
+_TRAIN_STREAM_TAG = 0x7365_6731
+"""Third SeedSequence word of the training scenes' seeds (non-zero: SeedSequence pads a short entropy with
+zeros, so ``[seed, index, 0]`` would be ``wbp synth``'s ``[seed, index]``)."""
 
 _MEAN = (0.485, 0.456, 0.406)
 _STD = (0.229, 0.224, 0.225)
@@ -104,6 +126,10 @@ class BasicBlock(nn.Module):
 
 OUTPUT_STRIDE = 8
 """Input pixels per feature cell of ``DRNSeg`` (strides 2 in stages 2, 3 and 4)."""
+
+
+class WeightsError(WbpError, ValueError):
+    """A segmentation weights file is not a usable wbp checkpoint; the message names the file."""
 
 
 class DRNSeg(nn.Module):
@@ -294,16 +320,20 @@ def scene_clutter(seed: int) -> str:
     return ("none", "high")[int(seed) % 2]
 
 
+def scene_tools(seed: int) -> int:
+    """Number of tools (2-8) ``make_scenes`` gives the scene of ``seed``."""
+    return int(np.random.default_rng([int(seed), 7]).integers(2, 9))
+
+
 def _scene_sample(args: tuple[int, int, int, str]) -> tuple[int, np.ndarray, np.ndarray] | None:
     """One frame: ``(seed, rgb (3, H, W) uint8, targets (C, H, W) bool)``; None if its layout fails."""
-    from .synth import SynthConfig, generate_scene
+    from .synth import LayoutError, SynthConfig, generate_scene
 
     s, width, height, synth_device = args
-    rng = np.random.default_rng([int(s), 7])
-    cfg = SynthConfig(width=width, height=height, clutter=scene_clutter(s), n_tools=int(rng.integers(2, 9)))
+    cfg = SynthConfig(width=width, height=height, clutter=scene_clutter(s), n_tools=scene_tools(s))
     try:
         res = generate_scene(int(s), cfg, synth_device)
-    except ValueError:
+    except LayoutError:  # only that: a bad device or setting is no scene to skip
         return None
     return int(s), res.scene.frame.rgb.transpose(2, 0, 1), scene_targets(res.visible_masks, (height, width))
 
@@ -337,6 +367,9 @@ def make_scenes(
 
     Returns:
         The frames, in seed order; a seed whose layout fails is skipped.
+
+    Raises:
+        ConfigError: No seed's scene could be laid out at this size.
     """
     jobs = [(int(s), width, height, synth_device) for s in seeds]
     bar = dict(total=len(jobs), desc="seg scenes", unit="scene", disable=not progress, file=sys.stderr)
@@ -348,7 +381,7 @@ def make_scenes(
         samples = [_scene_sample(j) for j in tqdm(jobs, **bar)]
     samples = [x for x in samples if x is not None]
     if not samples:
-        raise ValueError(f"no scene of the {len(jobs)} seeds could be laid out")
+        raise ConfigError(f"no scene of the {len(jobs)} seeds could be laid out at {width}x{height}")
     return SegData(
         torch.from_numpy(np.stack([x[1] for x in samples])),
         torch.from_numpy(np.stack([x[2] for x in samples])),
@@ -452,9 +485,10 @@ class TrainConfig:
     bce_after: float = 0.1
     """BCE weight after the warm-up (keeps the background channel trained)."""
     warmup_epochs: int = 2
-    """Epochs with the strong BCE term."""
+    """Epochs with the strong BCE term (the loss drops where they end: a change of weight, not of fit)."""
     seed: int = 0
-    """Base seed: scene i has seed ``wbp.synth.scene_seed(seed, i)``; also seeds init and augmentation."""
+    """Base seed: scene i has seed ``train_scene_seed(seed, i)`` (no ``wbp synth`` scene's); also seeds init
+    and augmentation."""
     device: str = "cpu"
     """Torch device of the network."""
     synth_device: str = "cpu"
@@ -467,13 +501,150 @@ class TrainConfig:
     """Wall-clock budget [min] for the whole run (0: none): after every epoch the epoch count shrinks so that
     the run ends within it (no epoch starts that would end past it at the recent epochs' pace)."""
 
+    def check(self, option=lambda field: field) -> None:
+        """Refuse settings the run would fail on only after generating its scenes, or silently ignore.
 
-def split_seeds(n_scenes: int, seed: int) -> tuple[list[int], list[int]]:
-    """Train and validation scene seeds: scene i with i % 10 == 9 validates, the others train."""
-    from .synth import scene_seed
+        Args:
+            option: Names a field in the messages (``wbp train-seg`` gives its options, ``--lr``).
 
-    seeds = [scene_seed(seed, i) for i in range(n_scenes)]
+        Raises:
+            ConfigError: A count, rate or size is out of range (the first one found), or ``device`` is not
+                a torch device here (``check_torch_device``).
+            SceneError: ``synth_device`` is not a Warp device here (``wbp.synth.render_device``).
+        """
+
+        def bad(field: str, what: str) -> ConfigError:
+            return ConfigError(f"{option(field)} must be {what}, got {getattr(self, field)!r}")
+
+        def integer(v) -> bool:
+            return isinstance(v, numbers.Integral) and not isinstance(v, bool)
+
+        def real(v) -> bool:
+            return isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v)
+
+        if not integer(self.scenes) or self.scenes < 10:
+            raise bad("scenes", "an integer >= 10 (one in ten validates)")
+        for field, low in (("epochs", 1), ("batch", 1), ("seed", 0), ("threads", 0), ("workers", 0)):
+            if not integer(getattr(self, field)) or getattr(self, field) < low:
+                raise bad(field, f"an integer >= {low}")
+        if not integer(self.warmup_epochs) or self.warmup_epochs < 0:
+            raise bad("warmup_epochs", "an integer >= 0")
+        for field in ("lr", "width_mult"):
+            if not real(getattr(self, field)) or getattr(self, field) <= 0:
+                raise bad(field, "a finite number > 0")
+        for field in ("weight_decay", "bce_weight", "bce_after", "max_minutes"):
+            if not real(getattr(self, field)) or getattr(self, field) < 0:
+                raise bad(field, "a finite number >= 0")
+        if not real(self.frame_scale) or self.frame_scale < 1.0:
+            raise bad("frame_scale", "a finite number >= 1")
+        res = tuple(self.res)
+        if len(res) != 2 or not all(integer(v) and v >= 16 for v in res):
+            raise bad("res", "(width, height), integers >= 16")
+        from .synth import MAX_IMAGE_SIDE
+
+        frame = _frame_size(res, self.frame_scale)
+        if max(frame) > MAX_IMAGE_SIDE:
+            raise ConfigError(
+                f"{option('res')} x {option('frame_scale')}: frames of {frame[0]}x{frame[1]} px exceed the "
+                f"{MAX_IMAGE_SIDE} px a side that scenes are rendered at"
+            )
+        check_torch_device(self.device, option("device"))
+        from .synth import render_device
+
+        render_device(self.synth_device, option("synth_device"))
+
+
+def check_torch_device(name: str, option: str = "device") -> str:
+    """``name`` as torch names the device, where torch has it here (cpu, cuda[:i], mps).
+
+    Raises:
+        ConfigError: Torch does not know the name, or has no such device here (no silent fall-back).
+    """
+    try:
+        dev = torch.device(name)
+    except (RuntimeError, ValueError, TypeError):
+        raise ConfigError(f"{option} {name!r}: not a torch device (cpu, cuda, cuda:0, mps)") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ConfigError(f"{option} {name}: torch sees no CUDA device")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ConfigError(f"{option} {name}: torch sees {torch.cuda.device_count()} CUDA device(s)")
+    elif dev.type == "mps":
+        if not torch.backends.mps.is_available():
+            raise ConfigError(f"{option} {name}: torch sees no MPS device")
+    elif dev.type != "cpu" or (dev.index or 0) > 0:
+        raise ConfigError(f"{option} {name}: wbp trains on cpu, cuda[:i] or mps")
+    return str(dev)
+
+
+def train_scene_seed(seed: int, index: int, stream: str = TRAIN_SCENE_STREAM) -> int:
+    """Seed of training scene ``index`` of base seed ``seed`` in ``stream``.
+
+    Args:
+        seed: Base seed (``TrainConfig.seed``).
+        index: Scene index.
+        stream: ``TRAIN_SCENE_STREAM`` (what ``train_seg`` uses) or ``SYNTH_SCENE_STREAM`` (records without
+            a ``scene_stream``: ``wbp.synth.scene_seed``, the seeds of ``wbp synth``'s scenes).
+
+    Raises:
+        ValueError: An unknown stream.
+    """
+    if stream == SYNTH_SCENE_STREAM:
+        from .synth import scene_seed
+
+        return scene_seed(seed, index)
+    if stream != TRAIN_SCENE_STREAM:
+        raise ValueError(
+            f"unknown scene stream {stream!r} (known: {TRAIN_SCENE_STREAM}, {SYNTH_SCENE_STREAM})"
+        )
+    return int(np.random.SeedSequence([int(seed), int(index), _TRAIN_STREAM_TAG]).generate_state(1)[0])
+
+
+def split_seeds(n_scenes: int, seed: int, stream: str = TRAIN_SCENE_STREAM) -> tuple[list[int], list[int]]:
+    """Train and validation scene seeds: scene i with i % 10 == 9 validates, the others train.
+
+    Args:
+        n_scenes: Scenes generated.
+        seed: Base seed.
+        stream: The record's ``scene_stream`` (``record_scene_stream``); see ``train_scene_seed``.
+    """
+    seeds = [train_scene_seed(seed, i, stream) for i in range(n_scenes)]
     return [s for i, s in enumerate(seeds) if i % 10 != 9], [s for i, s in enumerate(seeds) if i % 10 == 9]
+
+
+def record_scene_stream(record: Mapping) -> str:
+    """The seed stream a training record's scenes came from: its ``scene_stream``, ``SYNTH_SCENE_STREAM``
+    for a record written before there was one (the shipped weights')."""
+    return str(record.get("scene_stream", SYNTH_SCENE_STREAM))
+
+
+def training_seeds(weights: str | Path | None = None) -> frozenset[int] | None:
+    """The seeds of the scenes the weights were trained and validated on, from their training record.
+
+    Args:
+        weights: Weights file; None takes ``WEIGHTS_PATH``. The record lies next to it (suffix ``.json``).
+
+    Returns:
+        The train and validation seeds; None when there is no readable record to tell.
+    """
+    record = Path(weights) if weights is not None else WEIGHTS_PATH
+    record = record.with_suffix(".json")
+    try:
+        st = record.stat()
+    except OSError:
+        return None
+    return _training_seeds(str(record), st.st_mtime_ns, st.st_size)
+
+
+@functools.lru_cache(maxsize=8)
+def _training_seeds(record: str, mtime_ns: int, size: int) -> frozenset[int] | None:
+    try:
+        data = json.loads(Path(record).read_text())
+        n, seed = int(data["scenes"]["generated"]), int(data["seed"])
+        train, val = split_seeds(n, seed, record_scene_stream(data))
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return frozenset(train) | frozenset(val)
 
 
 def _frame_size(res: tuple[int, int], frame_scale: float) -> tuple[int, int]:
@@ -515,6 +686,9 @@ def evaluate(model: DRNSeg, data: SegData, device: str, batch: int = 8) -> dict:
 def train_seg(cfg: TrainConfig, out: str | Path, command: str = "", progress: bool = True) -> dict:
     """Generate scenes, train the network, save weights (fp16 state dict) and a JSON training record.
 
+    The weights and record are saved after every epoch, so a run cut short keeps its last finished epoch
+    (the record's ``epochs``; ``epochs_planned`` is what the run was heading for).
+
     Args:
         cfg: Training settings.
         out: Weights file to write (``.pt``); the record goes next to it with suffix ``.json``.
@@ -525,23 +699,46 @@ def train_seg(cfg: TrainConfig, out: str | Path, command: str = "", progress: bo
         The training record (also written as JSON).
 
     Raises:
-        OSError: ``out`` is a folder or its folder cannot be made (checked before the scenes are made).
+        ConfigError: A setting is out of range or names a device that is not here (``TrainConfig.check``),
+            ``out`` does not end in ``.pt``, or no validation scene could be laid out.
+        OSError: ``out`` or its record cannot be written (checked before the scenes are made).
+        KeyboardInterrupt: Passed on, after saying on stderr which epoch's weights ``out`` holds.
     """
+    cfg.check()
+    if Path(out).suffix.lower() != ".pt":  # a .json one would be replaced by its own record
+        raise ConfigError(
+            f"{out}: the weights are written as a .pt file, their record to the .json beside it; give a name "
+            "ending in .pt"
+        )
     out = output_file(out, "the weights")
-    if cfg.device == "cpu":
+    replaced = out.exists()
+    record_path = output_file(out.with_suffix(".json"), "the training record")
+    if torch.device(cfg.device).type == "cpu":
         if cfg.threads > 0:
             torch.set_num_threads(cfg.threads)
         # Denormal floats appear as the weights settle and slow CPU steps down several times over.
         torch.set_flush_denormal(True)
+    if replaced:
+        print(f"wbp train-seg: {out} exists: the first epoch replaces it", file=sys.stderr)
     torch.manual_seed(cfg.seed)
     gen = torch.Generator().manual_seed(cfg.seed)
     start = time.perf_counter()
     fw, fh = _frame_size(cfg.res, cfg.frame_scale)
     train_seeds, val_seeds = split_seeds(cfg.scenes, cfg.seed)
-    if not val_seeds:
-        raise ValueError(f"train_seg needs at least 10 scenes (one in ten validates), got {cfg.scenes}")
     frames = make_scenes(train_seeds + val_seeds, fw, fh, cfg.synth_device, progress, cfg.workers)
     train, val = frames.subset(set(train_seeds)), frames.subset(set(val_seeds))
+    skipped = cfg.scenes - len(frames.seeds)
+    if skipped:
+        print(
+            f"wbp train-seg: {skipped} of {cfg.scenes} scenes could not be laid out at {fw}x{fh} and are "
+            f"left out: training on {len(train.seeds)}, validating on {len(val.seeds)}",
+            file=sys.stderr,
+        )
+    if not val.seeds or not train.seeds:
+        raise ConfigError(
+            f"no {'validation' if not val.seeds else 'training'} scene of the {cfg.scenes} could be laid out "
+            f"at {fw}x{fh}: give a larger res"
+        )
     synth_s = time.perf_counter() - start
     n_classes = 1 + len(seg_classes())
     model = DRNSeg(n_classes, cfg.width_mult).to(cfg.device)
@@ -553,81 +750,107 @@ def train_seg(cfg: TrainConfig, out: str | Path, command: str = "", progress: bo
     record: dict = {}
     step_count = 0
     epoch = 0
-    while epoch < epochs:
-        epoch_start = time.perf_counter()
-        model.train()
-        bce = cfg.bce_weight if epoch < cfg.warmup_epochs else cfg.bce_after
-        perm = torch.randperm(len(train.seeds), generator=gen)
-        bar = tqdm(
-            range(steps_per_epoch), desc=f"epoch {epoch + 1}/{epochs}", disable=not progress, file=sys.stderr
-        )
-        losses = []
-        for step in bar:
-            for group in opt.param_groups:
-                group["lr"] = one_cycle_lr(cfg.lr, step_count / (steps_per_epoch * epochs))
-            idx = perm[step * cfg.batch : (step + 1) * cfg.batch]
-            rgb = train.rgb[idx].to(cfg.device).float() / 255.0
-            tgt = train.target[idx].to(cfg.device).float()
-            rgb, tgt = augment(rgb, tgt, (cfg.res[1], cfg.res[0]), gen)
-            loss = seg_loss(model(normalize_rgb(rgb)), tgt, bce)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            step_count += 1
-            losses.append(float(loss.detach()))
-            bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}")
-        metrics = evaluate(model, val, cfg.device)
-        epoch += 1
-        seconds = time.perf_counter() - epoch_start
-        history.append(
-            {
-                "epoch": epoch,
-                "loss": float(np.mean(losses)),
-                "val_mean_iou": metrics["mean_iou"],
-                "seconds": seconds,
-            }
-        )
-        if progress:
-            print(
-                f"epoch {epoch}/{epochs}: loss {np.mean(losses):.4f}  "
-                f"val mean IoU {metrics['mean_iou']:.3f}  ({seconds:.0f} s)",
+    saved = 0
+    try:
+        while epoch < epochs:
+            epoch_start = time.perf_counter()
+            model.train()
+            bce = cfg.bce_weight if epoch < cfg.warmup_epochs else cfg.bce_after
+            perm = torch.randperm(len(train.seeds), generator=gen)
+            bar = tqdm(
+                range(steps_per_epoch),
+                desc=f"epoch {epoch + 1}/{epochs}",
+                disable=not progress,
                 file=sys.stderr,
             )
-        if budget_s > 0:
-            # Fit the run to the budget from the epochs' cost so far (the slowest of the last three, as the
-            # host may be shared); the learning-rate schedule follows the new length.
-            slowest = max(h["seconds"] for h in history[-3:])
-            fit = epoch + int(max(0.0, budget_s - (time.perf_counter() - start)) // slowest)
-            if fit < epochs:
+            losses = []
+            for step in bar:
+                for group in opt.param_groups:
+                    group["lr"] = one_cycle_lr(cfg.lr, step_count / (steps_per_epoch * epochs))
+                idx = perm[step * cfg.batch : (step + 1) * cfg.batch]
+                rgb = train.rgb[idx].to(cfg.device).float() / 255.0
+                tgt = train.target[idx].to(cfg.device).float()
+                rgb, tgt = augment(rgb, tgt, (cfg.res[1], cfg.res[0]), gen)
+                loss = seg_loss(model(normalize_rgb(rgb)), tgt, bce)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                step_count += 1
+                losses.append(float(loss.detach()))
+                bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}")
+            metrics = evaluate(model, val, cfg.device)
+            epoch += 1
+            seconds = time.perf_counter() - epoch_start
+            history.append(
+                {
+                    "epoch": epoch,
+                    "loss": float(np.mean(losses)),
+                    "bce_weight": bce,  # the loss holds bce_weight x BCE: it drops where the warm-up ends
+                    "val_mean_iou": metrics["mean_iou"],
+                    "seconds": seconds,
+                }
+            )
+            if progress:
                 print(
-                    f"wbp train-seg: {epochs} epochs do not fit {cfg.max_minutes:g} min: running {fit}",
+                    f"epoch {epoch}/{epochs}: loss {np.mean(losses):.4f} (BCE weight {bce:g})  "
+                    f"val mean IoU {metrics['mean_iou']:.3f}  ({seconds:.0f} s)",
                     file=sys.stderr,
                 )
-                epochs = max(fit, epoch)
-        record = {
-            "command": command,
-            "seed": cfg.seed,
-            "scenes": {"generated": cfg.scenes, "train": len(train.seeds), "val": len(val.seeds)},
-            "train_res": list(cfg.res),
-            "frame_res": [fw, fh],
-            "width_mult": cfg.width_mult,
-            "epochs": epochs,
-            "epochs_asked": cfg.epochs,
-            "device": cfg.device,
-            "device_name": torch.cuda.get_device_name(cfg.device) if cfg.device.startswith("cuda") else "cpu",
-            "synth_s": synth_s,
-            "train_s": time.perf_counter() - start - synth_s,
-            "classes": [BACKGROUND] + [f"{o}/{p}" for o, p in seg_classes()],
-            "val_per_class_iou": metrics["per_class"],
-            "val_mean_iou": metrics["mean_iou"],
-            "val_background_iou": metrics["background_iou"],
-            "history": history,
-            "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-            "config": {
-                k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(cfg).items()
-            },
-        }
-        save_weights(model, out, record)  # after every epoch: a run cut short keeps its last epoch
+            if budget_s > 0:
+                # Fit the run to the budget from the epochs' cost so far (the slowest of the last three, as
+                # the host may be shared); the learning-rate schedule follows the new length.
+                slowest = max(h["seconds"] for h in history[-3:])
+                fit = epoch + int(max(0.0, budget_s - (time.perf_counter() - start)) // slowest)
+                if fit < epochs:
+                    print(
+                        f"wbp train-seg: {epochs} epochs do not fit {cfg.max_minutes:g} min: running {fit}",
+                        file=sys.stderr,
+                    )
+                    epochs = max(fit, epoch)
+            record = {
+                "command": command,
+                "seed": cfg.seed,
+                "scene_stream": TRAIN_SCENE_STREAM,
+                "scenes": {
+                    "generated": cfg.scenes,
+                    "train": len(train.seeds),
+                    "val": len(val.seeds),
+                    "skipped": skipped,
+                },
+                "train_res": list(cfg.res),
+                "frame_res": [fw, fh],
+                "width_mult": cfg.width_mult,
+                "epochs": epoch,  # the epochs these weights had: fewer than planned when the run is cut short
+                "epochs_planned": epochs,
+                "epochs_asked": cfg.epochs,
+                "device": cfg.device,
+                "device_name": (
+                    torch.cuda.get_device_name(cfg.device)
+                    if torch.device(cfg.device).type == "cuda"
+                    else torch.device(cfg.device).type
+                ),
+                "synth_s": synth_s,
+                "train_s": time.perf_counter() - start - synth_s,
+                "classes": [BACKGROUND] + [f"{o}/{p}" for o, p in seg_classes()],
+                "val_per_class_iou": metrics["per_class"],
+                "val_mean_iou": metrics["mean_iou"],
+                "val_background_iou": metrics["background_iou"],
+                "history": history,
+                "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+                "config": {
+                    k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(cfg).items()
+                },
+            }
+            save_weights(model, out, record)  # after every epoch: a run cut short keeps its last epoch
+            saved = epoch
+    except KeyboardInterrupt:
+        kept = (
+            f"{out} holds epoch {saved}'s weights ({record_path.name} says so)"
+            if saved
+            else f"no epoch finished, {out} is {'as it was' if replaced else 'not written'}"
+        )
+        print(f"wbp train-seg: interrupted: {kept}", file=sys.stderr)
+        raise
     return record
 
 
@@ -656,10 +879,19 @@ def save_weights(model: DRNSeg, path: str | Path, record: dict) -> None:
 
     Args:
         model: The trained network.
-        path: Weights file.
+        path: Weights file (not a ``.json`` one: the record would replace it).
         record: Training record; needs ``frame_res`` (the image size ``segment`` resizes to).
+
+    Raises:
+        ValueError: ``path`` ends in ``.json``.
+        OSError: A file cannot be written; the error holds its path.
     """
     path = Path(path)
+    record_file = path.with_suffix(".json")
+    if record_file == path:
+        raise ValueError(
+            f"{path}: the weights cannot be a .json file, their record {record_file.name} is one"
+        )
     path.parent.mkdir(parents=True, exist_ok=True)
     state = {k: (v.half() if v.is_floating_point() else v) for k, v in model.state_dict().items()}
     payload = {
@@ -671,11 +903,19 @@ def save_weights(model: DRNSeg, path: str | Path, record: dict) -> None:
     }
     # Each file replaced whole: a run killed mid-save keeps the previous epoch's weights and record.
     tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    torch.save(payload, tmp)
+    try:
+        torch.save(payload, tmp)
+    except RuntimeError as e:  # torch's writer raises RuntimeError, not OSError, on a full or read-only disk
+        tmp.unlink(missing_ok=True)
+        raise OSError(errno.EIO, f"cannot write the weights ({str(e).splitlines()[0]})", str(path)) from e
     os.replace(tmp, path)
     record_tmp = path.with_name(f"{path.stem}.json.{os.getpid()}.tmp")
-    record_tmp.write_text(json.dumps(record, indent=1))
-    os.replace(record_tmp, path.with_suffix(".json"))
+    try:
+        record_tmp.write_text(json.dumps(record, indent=1))
+    except OSError:
+        record_tmp.unlink(missing_ok=True)
+        raise
+    os.replace(record_tmp, record_file)
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -683,11 +923,11 @@ def save_weights(model: DRNSeg, path: str | Path, record: dict) -> None:
 # ---------------------------------------------------------------------------------------------------------
 
 
-@functools.lru_cache(maxsize=4)
 def load_weights(
     path: str | Path | None = None, device: str = "cpu"
 ) -> tuple[DRNSeg, list[tuple[str, str]], tuple[int, int]]:
-    """Load a saved network (cached per path and device).
+    """Load a saved network (cached per path, device and the file's modification time and size, so that a
+    file replaced by a new training run is read again).
 
     Args:
         path: Weights file; None takes the shipped ``WEIGHTS_PATH``.
@@ -698,25 +938,64 @@ def load_weights(
 
     Raises:
         FileNotFoundError: No weights file.
-        ValueError: The file is not a wbp segmentation checkpoint.
+        WeightsError: The file is not a wbp segmentation checkpoint, or its tensors do not fit its header
+            (a ``ValueError``).
     """
     path = Path(path) if path is not None else WEIGHTS_PATH
     if not path.is_file():
         raise FileNotFoundError(f"no segmentation weights at {path} (train them with `wbp train-seg`)")
+    st = path.stat()
+    return _load_weights(str(path), st.st_mtime_ns, st.st_size, device)
+
+
+@functools.lru_cache(maxsize=4)
+def _load_weights(
+    path: str, mtime_ns: int, size: int, device: str
+) -> tuple[DRNSeg, list[tuple[str, str]], tuple[int, int]]:
+    """``load_weights`` of one version of a file (the cache key holds its modification time and size)."""
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises pickle, zip and runtime errors for a file that is no checkpoint
-        raise ValueError(f"{path} is not a wbp DRN-D-22 checkpoint ({type(e).__name__})") from e
+        raise WeightsError(f"{path} is not a wbp DRN-D-22 checkpoint ({type(e).__name__})") from e
     if not isinstance(payload, dict) or payload.get("arch") != "drn_d_22":
-        raise ValueError(f"{path} is not a wbp DRN-D-22 checkpoint")
-    classes = [tuple(c.split("/", 1)) for c in payload["classes"][1:]]
-    model = DRNSeg(1 + len(classes), payload["width_mult"])
-    model.load_state_dict(
-        {k: v.float() if v.is_floating_point() else v for k, v in payload["state_dict"].items()}
-    )
+        raise WeightsError(f"{path} is not a wbp DRN-D-22 checkpoint")
+    names, width_mult, frame = payload.get("classes"), payload.get("width_mult"), payload.get("frame_res")
+    state = payload.get("state_dict")
+    if (
+        not isinstance(names, list)
+        or len(names) < 2
+        or names[0] != BACKGROUND
+        or not all(isinstance(c, str) and c.count("/") == 1 for c in names[1:])
+    ):
+        raise WeightsError(f"{path}: a wbp checkpoint's classes are {BACKGROUND!r}, then 'tool/part' names")
+    if isinstance(width_mult, bool) or not isinstance(width_mult, numbers.Real) or not width_mult > 0:
+        raise WeightsError(f"{path}: width_mult must be a number > 0, got {width_mult!r}")
+    if (
+        not isinstance(frame, list | tuple)
+        or len(frame) != 2
+        or not all(isinstance(v, numbers.Integral) and not isinstance(v, bool) and v >= 8 for v in frame)
+    ):
+        raise WeightsError(f"{path}: frame_res must be [width, height] in pixels (>= 8), got {frame!r}")
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise WeightsError(f"{path}: state_dict must map names to tensors")
+    classes = [tuple(c.split("/", 1)) for c in names[1:]]
+    model = DRNSeg(1 + len(classes), float(width_mult))
+    try:
+        model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state.items()})
+    except RuntimeError as e:  # missing or unexpected keys, or shapes another width or class count gives
+        lines = str(e).splitlines()
+        detail = (lines[1:2] or lines[:1] or ["load_state_dict failed"])[0].strip()
+        detail = detail if len(detail) <= 160 else detail[:157] + "..."
+        raise WeightsError(
+            f"{path}: its tensors do not fit its header ({len(classes)} part classes, width_mult "
+            f"{width_mult:g}): {detail}"
+        ) from None
     model.to(device).eval()
-    w, h = payload["frame_res"]
+    w, h = frame
     return model, classes, (int(w), int(h))
+
+
+load_weights.cache_clear = _load_weights.cache_clear  # type: ignore[attr-defined]
 
 
 @torch.no_grad()
@@ -791,6 +1070,7 @@ def learned_heatmaps(
 
     Raises:
         FileNotFoundError: No weights file.
+        WeightsError: The weights file is not a usable checkpoint (a ``ValueError``).
         ValueError: An object is not one of the tools the network was trained on, or ``rgb`` is malformed.
     """
     _, classes, _ = load_weights(weights, device)
@@ -810,10 +1090,14 @@ def learned_heatmaps(
 __all__ = [
     "BACKGROUND",
     "DRNSeg",
+    "SYNTH_SCENE_STREAM",
     "SegData",
+    "TRAIN_SCENE_STREAM",
     "TrainConfig",
     "WEIGHTS_PATH",
+    "WeightsError",
     "augment",
+    "check_torch_device",
     "evaluate",
     "iou_counts",
     "learned_heatmaps",
@@ -821,14 +1105,18 @@ __all__ = [
     "make_scenes",
     "normalize_rgb",
     "one_cycle_lr",
+    "record_scene_stream",
     "save_weights",
     "scene_clutter",
     "scene_targets",
+    "scene_tools",
     "seg_classes",
     "seg_loss",
     "segment",
     "soft_jaccard_loss",
     "split_seeds",
     "torch_device",
+    "train_scene_seed",
     "train_seg",
+    "training_seeds",
 ]

@@ -35,6 +35,7 @@ import functools
 import json
 import math
 import numbers
+import shutil
 from pathlib import Path
 
 import cv2
@@ -48,10 +49,19 @@ from .io import load_object, quantize_heatmap, write_scene
 from .model import ObjectModel, axis_angle_matrix
 from .render import Renderer
 from .synth_sensor import shade_rgb, similar_parts, simulate_depth, simulate_heatmaps
-from .types import Frame, Scene, SceneObject
+from .types import Frame, Scene, SceneError, SceneObject
 
 CLUTTER_LEVELS = ("none", "high")
 """Accepted values of ``SynthConfig.clutter``."""
+
+MAX_IMAGE_SIDE = 4096
+"""Largest image width or height [px] ``SynthConfig`` takes: a frame holds several float buffers per pixel,
+and a size past this is more likely a typo than a camera (20000 x 15000 failed deep in Warp's allocator)."""
+
+
+class LayoutError(ValueError):
+    """The tools of a scene could not be laid out in its view (too many for the image size)."""
+
 
 _HIDDEN = np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, -1.0e3], [0, 0, 0, 1.0]])
 """Camera-from-mesh pose that puts a mesh far behind the camera, so that no ray reaches it."""
@@ -146,6 +156,10 @@ class SynthConfig:
                 raise ValueError(f"{name} must be an integer, got {v!r}")
         if self.width < 8 or self.height < 8:
             raise ValueError(f"image size must be at least 8 x 8, got {self.width} x {self.height}")
+        if max(self.width, self.height) > MAX_IMAGE_SIDE:
+            raise ValueError(
+                f"image size must be at most {MAX_IMAGE_SIDE} px a side, got {self.width} x {self.height}"
+            )
         if self.seed < 0:
             raise ValueError(f"seed must be >= 0, got {self.seed}")
         for name in ("distance", "elevation", "n_distractors", "depth_range"):
@@ -516,7 +530,8 @@ def generate_scene(
         stores them, so ``write_scene`` / ``read_scene`` give back the same arrays.
 
     Raises:
-        ValueError: The tools do not fit in the view (too many for clutter "none" at this image size).
+        LayoutError: The tools do not fit in the view (too many for clutter "none" at this image size); a
+            ``ValueError``.
     """
     cfg = config or SynthConfig()
     seed = cfg.seed if seed is None else int(seed)
@@ -552,7 +567,7 @@ def generate_scene(
         if placed:
             break
     else:
-        raise ValueError(
+        raise LayoutError(
             f"could not lay out {names} (clutter {cfg.clutter!r}) in a {cfg.width}x{cfg.height} view"
         )
     camera_from_world = np.linalg.inv(world_from_camera)
@@ -611,20 +626,72 @@ def generate_scene(
     )
 
 
-def write_synth_extras(folder: str | Path, result: SynthResult) -> None:
+def render_device(device: str, option: str = "device") -> str:
+    """``device`` as Warp names it, checked before any scene is generated.
+
+    Args:
+        device: Warp device name (cpu, cuda, cuda:0).
+        option: What the messages call it (``wbp synth``: ``--device``).
+
+    Raises:
+        SceneError: Warp has no such device here; for a CUDA name on a machine without one, it says so.
+    """
+    import warp as wp
+
+    try:
+        return str(wp.get_device(device))
+    except (RuntimeError, ValueError) as e:
+        cuda = str(device).lower().startswith("cuda")
+        why = "Warp sees no CUDA device here; give cpu" if cuda and not wp.is_cuda_available() else str(e)
+        raise SceneError(f"{option} {device!r} is not available ({why})") from None
+
+
+def write_synth_extras(folder: str | Path, result: SynthResult, dataset: dict | None = None) -> None:
     """Write the ground truth a scene folder does not hold.
 
     ``labels.png``: the label image as uint16, label + 1 (0 = nothing hit); ``synth.json``:
-    ``SynthResult.metadata()`` (seed, camera pose, legend, joint values, visible fractions).
+    ``SynthResult.metadata()`` (seed, camera pose, legend, joint values, visible fractions), plus ``dataset``
+    under that key when given (``generate_dataset``: the data set's settings, which ``resume`` compares).
 
     Args:
         folder: The scene folder.
         result: The generated scene.
+        dataset: JSON-ready settings of the data set the scene belongs to; None leaves the key out.
     """
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(folder / "labels.png"), (result.label + 1).astype(np.uint16))
-    (folder / "synth.json").write_text(json.dumps(result.metadata(), indent=1))
+    meta = result.metadata() if dataset is None else {**result.metadata(), "dataset": dataset}
+    (folder / "synth.json").write_text(json.dumps(meta, indent=1))
+
+
+def _dataset_settings(seed: int, index: int, cfg: SynthConfig) -> dict:
+    """synth.json's ``dataset`` entry of scene ``index``: the base seed, the index and every setting."""
+    config = {k: v for k, v in dataclasses.asdict(cfg).items() if k != "seed"}
+    return json.loads(json.dumps({"seed": int(seed), "index": int(index), "config": config}))
+
+
+def _kept_scene(folder: Path, settings: dict) -> None:
+    """Check that an existing scene folder is scene ``settings["index"]`` of this data set (``resume``).
+
+    Raises:
+        SceneError: Its synth.json is missing or unreadable, or holds other settings.
+    """
+    file = folder / "synth.json"
+    try:
+        found = json.loads(file.read_text()).get("dataset")
+    except (OSError, ValueError, AttributeError):
+        raise SceneError(f"{file}: missing or unreadable: not a scene of wbp synth to resume") from None
+    if found is None:
+        raise SceneError(f"{file}: no 'dataset' settings (written by an older wbp synth): cannot resume")
+    if found != settings:
+        have, want = found.get("config") or {}, settings["config"]
+        diff = [(k, found.get(k), settings[k]) for k in ("seed", "index") if found.get(k) != settings[k]]
+        diff += [
+            (k, have.get(k), want.get(k)) for k in sorted(set(have) | set(want)) if have.get(k) != want.get(k)
+        ]
+        what = ", ".join(f"{k} {a!r} (this run: {b!r})" for k, a, b in diff)
+        raise SceneError(f"{file}: made with {what}: resume with the options of the run that made it")
 
 
 def generate_dataset(
@@ -637,9 +704,14 @@ def generate_dataset(
     config: SynthConfig | None = None,
     device: str = "cpu",
     progress: bool = True,
+    resume: bool = False,
 ) -> list[Path]:
     """Generate scene folders ``out_dir/scene_0000`` ... (README, "Scene folders"; with gt.json, plus the
-    extras of ``write_synth_extras``).
+    extras of ``write_synth_extras``, whose synth.json records the data set's settings).
+
+    Each scene folder is written whole or not at all: into a hidden sibling (``.scene_0000.partial``) that is
+    renamed when complete, so a run that is interrupted or fails leaves only complete scene folders (and, if
+    killed outright, a hidden partial one without camera.json, which the next run replaces).
 
     Args:
         out_dir: Folder to write into (created if missing).
@@ -651,9 +723,15 @@ def generate_dataset(
         config: Base settings; None takes the defaults.
         device: Warp device to render on.
         progress: Show a progress bar (tqdm) when there is more than one scene.
+        resume: Keep the scene folders already there (each checked to be this data set's scene, by its
+            synth.json) and write only the missing ones; False replaces them.
 
     Returns:
-        The scene folders written.
+        The scene folders, ``n_scenes`` of them.
+
+    Raises:
+        LayoutError: A scene could not be laid out; the message names it and the complete folders before it.
+        SceneError: ``resume`` found a scene folder of other settings.
     """
     changes: dict = {"clutter": clutter}
     if n_tools is not None:
@@ -664,9 +742,32 @@ def generate_dataset(
     out = Path(out_dir)
     folders = []
     for i in tqdm(range(n_scenes), desc="wbp synth", unit="scene", disable=not progress or n_scenes < 2):
-        result = generate_scene(scene_seed(seed, i), cfg, device)
         folder = out / f"scene_{i:04d}"
-        write_scene(folder, result.scene)
-        write_synth_extras(folder, result)
+        settings = _dataset_settings(seed, i, cfg)
         folders.append(folder)
+        if resume and folder.is_dir():
+            _kept_scene(folder, settings)
+            continue
+        s = scene_seed(seed, i)
+        try:
+            result = generate_scene(s, cfg, device)
+        except LayoutError as e:
+            done = sum(1 for f in folders[:-1] if f.is_dir())
+            raise LayoutError(
+                f"{folder.name} (seed {s}): {e} (fewer tools or a larger image lay out); the {done} scene "
+                f"folder(s) before it in {out} are complete"
+            ) from None
+        partial = out / f".{folder.name}.partial"
+        if partial.exists():  # left by a run killed outright
+            shutil.rmtree(partial)
+        partial.mkdir(parents=True)
+        try:
+            write_synth_extras(partial, result, settings)
+            write_scene(partial, result.scene)  # camera.json last
+            if folder.exists():
+                shutil.rmtree(folder)
+            partial.rename(folder)
+        except BaseException:  # an interrupt too: no half scene is left behind
+            shutil.rmtree(partial, ignore_errors=True)
+            raise
     return folders

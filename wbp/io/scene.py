@@ -8,6 +8,7 @@ import json
 import math
 import numbers
 import os
+import shutil
 from pathlib import Path
 
 import cv2
@@ -139,6 +140,12 @@ def write_scene(path: str | os.PathLike, scene: Scene) -> None:
     absolute; a relative ``SceneObject.urdf`` is taken as relative to the folder. Scene files left in the
     folder by an earlier write (heatmaps, gt.json) that this scene does not have are removed.
 
+    A folder that does not exist yet is written whole or not at all: into a hidden sibling
+    (``.<name>.partial-<pid>``), renamed when complete, so that an interrupted or failed write (a full disk)
+    leaves no folder that reads as a scene (a process killed outright leaves the hidden sibling, without
+    camera.json unless it got that far: camera.json is written last). An existing folder is written into
+    file by file.
+
     Args:
         path: The scene folder (created if missing).
         scene: The scene to write.
@@ -212,29 +219,57 @@ def write_scene(path: str | os.PathLike, scene: Scene) -> None:
                 part: _check_pose(T, folder / "gt.json", obj, part).tolist() for part, T in parts.items()
             }
 
-    folder.mkdir(parents=True, exist_ok=True)
     camera = {"K": K.tolist(), "depth_scale": float(depth_scale), "width": int(width), "height": int(height)}
-    _write_json(folder / "camera.json", camera)
-    _write_image(folder / "rgb.png", cv2.cvtColor(np.asarray(frame.rgb), cv2.COLOR_RGB2BGR))
-    _write_image(folder / "depth.png", _depth_to_units(depth, depth_scale))
     objects_json = [{"name": o.name, "urdf": _urdf_for_json(o.urdf, folder)} for o in scene.objects]
-    _write_json(folder / "objects.json", objects_json)
+    if folder.exists() and not folder.is_dir():
+        raise SceneError(f"{folder}: is a file, not a scene folder to write into")
+    if folder.exists():
+        _write_scene_files(
+            folder, folder, frame, depth, depth_scale, camera, objects_json, heat_files, gt_json
+        )
+        return
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    partial = folder.with_name(f".{folder.name}.partial-{os.getpid()}")
+    if partial.exists():
+        shutil.rmtree(partial)
+    try:
+        partial.mkdir()
+        _write_scene_files(
+            partial, folder, frame, depth, depth_scale, camera, objects_json, heat_files, gt_json
+        )
+        partial.rename(folder)
+    except BaseException:  # an interrupt too: nothing half-written is left
+        shutil.rmtree(partial, ignore_errors=True)
+        raise
 
-    heat_dir = folder / "heatmaps"
+
+def _write_scene_files(
+    where: Path, folder: Path, frame, depth, depth_scale, camera, objects_json, heat_files, gt_json
+) -> None:
+    """Write ``write_scene``'s files into ``where`` (``folder``, or the hidden sibling it is renamed from;
+    ``heat_files`` are keyed by their path in ``folder``), camera.json last."""
+    _write_image(where / "rgb.png", cv2.cvtColor(np.asarray(frame.rgb), cv2.COLOR_RGB2BGR))
+    _write_image(where / "depth.png", _depth_to_units(depth, depth_scale))
+    _write_json(where / "objects.json", objects_json)
+
+    heat_dir = where / "heatmaps"
+    wanted = {where / f.relative_to(folder) for f in heat_files}
     if heat_dir.is_dir():
         for old in heat_dir.glob("*/*.png"):
-            if old not in heat_files:
+            if old not in wanted:
                 old.unlink()
         for d in heat_dir.iterdir():
             if d.is_dir() and not any(d.iterdir()):
                 d.rmdir()
     for file, raw in heat_files.items():
+        file = where / file.relative_to(folder)
         file.parent.mkdir(parents=True, exist_ok=True)
         _write_image(file, raw)
     if gt_json is not None:
-        _write_json(folder / "gt.json", gt_json)
-    elif (folder / "gt.json").exists():
-        (folder / "gt.json").unlink()
+        _write_json(where / "gt.json", gt_json)
+    elif (where / "gt.json").exists():
+        (where / "gt.json").unlink()
+    _write_json(where / "camera.json", camera)
 
 
 def validate_scene(
