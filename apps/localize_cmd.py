@@ -175,7 +175,7 @@ def input_notes(scene, models, heatmaps: str) -> list[str]:
     """The notes on a scene as read, before the network fills in any heatmap: its depth and camera
     (``depth_notes``), its ground truth (``gt_notes``), its models' joint limits (``model_notes``) and, with
     ``heatmaps="auto"``, the parts an object's heatmaps leave out."""
-    notes = depth_notes(scene) + gt_notes(scene) + model_notes(scene, models)
+    notes = depth_notes(scene) + gt_notes(scene, models) + model_notes(scene, models)
     return notes + (missing_part_heatmaps(scene, models) if heatmaps == "auto" else [])
 
 

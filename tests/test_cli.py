@@ -857,3 +857,38 @@ def test_localize_notes_joint_limits_in_degrees(scene_dir, tmp_path, capsys):
     assert f"note: {bad / note}" in err, err
     assert main(["localize", str(scene_dir), *args]) == 0
     assert "URDF" not in capsys.readouterr().err
+
+
+def test_model_notes_a_locked_joint_and_gt_notes_read_the_geometry():
+    """A moving joint of range 0 (a <limit> without lower and upper) gets a note; gt_notes measures each
+    part's posed centre, not its frame's origin (a valid URDF may put the link frame far from its mesh: the
+    note fired on a correct gt.json), and without models the origin."""
+    import dataclasses
+    from types import SimpleNamespace
+
+    from wbp.assets import tool_urdf
+    from wbp.checks import gt_notes, model_notes
+    from wbp.io.urdf import load_object
+
+    pliers = load_object(tool_urdf("longnose_pliers"), n_points=32)
+    (k,) = [i for i, j in enumerate(pliers.joints) if j.type != JointType.FIXED]
+    joints = list(pliers.joints)
+    joints[k] = dataclasses.replace(joints[k], lower=0.0, upper=0.0)
+    locked = dataclasses.replace(pliers, joints=joints)
+    scene = SimpleNamespace(objects=[SimpleNamespace(name="p")])
+    (note,) = model_notes(scene, {"p": locked})
+    assert f"joint {joints[k].name} has limits [0, 0]: it cannot move" in note
+
+    part = pliers.parts[0]
+    centre = np.asarray(part.center, dtype=np.float64)
+    T = np.eye(4)
+    T[:3, 3] = np.array([0.0, 0.0, 0.8]) - centre  # the part's geometry at 0.8 m, its frame's origin not
+    offset = dataclasses.replace(part, center=centre + np.array([0.0, 0.0, 0.7]))
+    far = dataclasses.replace(pliers, parts=[offset, *pliers.parts[1:]])
+    T_far = T.copy()
+    T_far[2, 3] -= 0.7  # the same geometry at 0.8 m, the frame's origin at 0.1 - c_z
+    frame = SimpleNamespace(depth=np.full((8, 8), 0.8, dtype=np.float32))
+    gt = SimpleNamespace(gt={"p": {part.name: T_far}}, frame=frame)
+    assert gt_notes(gt, {"p": far}) == []
+    (note,) = gt_notes(gt)  # without the models: the origin, 7x nearer than the depth
+    assert note.startswith("gt.json: its parts lie at median z ")

@@ -227,10 +227,40 @@ def test_missing_urdf(tmp_path):
         ('<robot name="t"><link name="a"></robot>', "malformed XML"),
         ('<robot name="t"><link/></robot>', "malformed URDF"),
         ('<model name="t"><link name="a"/></model>', "not <robot>"),
+        # Unexpanded xacro: yourdfpy drops the macro's links and joints, so it loaded as a smaller object.
+        (
+            '<robot name="t" xmlns:xacro="http://www.ros.org/wiki/xacro"><xacro:macro name="m"/>'
+            '<link name="a"/></robot>',
+            "a xacro file; expand it to plain URDF first",
+        ),
+        (
+            '<robot name="t" xmlns:xacro="http://www.ros.org/wiki/xacro"><link name="a"/></robot>',
+            "a xacro file",
+        ),
+        (
+            '<robot name="t"><link name="a"><visual><origin xyz="0 0 nan"/><geometry><box size="1 1 1"/>'
+            "</geometry></visual></link></robot>",
+            "link 'a' has a geometry <origin> that is not finite",
+        ),
+        (
+            f'<robot name="t">{BOX_LINK.format("a")}{BOX_LINK.format("b")}<joint name="j" type="fixed">'
+            '<origin xyz="0 0 nan"/><parent link="a"/><child link="b"/></joint></robot>',
+            "joint 'j' has an <origin> that is not finite",
+        ),
+    ],
+    ids=[
+        "xml",
+        "no name",
+        "not robot",
+        "xacro macro",
+        "xacro namespace",
+        "nan visual origin",
+        "nan joint origin",
     ],
 )
 def test_malformed_urdf(tmp_path, text, what):
-    """Malformed XML, a link without a name and a wrong root element raise ModelError naming the file."""
+    """Malformed XML, a link without a name, a wrong root element, an unexpanded xacro file and a
+    non-finite origin raise ModelError naming the file (a NaN joint origin read and solved silently)."""
     path = tmp_path / "bad.urdf"
     path.write_text(text)
     with pytest.raises(ModelError, match=re.escape(str(path)) + ".*" + what):
@@ -944,3 +974,40 @@ def test_write_estimate_takes_back_what_read_estimate_gives(tmp_path):
     assert (tmp_path / "a.json").read_text() == (tmp_path / "b.json").read_text()
     with pytest.raises(TypeError, match=r"a localize result's are its .estimates"):
         write_estimate(tmp_path / "c.json", types.SimpleNamespace(estimates=est))
+
+
+def test_fixed_branches_through_a_link_without_geometry_keep_their_names(tmp_path):
+    """Two fixed branches through one link without geometry (body -> mount -> left, right) fold into two
+    joints named after their last URDF joint, the child part's own: both named after the shared first
+    one, estimate.json held one joint and one residual, and a moved branch went unseen."""
+    box = BOX_LINK.format
+    joint = '<joint name="{}" type="fixed"><origin xyz="{}"/><parent link="{}"/><child link="{}"/></joint>'
+    path = _write_urdf(
+        tmp_path,
+        box("body")
+        + '<link name="mount"/>'
+        + box("left")
+        + box("right")
+        + joint.format("to_mount", "0 0 0.05", "body", "mount")
+        + joint.format("to_left", "-0.03 0 0", "mount", "left")
+        + joint.format("to_right", "0.03 0 0", "mount", "right"),
+    )
+    m = load_object(path, n_points=10)
+    assert sorted(m.joint_names) == ["to_left", "to_right"]
+    poses = m.part_poses(np.eye(4))
+    moved = dict(poses)
+    moved["left"] = poses["left"].copy()
+    moved["left"][:3, 3] += [0.05, 0.0, 0.0]
+    residuals = m.joint_residuals(moved, {j: 0.0 for j in m.joint_names})
+    assert residuals["to_left"][0] == pytest.approx(0.05, abs=1e-9) and residuals["to_right"][0] < 1e-9
+
+
+def test_write_scene_refuses_hidden_part_names(tmp_path, rng):
+    """A part named ".right" would be written as heatmaps/<object>/.right.png, which read_scene skips as a
+    hidden file: write_scene refuses the name."""
+    scene = _random_scene(rng, tmp_path / "src")
+    obj = scene.objects[0].name
+    part = sorted(scene.frame.heatmaps[obj])[0]
+    scene.frame.heatmaps[obj] = {".right": scene.frame.heatmaps[obj][part]}
+    with pytest.raises(SceneError, match=r"name '\.right' cannot be used as a file name"):
+        write_scene(tmp_path / "s", scene)

@@ -19,7 +19,7 @@ def scene_notes(scene, models, config: Config) -> list[str]:
     objects without any, weak or saturated heatmaps, and heat of the wrong size."""
     return (
         depth_notes(scene)
-        + gt_notes(scene)
+        + gt_notes(scene, models)
         + model_notes(scene, models)
         + missing_part_heatmaps(scene, models)
         + heatmap_notes(scene, models, config)
@@ -132,8 +132,9 @@ slide longer than the tool is likely in millimetres (the bundled clamp's slide i
 def model_notes(scene, models) -> list[str]:
     """Notes on joint limits that read but are likely in the wrong unit (URDF limits are radians and metres):
     a revolute joint whose range exceeds a turn (degrees: [-90, 90] would sample every angle, as a continuous
-    joint, and report joint values of tens of radians), and a prismatic joint whose range exceeds
-    ``PRISMATIC_RANGE_NOTE`` times its tool (millimetres: particles spread along metres of slide)."""
+    joint, and report joint values of tens of radians), a prismatic joint whose range exceeds
+    ``PRISMATIC_RANGE_NOTE`` times its tool (millimetres: particles spread along metres of slide), and a
+    moving joint of range 0 (locked: a URDF <limit> without lower and upper)."""
     lines = []
     for o in scene.objects:
         model = models[o.name]
@@ -145,6 +146,11 @@ def model_notes(scene, models) -> list[str]:
                 lines.append(
                     f"{at} has limits {limits}, more than a turn; URDF limits are radians (read as degrees "
                     f"they would be [{as_rad}])"
+                )
+            elif j.type in (JointType.REVOLUTE, JointType.PRISMATIC) and span == 0.0:
+                lines.append(
+                    f"{at} has limits {limits}: it cannot move (a <limit> without lower and upper reads "
+                    "as 0, 0); make it fixed or give its range"
                 )
             elif j.type == JointType.PRISMATIC and span > PRISMATIC_RANGE_NOTE * (size := model_size(model)):
                 lines.append(
@@ -256,14 +262,22 @@ tools lie on the table, about as near as most of the image: 0.88-1.23 on the 37 
 benchmark)."""
 
 
-def gt_notes(scene) -> list[str]:
+def gt_notes(scene, models=None) -> list[str]:
     """A note when a scene's ground truth cannot be where the depth says its objects are: its parts' median
     z [m] behind the camera or far from the observed depth's median (``GT_DEPTH_RANGE``): gt.json in
     millimetres, or in another frame than the camera's (camera-from-part, x right, y down, z forward). Its
-    ADD would read hundreds of metres and mean nothing."""
+    ADD would read hundreds of metres and mean nothing. With ``models``, the depth of each part's geometry
+    (its posed centre; a link frame may lie far from its mesh), else of its frame's origin."""
     if not scene.gt:
         return []
-    z = [float(T[2, 3]) for parts in scene.gt.values() for T in parts.values()]
+    z = []
+    for name, parts in scene.gt.items():
+        model = None if models is None else models.get(name)
+        for part, T in parts.items():
+            centre = np.zeros(3)
+            if model is not None and part in model.part_names:
+                centre = np.asarray(model.parts[model.part_index(part)].center, dtype=np.float64)
+            z.append(float(np.asarray(T, dtype=np.float64)[2, :3] @ centre + T[2, 3]))
     depth = scene.frame.depth
     valid = depth[np.isfinite(depth) & (depth > 0)]
     if not z or valid.size == 0:

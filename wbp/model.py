@@ -38,7 +38,8 @@ class Joint:
     """A joint between two parts: child_pose = parent_pose @ origin @ motion(q)."""
 
     name: str
-    """URDF joint name (for folded chains, the name of the moving joint, or the first fixed one)."""
+    """URDF joint name (for folded chains, the name of the moving joint, or of the last fixed one: the child
+    part's own, so two fixed branches through one link without geometry keep two names)."""
     type: JointType
     """Joint type."""
     parent: int

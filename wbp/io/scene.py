@@ -436,7 +436,7 @@ def _check_name(name, file: Path, what: str) -> None:
     if (
         not isinstance(name, str)
         or not name
-        or name in (".", "..")
+        or name.startswith(".")  # a hidden file: read_scene skips those (.DS_Store)
         or "/" in name
         or "\\" in name
         or "\0" in name

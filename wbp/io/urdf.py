@@ -198,6 +198,8 @@ class _JointStep:
                 "supported"
             )
         origin = np.eye(4) if j.origin is None else np.asarray(j.origin, dtype=np.float64)
+        if not np.all(np.isfinite(origin)):
+            raise ModelError(f"{path}: joint {j.name!r} has an <origin> that is not finite")
         axis = np.asarray(j.axis if j.axis is not None else [1.0, 0.0, 0.0], dtype=np.float64).reshape(-1)
         norm = float(np.linalg.norm(axis)) if axis.shape == (3,) else 0.0
         if not np.isfinite(norm) or norm < 1e-12:
@@ -245,8 +247,8 @@ def _fold_chain(between: list[_JointStep], parent: int, child: int, pre: np.ndar
     s = between[k]
     origin = pre @ _compose([t.origin for t in between[: k + 1]])
     child_offset = _compose([t.origin for t in between[k + 1 :]])
-    if not moving:
-        s = between[0]
+    if not moving:  # named after its last joint, the child part's own (unique: a link has one parent joint)
+        s = between[-1]
     return Joint(
         name=s.name,
         type=s.type,
@@ -267,6 +269,13 @@ def _parse_urdf(path: Path) -> yourdfpy.URDF:
         root = etree.parse(str(path)).getroot()
     except (etree.XMLSyntaxError, OSError) as e:
         raise ModelError(f"{path}: malformed XML: {e}") from e
+    xacro = "http://www.ros.org/wiki/xacro"
+    if any(isinstance(e.tag, str) and e.tag.startswith("{" + xacro + "}") for e in root.iter()) or (
+        xacro in root.nsmap.values()
+    ):
+        raise ModelError(
+            f"{path}: a xacro file; expand it to plain URDF first (xacro {path.name} > out.urdf)"
+        )
     if root.tag != "robot":
         raise ModelError(f"{path}: the root element is <{root.tag}>, not <robot>")
     try:
@@ -284,7 +293,10 @@ def _link_mesh(link: yourdfpy.Link, path: Path) -> trimesh.Trimesh | None:
             continue
         mesh = _geometry_mesh(element.geometry, link.name, path)
         if element.origin is not None:
-            mesh.apply_transform(np.asarray(element.origin, dtype=np.float64))
+            origin = np.asarray(element.origin, dtype=np.float64)
+            if not np.all(np.isfinite(origin)):
+                raise ModelError(f"{path}: link {link.name!r} has a geometry <origin> that is not finite")
+            mesh.apply_transform(origin)
         pieces.append(mesh)
     if not pieces:
         return None
