@@ -225,7 +225,7 @@ def test_missing_urdf(tmp_path):
     ("text", "what"),
     [
         ('<robot name="t"><link name="a"></robot>', "malformed XML"),
-        ('<robot name="t"><link/></robot>', "malformed URDF"),
+        ('<robot name="t"><link/></robot>', "a <link> without a name"),
         ('<model name="t"><link name="a"/></model>', "not <robot>"),
         # Unexpanded xacro: yourdfpy drops the macro's links and joints, so it loaded as a smaller object.
         (
@@ -247,6 +247,18 @@ def test_missing_urdf(tmp_path):
             '<origin xyz="0 0 nan"/><parent link="a"/><child link="b"/></joint></robot>',
             "joint 'j' has an <origin> that is not finite",
         ),
+        # yourdfpy's own errors named none of these ("'NoneType' object is not subscriptable", ...).
+        ('<robot name="t"><link name="a"><visual/></link></robot>', "link 'a' has a <visual> without a"),
+        (
+            '<robot name="t"><link name="a"><collision><geometry/></collision></link></robot>',
+            "<collision> without",
+        ),
+        (
+            f'<robot name="t">{BOX_LINK.format("a")}<joint name="j" type="fixed"><parent link="a"/>'
+            "</joint></robot>",
+            "joint 'j' has no <child link=...>",
+        ),
+        (f'<robot name="t">{BOX_LINK.format("a")}<joint type="fixed"/></robot>', "a <joint> without a name"),
     ],
     ids=[
         "xml",
@@ -256,6 +268,10 @@ def test_missing_urdf(tmp_path):
         "xacro namespace",
         "nan visual origin",
         "nan joint origin",
+        "visual without geometry",
+        "empty geometry",
+        "joint without child",
+        "joint without name",
     ],
 )
 def test_malformed_urdf(tmp_path, text, what):

@@ -278,10 +278,33 @@ def _parse_urdf(path: Path) -> yourdfpy.URDF:
         )
     if root.tag != "robot":
         raise ModelError(f"{path}: the root element is <{root.tag}>, not <robot>")
+    _check_elements(root, path)
     try:
         return yourdfpy.URDF.load(str(path), build_scene_graph=False, load_meshes=False)
     except Exception as e:  # yourdfpy raises KeyError/ValueError/TypeError on missing attributes and tags
         raise ModelError(f"{path}: malformed URDF: {type(e).__name__}: {e}") from e
+
+
+def _check_elements(root, path: Path) -> None:
+    """What yourdfpy would fail on with a bare KeyError or TypeError, said in URDF terms: a link or joint
+    without a name, a joint without its parent or child link, a visual or collision without a geometry."""
+    for link in root.findall("link"):
+        name = link.get("name")
+        if not name:
+            raise ModelError(f"{path}: a <link> without a name")
+        for kind in ("visual", "collision"):
+            for element in link.findall(kind):
+                geometry = element.find("geometry")
+                if geometry is None or not any(isinstance(g.tag, str) for g in geometry):
+                    raise ModelError(f"{path}: link {name!r} has a <{kind}> without a <geometry> shape")
+    for joint in root.findall("joint"):
+        name = joint.get("name")
+        if not name:
+            raise ModelError(f"{path}: a <joint> without a name")
+        for end in ("parent", "child"):
+            e = joint.find(end)
+            if e is None or not e.get("link"):
+                raise ModelError(f"{path}: joint {name!r} has no <{end} link=...>")
 
 
 def _link_mesh(link: yourdfpy.Link, path: Path) -> trimesh.Trimesh | None:
