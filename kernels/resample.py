@@ -244,15 +244,19 @@ def diffuse(
     # Data in:
     seed: wp.array(dtype=int),
     noise_scale: wp.array(dtype=float),
+    part_center: wp.array(dtype=wp.vec3),
     sigma_pos: float,
     sigma_rot: float,
     # Data out:
     poses_out: wp.array2d(dtype=wp.transform),
 ):
-    """Gaussian diffusion in place: position + N(0, s_pos^2 I) [m], rotation q * exp(N(0, s_rot^2 I)) [rad].
+    """Gaussian diffusion in place: rotation q * exp(N(0, s_rot^2 I)) [rad] about the part's bounding-sphere
+    centre, which moves by N(0, s_pos^2 I) [m].
 
-    s_pos, s_rot are sigma_pos, sigma_rot times noise_scale[0]. Launch (n_parts, n) to diffuse the first n
-    slots of each part.
+    Turning about the centre keeps the noise on the part's geometry independent of where its URDF frame lies
+    (a frame at a pliers' pivot, 2-7 cm off its jaw, turned rotation noise into translation). s_pos, s_rot
+    are sigma_pos, sigma_rot times noise_scale[0]. Launch (n_parts, n) to diffuse the first n slots of each
+    part.
     """
     p, i = wp.tid()
     state = stage_rng(seed[0], STAGE_DIFFUSE, p * poses_out.shape[1] + i)
@@ -260,8 +264,11 @@ def diffuse(
     x = poses_out[p, i]
     s_pos = sigma_pos * scale
     dp = wp.vec3(wp.randn(state), wp.randn(state), wp.randn(state)) * s_pos
-    q, state = perturb_quat(wp.transform_get_rotation(x), sigma_rot * scale, state)
-    poses_out[p, i] = wp.transform(wp.transform_get_translation(x) + dp, q)
+    q0 = wp.transform_get_rotation(x)
+    q, state = perturb_quat(q0, sigma_rot * scale, state)
+    c = part_center[p]
+    t = wp.transform_get_translation(x) + dp + wp.quat_rotate(q0, c) - wp.quat_rotate(q, c)
+    poses_out[p, i] = wp.transform(t, q)
 
 
 @wp.kernel

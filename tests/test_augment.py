@@ -525,6 +525,7 @@ def test_cuda_graph_replay_matches_eager(device, rng):
             "frac": wp.zeros(1, dtype=wp.vec3, device=device),
             "aug": R.AugmentBuffers.allocate(N_PARTS, N_CAP, device),
             "res": R.ResampleBuffers.allocate(N_PARTS, N_CAP, N_KEEP, device),
+            "centre": wp.zeros(N_PARTS, dtype=wp.vec3, device=device),
         }
 
     def step(st):
@@ -533,7 +534,7 @@ def test_cuda_graph_replay_matches_eager(device, rng):
             st["poses"], N_KEEP, st["seed"], st["frac"], s.graph, s.pixels, 0.02, 0.3, st["aug"], device
         )
         R.resample(st["poses"], log_w, st["seed"], st["res"], st["poses_b"], device)
-        R.diffuse(st["poses_b"], st["seed"], st["noise"], 0.01, 0.1, N_KEEP, device)
+        R.diffuse(st["poses_b"], st["seed"], st["noise"], st["centre"], 0.01, 0.1, N_KEEP, device)
         wp.copy(st["poses"], st["poses_b"])
         R.anneal(st["noise"], config.anneal, config.diffuse_min_scale, device)
         wp.launch(advance_seed, dim=1, inputs=[st["seed"]], device=device)

@@ -231,20 +231,26 @@ def test_sender_counts_match_weights_statistically(device, rng):
 
 
 def test_diffusion_noise(device, rng):
-    """Diffusion keeps unit quaternions; position and rotation noise have std sigma * noise_scale (10%)."""
+    """Diffusion keeps unit quaternions; the part's centre moves with std sigma_pos * noise_scale and the
+    rotation noise has std sigma_rot * noise_scale (10%), about the centre: a part whose frame lies 0.3 m
+    from its centre (the first) moves its centre no more than one whose frame is at it (the second)."""
     n_parts, n_cap, n_keep = 2, 6000, 5000
     sigma_pos, sigma_rot, scale = 0.02, 0.15, 0.5
     poses0 = random_poses(rng, n_parts, n_cap)
     poses = wp.array(poses0, dtype=wp.transform, device=device)
     seed = wp.array([17], dtype=int, device=device)
     noise_scale = wp.array([scale], dtype=float, device=device)
-    R.diffuse(poses, seed, noise_scale, sigma_pos, sigma_rot, n_keep, device)
+    centres = np.array([[0.3, -0.1, 0.2], [0.0, 0.0, 0.0]])
+    centre = wp.array(centres.astype(np.float32), dtype=wp.vec3, device=device)
+    R.diffuse(poses, seed, noise_scale, centre, sigma_pos, sigma_rot, n_keep, device)
     out = poses.numpy().astype(np.float64)
     np.testing.assert_array_equal(out[:, n_keep:], poses0[:, n_keep:])
     np.testing.assert_allclose(np.linalg.norm(out[..., 3:], axis=-1), 1.0, atol=1e-5)
-    dp = (out[:, :n_keep, :3] - poses0[:, :n_keep, :3]).reshape(-1, 3)
     r0 = Rotation.from_quat(poses0[:, :n_keep, 3:].reshape(-1, 4).astype(np.float64))
     r1 = Rotation.from_quat(out[:, :n_keep, 3:].reshape(-1, 4))
+    c = np.repeat(centres, n_keep, axis=0)
+    posed0 = poses0[:, :n_keep, :3].reshape(-1, 3) + r0.apply(c)
+    dp = out[:, :n_keep, :3].reshape(-1, 3) + r1.apply(c) - posed0  # the centre's move
     dr = (r0.inv() * r1).as_rotvec()  # right-multiplied noise: the part-frame axis-angle
     np.testing.assert_allclose(dp.std(axis=0), sigma_pos * scale, rtol=0.1)
     np.testing.assert_allclose(dr.std(axis=0), sigma_rot * scale, rtol=0.1)
@@ -275,7 +281,10 @@ def test_same_seed_same_draws(device, rng):
         poses_out = wp.zeros((n_parts, n_cap), dtype=wp.transform, device=device)
         poses = wp.array(poses0, dtype=wp.transform, device=device)
         R.resample(poses, wp.array(log_w, dtype=float, device=device), seed, buf, poses_out, device)
-        R.diffuse(poses_out, seed, wp.array([1.0], dtype=float, device=device), 0.01, 0.1, n_keep, device)
+        centre = wp.zeros(n_parts, dtype=wp.vec3, device=device)
+        R.diffuse(
+            poses_out, seed, wp.array([1.0], dtype=float, device=device), centre, 0.01, 0.1, n_keep, device
+        )
         return buf.idx.numpy(), poses_out.numpy()
 
     a = run(wp.array([42], dtype=int, device=device))

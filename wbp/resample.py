@@ -209,6 +209,7 @@ def diffuse(
     poses: wp.array2d,
     seed: wp.array,
     noise_scale: wp.array,
+    part_center: wp.array,
     sigma_pos: float,
     sigma_rot: float,
     n_keep: int,
@@ -220,6 +221,8 @@ def diffuse(
         poses: Particles, (n_parts, n_cap) wp.transform, modified in place.
         seed: Device seed (1,) int32.
         noise_scale: Device noise scale (1,) float32, multiplies both sigmas.
+        part_center: Bounding-sphere centre of each part in its frame, (n_parts,) wp.vec3: the point the
+            rotation noise turns about and the position noise moves.
         sigma_pos: Base position std [m] per axis.
         sigma_rot: Base rotation std [rad] per axis-angle component (right-multiplied, part frame).
         n_keep: Number of leading slots to diffuse.
@@ -228,7 +231,7 @@ def diffuse(
     wp.launch(
         res_k.diffuse,
         dim=(poses.shape[0], n_keep),
-        inputs=[seed, noise_scale, float(sigma_pos), float(sigma_rot)],
+        inputs=[seed, noise_scale, part_center, float(sigma_pos), float(sigma_rot)],
         outputs=[poses],
         device=device,
     )

@@ -400,7 +400,16 @@ class Solver:
         cfg, dev = self.config, self.device
         resample(self.poses, self.log_w, self.seed, self.res, self.poses_next, dev)
         wp.copy(self.poses, self.poses_next)
-        diffuse(self.poses, self.seed, self.noise_scale, cfg.diffuse_pos, cfg.diffuse_rot, self.n_keep, dev)
+        diffuse(
+            self.poses,
+            self.seed,
+            self.noise_scale,
+            self.part_center,
+            cfg.diffuse_pos,
+            cfg.diffuse_rot,
+            self.n_keep,
+            dev,
+        )
         if cfg.flip_prob > 0.0:
             flip(self.poses, self.seed, self.part_center, cfg.flip_prob, self.n_keep, dev)
         anneal(self.noise_scale, cfg.anneal, cfg.diffuse_min_scale, dev)
