@@ -204,8 +204,7 @@ def localize_job(job: LocalizeJob, device: str) -> dict:
     scene = fill_heatmaps(scene, models, job.scene, job.heatmaps, job.seg_weights, device, quiet=True)
     if learned:
         notes.append(f"heatmaps of {', '.join(learned)} from the segmentation network")
-        notes += [n for n in [training_scene_note(job.scene, job.seg_weights)] if n]
-    notes += learned_heat_notes(heatmap_notes(scene, models, config), learned, job.seg_weights)
+    notes += filled_notes(scene, models, config, job.scene, learned, job.seg_weights)
     out = Path(job.out)
     out.mkdir(parents=True, exist_ok=True)
     trace = out / "trace.rrd" if job.trace else None
@@ -292,12 +291,26 @@ LEARNED = "learned heatmaps of "
 """How ``learned_heat_notes`` starts a note on the network's heatmaps (no file of the scene folder)."""
 
 
+def filled_notes(scene, models, config: Config, folder, learned: list[str], weights: str | None) -> list[str]:
+    """The notes on a scene once ``fill_heatmaps`` has run: where the network gave heatmaps (``learned``), a
+    scene its weights saw (``training_scene_note``), then ``heatmap_notes`` as ``learned_heat_notes`` words
+    them. Each line is about a file of the scene folder, except those starting with ``LEARNED``."""
+    seen = training_scene_note(folder, weights) if learned else None
+    return ([seen] if seen else []) + learned_heat_notes(
+        heatmap_notes(scene, models, config), learned, weights
+    )
+
+
+def _weights_name(weights: str | None) -> str:
+    from wbp.seg import WEIGHTS_PATH
+
+    return Path(weights).name if weights else WEIGHTS_PATH.name
+
+
 def learned_heat_notes(lines: list[str], learned: list[str], weights: str | None) -> list[str]:
     """``heatmap_notes`` with the notes on objects whose heatmaps came from the network (``learned``) naming
     the network instead of the scene's ``heatmaps/<object>`` files, which were not used."""
-    from wbp.seg import WEIGHTS_PATH
-
-    name = Path(weights).name if weights else WEIGHTS_PATH.name
+    name = _weights_name(weights)
     out = []
     for line in lines:
         for obj in learned:
@@ -315,7 +328,7 @@ def training_scene_note(folder, weights: str | None) -> str | None:
     """A note when a scene folder that ``wbp synth`` (or ``wbp eval``) wrote is one the segmentation weights
     were trained or validated on: its synth.json's seed is one of their scenes' (``wbp.seg.training_seeds``,
     from the weights' record). Their heatmaps are then optimistic. None when it is not, or nothing tells."""
-    from wbp.seg import WEIGHTS_PATH, scene_clutter, scene_tools, training_seeds
+    from wbp.seg import scene_clutter, scene_tools, training_seeds
 
     try:
         meta = json.loads((Path(folder) / "synth.json").read_text())
@@ -325,7 +338,7 @@ def training_scene_note(folder, weights: str | None) -> str | None:
     seeds = training_seeds(weights)
     if not isinstance(seed, int) or isinstance(seed, bool) or not seeds or seed not in seeds:
         return None
-    name = Path(weights).name if weights else WEIGHTS_PATH.name
+    name = _weights_name(weights)
     clutter = "high" if "distractor" in meta.get("legend", []) else "none"
     tools = len(meta.get("joint_values") or {})
     if clutter == scene_clutter(seed) and tools == scene_tools(seed):
@@ -472,10 +485,7 @@ def run_localize(args: argparse.Namespace) -> int:
         print(f"note: {unused} (give --heatmaps learned to replace them)", file=sys.stderr)
     learned = _needs_network(scene, args.heatmaps)
     scene = fill_heatmaps(scene, models, args.scene, args.heatmaps, args.seg_weights, device)
-    seen = training_scene_note(args.scene, args.seg_weights) if learned else None
-    if seen:
-        print(f"note: {Path(args.scene) / seen}", file=sys.stderr)
-    for line in learned_heat_notes(heatmap_notes(scene, models, config), learned, args.seg_weights):
+    for line in filled_notes(scene, models, config, args.scene, learned, args.seg_weights):
         print(f"note: {line if line.startswith(LEARNED) else Path(args.scene) / line}", file=sys.stderr)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -107,6 +107,8 @@ class FakeSolver:
         self.flips: dict[int, dict] = {}
         """Object flips by the iterations completed before them (every third iteration)."""
         self.flip_iteration: int | None = None
+        self.flip_buffers = object() if self.config.use_messages else None
+        """Set where the solver runs object flips (wbp.solver.Solver: only with messages)."""
 
     def _random_snapshot(self) -> FakeSnapshot:
         p, n = len(self.part_names), self.config.n_particles
@@ -511,6 +513,7 @@ def test_blueprint_opens_on_iteration_and_shows_the_flips(tmp_path, rng):
 
     solver = FakeSolver(20, rng)
     solver.config = dataclasses.replace(solver.config, use_messages=False)
+    solver.flip_buffers = None
     with RerunObserver(tmp_path / "noflips.rrd", solver) as obs:
         solver.run(1, callback=obs)
     bp = _blueprint(tmp_path / "noflips.rrd")

@@ -264,8 +264,7 @@ class RerunObserver:
                     contents=[f"{self.entity('metrics', g)}/add_m" for g in parts],
                 )
             )
-        cfg = self.solver.config
-        if cfg.use_messages and cfg.object_flip_every > 0:  # the solver runs object flips (wbp.solver)
+        if getattr(self.solver, "flip_buffers", None) is not None:  # the solver runs object flips
             esc = rr.escape_entity_path_part
             flips = [f"metrics/{esc(o)}/flip_{m}" for o in self.solver.object_names for m in _FLIP_METRICS]
             series.append(rrb.TimeSeriesView(name="object flips", origin="metrics", contents=flips))
