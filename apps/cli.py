@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from wbp.types import WbpError
+from wbp.types import TRACE_POINTS, WbpError
 
 # Config fields that have an option of their own: ``--config`` refuses them, so that a run's seed, particle
 # and iteration counts are set in one place (and the eval's tables record what ran).
@@ -82,9 +82,10 @@ def _add_trace_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--trace-points",
         type=int,
-        default=300,
+        default=None,
         metavar="N",
-        help="particles per part and recorded iteration in the trace, an even subsample (default: 300)",
+        help="particles per part and recorded iteration in the trace, an even subsample (default: "
+        f"{TRACE_POINTS})",
     )
 
 

@@ -30,7 +30,7 @@ from wbp.localize import (
     localize,
     method_config,
 )
-from wbp.types import Config, SceneError
+from wbp.types import TRACE_POINTS, Config, SceneError
 
 # On CPU the demo and localize use fewer particles, iterations and rays (the run reports print them) so that a
 # scene takes seconds to a minute on two cores; --particles, --iterations and --config override.
@@ -58,10 +58,11 @@ def trace_options(args, tracing: bool) -> dict:
         SceneError: They are given without a trace to write.
         ConfigError: Either is below 1.
     """
-    every, points = getattr(args, "trace_every", None), getattr(args, "trace_points", 300)
-    if not tracing and (every is not None or points != 300):
+    every, points = getattr(args, "trace_every", None), getattr(args, "trace_points", None)
+    if not tracing and (every is not None or points is not None):
         given = "--trace-every" if every is not None else "--trace-points"
         raise SceneError(f"{given} shapes a trace, and this run writes none")
+    points = TRACE_POINTS if points is None else points
     check_trace_options(1 if every is None else every, points)
     return {"trace_every": every, "trace_points": points}
 
@@ -161,7 +162,7 @@ class LocalizeJob:
     """Also write ``trace.rrd``."""
     trace_every: int | None = None
     """Record every k-th iteration in the trace; None: about 50 of the run."""
-    trace_points: int = 300
+    trace_points: int = TRACE_POINTS
     """Particles per part and recorded iteration in the trace."""
     heatmaps: str = "auto"
     """``fill_heatmaps`` mode: "auto" or "learned"."""

@@ -394,6 +394,8 @@ def test_outputs_that_cannot_be_written_are_one_line(scene_dir, tmp_path, capsys
             "--trace-every shapes a trace, and this run writes none",
         ),
         (["demo", "--trace-points", "0"], "trace_points must be an integer >= 1, got 0"),
+        # the default's value given without a trace is refused as any other (it was taken for no option)
+        (["demo", "--no-trace", "--trace-points", "300"], "--trace-points shapes a trace"),
         (["localize", str(scene_dir), "--out", str(tmp_path / "o2"), "--trace-every", "3"], "writes none"),
         (
             ["localize", str(scene_dir), "--out", str(tmp_path / "o2"), "--trace", "--trace-every", "0"],

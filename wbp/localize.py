@@ -20,7 +20,7 @@ from .checks import joint_notes, scene_notes
 from .io import check_trace_options, output_file, validate_scene
 from .model import ObjectModel
 from .solver import STAGES, Estimate, Solver, available_device
-from .types import Config, Scene, SceneWarning, WbpError
+from .types import TRACE_POINTS, Config, Scene, SceneWarning, WbpError
 
 METHODS = ("MP+RGB-D", "MP+RGB", "MP+RGB-D+Aug", "Parts-PF")
 """Solver variants by their names in the paper (DRN+ICP and MP+RGB+ICP add ICP; see ``wbp.eval``)."""
@@ -105,7 +105,7 @@ def localize(
     device: str,
     trace: str | Path | None = None,
     trace_every: int | None = None,
-    trace_points: int = 300,
+    trace_points: int = TRACE_POINTS,
     trace_name: str | None = None,
     progress: bool = False,
     profile: bool = False,

@@ -8,6 +8,9 @@ import math
 
 import numpy as np
 
+TRACE_POINTS = 300
+"""Particles per part and recorded iteration in a Rerun trace, by default (an even subsample)."""
+
 
 class JointType(enum.IntEnum):
     """Joint types of the MRF edges (URDF joint types wbp supports).

@@ -67,6 +67,7 @@ from .geometry import pixel_intrinsics
 from .io import check_trace_options, output_file
 from .metrics import add
 from .render import Renderer
+from .types import TRACE_POINTS
 
 TIMELINE = "iteration"
 """Name of the sequence timeline of the per-iteration data."""
@@ -160,7 +161,7 @@ class RerunObserver:
         path: str | Path,
         solver: Any,
         every: int = 1,
-        max_points: int = 500,
+        max_points: int = TRACE_POINTS,
         gt: dict[str, dict[str, np.ndarray]] | None = None,
         application_id: str = "wbp",
         name: str | None = None,
