@@ -354,9 +354,14 @@ def test_interrupted_synth_leaves_complete_scenes_and_resumes(tmp_path, monkeypa
     assert cli_main(_synth_args(out)) == 2  # without --resume: refused, as before
     assert "--resume" in capsys.readouterr().err
     kept = (out / "scene_0000" / "rgb.png").stat().st_mtime_ns
+    # What a run killed outright (SIGKILL, power) leaves: a hidden scene folder, and write_scene's own hidden
+    # folder inside a partial one, of scenes this run writes and of one it does not.
+    for left in (".scene_0001.partial", ".scene_0007.partial", ".scene_0002.partial/..scene_0002.partial-1"):
+        (out / left).mkdir(parents=True)
     assert cli_main([*_synth_args(out), "--resume"]) == 0
     assert "wrote 2 scenes (1 kept from before)" in capsys.readouterr().out
     assert (out / "scene_0000" / "rgb.png").stat().st_mtime_ns == kept
+    assert sorted(p.name for p in out.iterdir()) == ["scene_0000", "scene_0001", "scene_0002"]
     assert cli_main(_synth_args(fresh)) == 0
     for name in ("scene_0000", "scene_0001", "scene_0002"):
         for f in ("rgb.png", "depth.png", "gt.json", "synth.json"):

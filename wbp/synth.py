@@ -711,7 +711,7 @@ def generate_dataset(
 
     Each scene folder is written whole or not at all: into a hidden sibling (``.scene_0000.partial``) that is
     renamed when complete, so a run that is interrupted or fails leaves only complete scene folders (and, if
-    killed outright, a hidden partial one without camera.json, which the next run replaces).
+    killed outright, a hidden partial one without camera.json, which the next run into the folder removes).
 
     Args:
         out_dir: Folder to write into (created if missing).
@@ -740,6 +740,8 @@ def generate_dataset(
         changes["quality"] = quality
     cfg = dataclasses.replace(config or SynthConfig(), **changes)
     out = Path(out_dir)
+    for left in sorted(out.glob(".scene_*.partial*")) if out.is_dir() else ():  # a run killed outright's
+        shutil.rmtree(left, ignore_errors=True)
     folders = []
     for i in tqdm(range(n_scenes), desc="wbp synth", unit="scene", disable=not progress or n_scenes < 2):
         folder = out / f"scene_{i:04d}"
@@ -758,8 +760,6 @@ def generate_dataset(
                 f"folder(s) before it in {out} are complete"
             ) from None
         partial = out / f".{folder.name}.partial"
-        if partial.exists():  # left by a run killed outright
-            shutil.rmtree(partial)
         partial.mkdir(parents=True)
         try:
             write_synth_extras(partial, result, settings)
