@@ -197,7 +197,8 @@ def test_eval_with_ray_leaves_the_devices_to_the_cluster(tmp_path, monkeypatch):
 
 def test_interrupt_stops_the_workers(tmp_path):
     """An exception in the parent (Ctrl-C, here raised by on_result at the first result) propagates at once
-    and the workers are stopped: the queued items never start."""
+    and the workers are stopped: no worker process is left, and the queued items never start."""
+    import multiprocessing as mp
 
     def stop(result):
         raise KeyboardInterrupt
@@ -205,8 +206,15 @@ def test_interrupt_stops_the_workers(tmp_path):
     items = [(tmp_path, i) for i in range(8)]
     with pytest.raises(KeyboardInterrupt):
         map_scenes(_marking, items, ["cpu", "cpu"], progress=False, on_result=stop)
-    time.sleep(1.5)  # a worker left running would start another item by now
-    assert len(list(tmp_path.glob("started_*"))) <= 3  # two running and at most one handed on
+    deadline = time.monotonic() + 10.0
+    while mp.active_children() and time.monotonic() < deadline:  # terminated, gone once reaped
+        time.sleep(0.05)
+    assert not mp.active_children()
+    started = len(list(tmp_path.glob("started_*")))
+    time.sleep(1.2)  # longer than an item: a worker left running would have started another
+    # Each worker's first item, and what it took in the time the parent took to stop them (one more each
+    # on an idle machine; the old bound of 3 failed under load, when both finished before the stop).
+    assert len(list(tmp_path.glob("started_*"))) == started < len(items)
 
 
 def test_batch_two_workers_identical(scenes, single, tmp_path, capsys):
