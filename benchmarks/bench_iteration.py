@@ -768,13 +768,16 @@ def check_args(args: argparse.Namespace) -> tuple[list[str], list[int]]:
         ("--message-particles", args.message_particles, 0),
         ("--width", args.width, 8),  # wbp.synth's smallest image
         ("--height", args.height, 8),
-        ("--seed", args.seed, 0),
         ("--peer-repeats", args.peer_repeats, 1),
         ("--budget", args.budget, 0),
         ("--peer-budget", args.peer_budget, 0),
     ):
         if not value >= low:  # also refuses a NaN budget
             raise ConfigError(f"{flag} must be >= {low}, got {value}")
+    try:  # the solver's own range (the device seed is int32), here rather than after the scene is built
+        Config(seed=args.seed)
+    except ConfigError as e:
+        raise ConfigError(f"--seed: {e}") from None
     if args.method not in METHODS:
         raise ConfigError(f"--method: unknown {args.method!r}; choose from {', '.join(METHODS)}")
     if args.peer and "clamp" not in objects:

@@ -358,6 +358,8 @@ def _no_timing(monkeypatch):
         (["--warmup", "0"], "--warmup must be >= 1"),
         (["--warmup", "-1"], "--warmup must be >= 1"),
         (["--iterations", "0"], "--iterations must be >= 1"),
+        (["--seed", "-1"], "--seed: seed must be in"),
+        (["--seed", str(2**30 + 1)], "--seed: seed must be in"),
         (["--particles", "20,20"], "--particles: 20 given twice"),
         (["--particles", "20,x"], "--particles must be comma-separated integers"),
         (["--objects", "clamp,clamp"], "--objects: clamp given twice"),
