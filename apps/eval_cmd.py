@@ -117,6 +117,7 @@ def run_eval_cmd(args: argparse.Namespace) -> int:
         EvalSettings,
         benchmark_scenes,
         check_methods,
+        check_new_out,
         check_resume,
         run_eval,
     )
@@ -186,6 +187,8 @@ def run_eval_cmd(args: argparse.Namespace) -> int:
     settings.solver_config("MP+RGB-D")  # a bad --config stops here, before any scene is generated
     if args.resume:  # a run made otherwise is refused before its scenes are generated too
         check_resume(methods, settings, args.out, f"{args.width}x{args.height}", device, devices, args.ray)
+    else:  # as is a folder whose rows or tables this run would write over
+        check_new_out(args.out, "--resume continues it, another --out starts afresh")
     scenes = benchmark_scenes(cache, u, c, args.quality, args.width, args.height, device, progress)
     start = time.perf_counter()
     result = run_eval(

@@ -313,9 +313,25 @@ def test_eval_keeps_earlier_rows(tmp_path, capsys, monkeypatch):
     rows = (out / "results.jsonl").read_bytes()
     two = {r["scene"] for r in read_rows(out)}
     capsys.readouterr()
-    assert main(["eval", "--out", str(out), "--scenes", "2", "--seed", "1", *common]) == 2
-    err = capsys.readouterr().err.strip()
-    assert "holds the rows of an earlier run (results.jsonl): --resume continues it" in err, err
+
+    def no_scenes(*args, **kwargs):
+        raise AssertionError("scenes generated before the refusal")
+
+    with monkeypatch.context() as m:  # refused before the scenes are generated (minutes, uncached)
+        m.setattr("wbp.eval.benchmark_scenes", no_scenes)
+        assert main(["eval", "--out", str(out), "--scenes", "2", "--seed", "1", *common]) == 2
+        err = capsys.readouterr().err.strip()
+        assert "holds the rows of an earlier run (results.jsonl): --resume continues it" in err, err
+        # Tables a user keeps in a folder of their own (no run.json), which the run would write over.
+        mine = tmp_path / "mine"
+        mine.mkdir()
+        (mine / "table1.md").write_text("my notes")
+        assert main(["eval", "--out", str(mine), "--scenes", "2", *common]) == 2
+        err = capsys.readouterr().err.strip()
+        assert "holds table1.md of no wbp eval run (it has no run.json)" in err, err
+        assert main(["eval", "--merge", str(out), "--out", str(mine)]) == 2
+        assert "holds table1.md of no wbp eval run" in capsys.readouterr().err
+        assert (mine / "table1.md").read_text() == "my notes"
     assert main(["eval", "--out", str(out), "--scenes", "1", "--resume", *common]) == 2
     err = capsys.readouterr().err.strip()
     assert "with fewer scenes: it holds rows of 1 scene(s) not asked for now" in err, err

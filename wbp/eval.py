@@ -92,6 +92,9 @@ RUN_FILE = "run.json"
 "solver_configs": {solver method: the ``Config`` it ran with} (``solver_configs``)}, so that a run cut short
 still says how it was made (``merge_runs``)."""
 
+OUTPUT_FILES = ("table1.md", "table1.json", "table2.md", "table2.json", "pass_rate.png")
+"""What ``write_tables`` writes under an output folder."""
+
 FAILURES_FILE = "failures.txt"
 """What ``run_eval`` writes under its output folder when a scene failed: each failure and its traceback."""
 
@@ -898,12 +901,7 @@ def run_eval(
     if resume:
         kept = _resumable_rows(out, run, scenes, _run_devices(device, devices, ray_address, legacy=True)[0])
     else:
-        earlier = [f.name for f in (complete, partial) if f.is_file() and f.stat().st_size]
-        if earlier:
-            raise ConfigError(
-                f"{out} holds the rows of an earlier run ({', '.join(earlier)}): --resume continues it, "
-                "another --out starts afresh"
-            )
+        check_new_out(out, "--resume continues it, another --out starts afresh")
         kept = []
     (out / RUN_FILE).write_text(json.dumps(run, indent=1))
     done = {r["scene"] for r in kept}
@@ -961,6 +959,31 @@ def run_eval(
         "resumed": len(done),
         "device": dev,
     }
+
+
+def check_new_out(out_dir: str | os.PathLike, remedy: str) -> None:
+    """Refuse an output folder whose files a new run (or merge) would write over: the rows of an earlier run,
+    or tables and a plot of no run on record (no ``RUN_FILE``: a user's own, or copied there).
+
+    Args:
+        out_dir: The folder (it need not exist).
+        remedy: What to do instead, ending the message after the rows' file names.
+
+    Raises:
+        ConfigError: On either.
+    """
+    out = Path(out_dir)
+    earlier = [f for f in ("results.jsonl", "results.partial.jsonl") if (out / f).is_file()]
+    earlier = [f for f in earlier if (out / f).stat().st_size]
+    if earlier:
+        raise ConfigError(f"{out} holds the rows of an earlier run ({', '.join(earlier)}): {remedy}")
+    if not (out / RUN_FILE).is_file():
+        own = [f for f in OUTPUT_FILES if (out / f).exists()]
+        if own:
+            raise ConfigError(
+                f"{out} holds {', '.join(own)} of no wbp eval run (it has no {RUN_FILE}), which this run "
+                "would write over: give another --out"
+            )
 
 
 def _check_resumable(out: Path, run: dict, legacy_device: str = "") -> bool:
@@ -1346,11 +1369,7 @@ def merge_runs(folders: Sequence[str | Path], out_dir: str | Path) -> dict:
     )
     sett = {**base, "scenes": len(scenes), "excluded_instances": n_excluded}
     out = Path(out_dir)
-    earlier = [f.name for f in (out / "results.jsonl", out / "results.partial.jsonl") if f.is_file()]
-    if earlier:  # an input folder too: its own record would be written over by the union's
-        raise ConfigError(
-            f"{out} holds the rows of an earlier run ({', '.join(earlier)}): merge into another --out"
-        )
+    check_new_out(out, "merge into another --out")  # an input folder too: its record would be written over
     out.mkdir(parents=True, exist_ok=True)
     order = {m: i for i, m in enumerate(EVAL_METHODS)}
     # A run's order: its scenes as benchmark_scenes lists them (uncluttered first), each scene's methods.
