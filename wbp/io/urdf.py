@@ -393,7 +393,9 @@ def _load_mesh_file(filename: str | None, link_name: str, path: Path) -> trimesh
             + (f" and {len(tried) - 1} more)" if len(tried) > 1 else ")")
         )
     try:
-        loaded = trimesh.load(str(found), force="scene", skip_materials=True)
+        # Not processed here: _link_mesh merges the vertices of all its pieces once (twice took most of the
+        # load of a big mesh, 1.3M triangles: 4.7 of 10.6 s).
+        loaded = trimesh.load(str(found), force="scene", skip_materials=True, process=False)
         geometry = loaded.to_mesh() if len(loaded.geometry) else trimesh.Trimesh()
     except Exception as e:  # trimesh raises many types on corrupt files
         raise ModelError(f"{path}: cannot read mesh file {str(found)!r} of link {link_name!r}: {e}") from e
