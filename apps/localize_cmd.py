@@ -47,6 +47,10 @@ def _config(args: argparse.Namespace | LocalizeJob, device: str) -> Config:
     return method_config(args.method, base, args.iterations).with_overrides(args.config)
 
 
+SLOW_LOAD_S = 2.0
+"""``wbp localize`` says how long reading the scene and its models took when it took this long [s]."""
+
+
 def _device(args: argparse.Namespace) -> str:
     return available_device(args.device or default_device())
 
@@ -476,8 +480,16 @@ def run_localize(args: argparse.Namespace) -> int:
             "scene folders (README, 'Scene folders')"
         )
     clear_outputs(Path(args.out))
+    start = time.perf_counter()
     scene = read_scene(args.scene)
     models = load_scene_models(scene)
+    loaded = time.perf_counter() - start
+    if loaded >= SLOW_LOAD_S:  # else seconds pass in silence before the set-up line (big meshes)
+        triangles = sum(len(p.mesh.faces) for m in models.values() for p in m.parts)
+        print(
+            f"read the scene and {len(models)} object model(s), {triangles:,} triangles, in {loaded:.1f} s",
+            file=sys.stderr,
+        )
     validate_scene(scene, models, args.scene)
     for line in input_notes(scene, models, args.heatmaps):
         print(f"note: {Path(args.scene) / line}", file=sys.stderr)

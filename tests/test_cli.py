@@ -48,14 +48,19 @@ def test_help_lists_subcommands(capsys):
         assert cmd in text
 
 
-def test_localize_round_trip(scene_dir, tmp_path, capsys):
-    """`wbp localize` reads a scene folder and writes estimate.json with every object and part; prints ADD."""
+def test_localize_round_trip(scene_dir, tmp_path, capsys, monkeypatch):
+    """`wbp localize` reads a scene folder and writes estimate.json with every object and part; prints ADD,
+    and how long reading the scene took when that was slow (here: any time at all)."""
     out = tmp_path / "out"
     args = ["localize", str(scene_dir), "--out", str(out), "--device", "cpu"]
+    monkeypatch.setattr("wbp.apps.localize_cmd.SLOW_LOAD_S", 0.0)
     assert main([*args, "--particles", "40", "--iterations", "5"]) == 0
-    printed = capsys.readouterr().out
-    assert "ADD cm" in printed
+    captured = capsys.readouterr()
+    assert "ADD cm" in captured.out
     scene = read_scene(scene_dir)
+    n_tri = sum(len(p.mesh.faces) for m in load_scene_models(scene).values() for p in m.parts)
+    loaded = f"read the scene and {len(scene.objects)} object model(s), {n_tri:,} triangles, in "
+    assert loaded in captured.err, captured.err
     est = read_estimate(out / "estimate.json")
     assert set(est) == {o.name for o in scene.objects}
     for name, e in est.items():
