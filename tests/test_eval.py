@@ -388,12 +388,12 @@ def test_cli_eval_learned_heatmaps(tmp_path):
     assert len(adds[0]) == len(adds[1]) > 0 and adds[0] != adds[1]
 
 
-def test_benchmark_scenes_cached_and_manifest_written_only_on_change(tmp_path):
+def test_benchmark_scenes_cached_and_manifest_written_only_on_change(tmp_path, capsys):
     """Scene i keeps its seed whatever the count asked for (a prefix of the full benchmark); a second call
     with nothing new leaves the manifest untouched (runs sharing the cache read it concurrently), and a
     change rewrites it whole, with no temporary file left behind."""
     from wbp.eval import BENCH_SEED, CACHE_FORMAT, benchmark_scenes
-    from wbp.synth import scene_seed
+    from wbp.synth import generator_digest, scene_seed
 
     one = benchmark_scenes(tmp_path, 1, 0, width=64, height=48, progress=False)
     manifest = next(tmp_path.glob("bench_*")) / "manifest.json"
@@ -416,6 +416,55 @@ def test_benchmark_scenes_cached_and_manifest_written_only_on_change(tmp_path):
     benchmark_scenes(tmp_path, 2, 0, width=64, height=48, progress=False)
     assert json.loads(camera.read_text())["K"][0][2] == 31.5
     assert json.loads(manifest.read_text())["format"] == CACHE_FORMAT
+    # Scenes other generator code made (an edit of wbp.synth with the format left as it was): regenerated.
+    old = json.loads(manifest.read_text())
+    assert old["generator"] == generator_digest()
+    old["generator"] = "0" * 64
+    manifest.write_text(json.dumps(old))
+    camera.write_text(camera.read_text().replace("31.5", "32.0"))
+    capsys.readouterr()
+    benchmark_scenes(tmp_path, 2, 0, width=64, height=48, progress=False)
+    assert "were made by other scene-generator code: generating them again" in capsys.readouterr().err
+    assert json.loads(camera.read_text())["K"][0][2] == 31.5
+    assert json.loads(manifest.read_text())["generator"] == generator_digest()
+
+
+def test_generator_digest_covers_the_generator_and_the_assets(tmp_path, monkeypatch):
+    """The digest changes with the source of a generator module, the assets' code and any byte of a tool's
+    files, not with the segmentation weights beside them."""
+    import shutil
+
+    import wbp.assets
+    import wbp.synth_sensor
+    from wbp import synth
+
+    def digest():
+        synth.generator_digest.cache_clear()
+        return synth.generator_digest()
+
+    base = synth.generator_digest()
+    copy = tmp_path / "synth_sensor.py"
+    copy.write_text(Path(wbp.synth_sensor.__file__).read_text() + "\n# an edit\n")
+    with monkeypatch.context() as m:
+        m.setattr(wbp.synth_sensor, "__file__", str(copy))
+        assert digest() != base
+    assets = tmp_path / "assets"
+    shutil.copytree(Path(wbp.assets.__file__).parent, assets)
+    mesh = next(f for f in sorted(assets.rglob("*")) if f.suffix.lower() in (".stl", ".obj", ".ply", ".dae"))
+    with monkeypatch.context() as m:
+        m.setattr(wbp.assets, "__file__", str(assets / "__init__.py"))
+        assert digest() == base  # the same files elsewhere: the same digest
+        (assets / "seg_weights.json").write_text("{}")
+        assert digest() == base
+        code = (assets / "__init__.py").read_text()
+        (assets / "__init__.py").write_text(code + "\n# an edit\n")
+        assert digest() != base
+        (assets / "__init__.py").write_text(code)
+        data = mesh.read_bytes()
+        mesh.write_bytes(data[:-1] + bytes([data[-1] ^ 1]))  # one bit of one mesh
+        assert digest() != base, mesh.name
+    synth.generator_digest.cache_clear()
+    assert synth.generator_digest() == base
 
 
 def _tamper(folder: Path, file: str, data: bytes) -> None:

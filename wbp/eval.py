@@ -295,7 +295,8 @@ def benchmark_scenes(
     (seeds, clutter, tools, excluded objects, and each scene's ``SynthConfig`` and the SHA-256 of its
     files), written after each scene made (a generation cut short keeps those it made). A cached scene is
     reused only when it was made with the same ``SynthConfig`` and its files are those generated; else it
-    is generated again (said on stderr), as is every scene of a manifest that does not parse.
+    is generated again (said on stderr), as is every scene of a manifest that does not parse or that other
+    generator code wrote (``wbp.synth.generator_digest``: an edit of the generator needs no format bump).
 
     Args:
         cache_dir: Cache folder (created if missing; not part of the repository).
@@ -310,7 +311,7 @@ def benchmark_scenes(
     Returns:
         The scenes, uncluttered first.
     """
-    from .synth import SynthConfig, generate_scene, scene_seed, write_synth_extras
+    from .synth import SynthConfig, generate_scene, generator_digest, scene_seed, write_synth_extras
 
     root = Path(cache_dir) / f"bench_q{_quality_label(quality)}_{width}x{height}"
     root.mkdir(parents=True, exist_ok=True)
@@ -326,13 +327,18 @@ def benchmark_scenes(
         "quality": quality,
         "width": width,
         "height": height,
+        "generator": generator_digest(),
     }
     if any(manifest.get(k) != v for k, v in header.items()):
         # Written by an older wbp or for other settings: no scene of it is known to be one of these.
         if manifest["scenes"]:
+            why = (
+                "by other scene-generator code"
+                if all(manifest.get(k) == v for k, v in header.items() if k != "generator")
+                else "by another wbp or with other settings"
+            )
             print(
-                f"wbp eval: the benchmark scenes in {root} were made by another wbp or with other settings: "
-                "generating them again",
+                f"wbp eval: the benchmark scenes in {root} were made {why}: generating them again",
                 file=sys.stderr,
             )
         manifest = {**header, "scenes": {}}

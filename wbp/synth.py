@@ -510,6 +510,44 @@ def _alone_pixels(
     return int(np.count_nonzero(renderer.render(alone, crop, u1 - u0, v1 - v0).label == k))
 
 
+GENERATOR_MODULES = (
+    "wbp.synth",
+    "wbp.synth_sensor",
+    "wbp.geometry",
+    "wbp.model",
+    "wbp.render",
+    "wbp.kernels.render",
+    "wbp.io.scene",
+    "wbp.io.urdf",
+    "wbp.types",
+)
+"""The modules whose code makes a synthetic scene (with the tool assets: ``generator_digest``)."""
+
+
+@functools.cache
+def generator_digest() -> str:
+    """SHA-256 over the source of ``GENERATOR_MODULES`` and the tool assets (``wbp.assets``' code and its
+    tools/ folder; not the segmentation weights beside them, which make no scene): what a cache of
+    generated scenes (``wbp.eval.benchmark_scenes``) is keyed by, so that scenes made by other generator code
+    (another wbp, or an edit of it) are never taken for this code's."""
+    import hashlib
+    import importlib
+
+    from . import assets
+
+    root = Path(assets.__file__).parent
+    files = [Path(importlib.import_module(name).__file__) for name in GENERATOR_MODULES] + [
+        root / "__init__.py"
+    ]
+    files += sorted(f for f in (root / "tools").rglob("*") if f.is_file() and "__pycache__" not in f.parts)
+    h = hashlib.sha256()
+    for f in files:
+        name = f.relative_to(root).as_posix() if f.is_relative_to(root) else f.name
+        h.update(f"{name}\0{f.stat().st_size}\0".encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()
+
+
 def scene_seed(seed: int, index: int) -> int:
     """Seed of scene ``index`` of a data set generated with ``seed`` (independent streams per scene)."""
     return int(np.random.SeedSequence([int(seed), int(index)]).generate_state(1)[0])
