@@ -1,6 +1,7 @@
 """End-to-end solver tests on small synthetic frames with known ground truth."""
 
 import dataclasses
+import pickle
 
 import numpy as np
 import pytest
@@ -114,6 +115,14 @@ def test_solver_checks_its_config_again():
     )
     cfg.n_particles = 7
     assert solver.config.n_particles == 4 and solver.config is not cfg
+    # The solver's own copy cannot change (its buffers hold 4 particles); copies of it are the caller's.
+    with pytest.raises(ConfigError, match="n_particles cannot change; set up a new Solver"):
+        solver.config.n_particles = 7
+    assert solver.config.n_particles == 4
+    for copy in (dataclasses.replace(solver.config), pickle.loads(pickle.dumps(solver.config))):
+        assert copy == solver.config
+        copy.n_particles = 7
+        assert copy.n_particles == 7
 
 
 @pytest.mark.parametrize("augmentation", [False, True])

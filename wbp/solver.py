@@ -157,8 +157,9 @@ class Solver:
                 f"object of this solver (objects: {', '.join(self.object_names)}): a misspelt name?"
             )
         self.frame = frame
-        # A copy, checked again: Config is not frozen, so a field set after construction skipped the checks.
-        self.config = dataclasses.replace(config) if config is not None else Config()
+        # A copy, checked again (a field set after construction skipped the checks), and locked: a field set
+        # after the set-up would reach some stages and not others (the buffers, a captured CUDA graph).
+        self.config = (config if config is not None else Config()).locked()
         self.device = available_device(device)
         is_cuda = wp.get_device(self.device).is_cuda
         self.use_graph = is_cuda if use_graph is None else (use_graph and is_cuda)

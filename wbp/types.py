@@ -275,6 +275,27 @@ class Config:
         if self.sigma_t <= 0 or self.sigma_r <= 0 or self.depth_sigma <= 0:
             raise ConfigError("sigma_t, sigma_r and depth_sigma must be positive")
 
+    def __setattr__(self, name: str, value) -> None:
+        if self.__dict__.get("_locked"):
+            raise ConfigError(
+                f"this Config is a solver's, fixed at its set-up (its buffers, kernels and CUDA graph follow "
+                f"it): {name} cannot change; set up a new Solver with dataclasses.replace(solver.config, "
+                f"{name}=...)"
+            )
+        super().__setattr__(name, value)
+
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        state.pop("_locked", None)  # a copy or an unpickled one is the caller's own to change
+        return state
+
+    def locked(self) -> Config:
+        """A checked copy whose fields cannot be set (``Solver.config``: a change after the set-up would reach
+        some stages and not others)."""
+        out = dataclasses.replace(self)
+        object.__setattr__(out, "_locked", True)
+        return out
+
     @property
     def n_capacity(self) -> int:
         """Particles per part held in the buffers: alpha * N with augmentation, else N."""
