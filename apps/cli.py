@@ -1,13 +1,16 @@
 """The ``wbp`` console script: demo, localize, synth, eval, bench, train-seg.
 
 Bad input (a malformed scene folder, URDF or mesh) raises ``wbp.WbpError``; the CLI prints it on one line
-and exits with code 2, without a traceback.
+and exits with code 2, without a traceback. Ctrl-C exits with 130 and SIGTERM with 143, each after the run
+has stopped as it does on an error (worker processes stopped, the rows of finished scenes kept).
 """
 
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
 
 from wbp.types import TRACE_POINTS, WbpError
 
@@ -124,6 +127,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="auto: the folder's heatmaps, the segmentation network for objects without; learned: the "
         "network for every object",
     )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="batch: keep each scene whose OUT/<scene>/run.json says it was solved with these settings from "
+        "these files, and run the others",
+    )
     from wbp.distributed import add_scaleout_options
 
     add_scaleout_options(p)
@@ -158,7 +167,27 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (a job scheduler's or a supervisor's stop), raised in the main thread like Ctrl-C's
+    KeyboardInterrupt so that the run stops the same way (by default SIGTERM ended the process at once and
+    left its worker processes running)."""
+
+
+def _terminated(signum, frame) -> None:
+    raise Terminated
+
+
 def main(argv: list[str] | None = None) -> int:
+    on_main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _terminated) if on_main else None
+    try:
+        return _main(argv)
+    finally:
+        if previous is not None:  # None: a handler not set from Python, which cannot be put back
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _main(argv: list[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     from wbp import quiet_warp
@@ -185,6 +214,9 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"wbp {args.command}: error: {e.filename}: {e.strerror or e}", file=sys.stderr)
         return 2
+    except Terminated:
+        print(f"wbp {args.command}: terminated (SIGTERM)", file=sys.stderr)
+        return 143
     except KeyboardInterrupt:
         print(f"wbp {args.command}: interrupted", file=sys.stderr)
         return 130

@@ -5,10 +5,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import sys
 import time
 from pathlib import Path
 
+import numpy as np
 from tqdm import tqdm
 
 from wbp.apps.cli import check_config_items
@@ -18,6 +20,7 @@ from wbp.io import (
     load_scene_models,
     output_file,
     read_scene,
+    scene_file_hashes,
     validate_scene,
     write_estimate,
 )
@@ -112,8 +115,16 @@ def _report(result, scene, models, config: Config, device: str, n_parts: int) ->
         print(format_profile(result.profile, n_parts, config.n_particles, config.object_flip_every))
 
 
-OUTPUTS = ("estimate.json", "trace.rrd")
-"""What ``wbp localize`` writes into a scene's output folder."""
+OUTPUTS = ("estimate.json", "trace.rrd", "run.json")
+"""What ``wbp localize`` writes into a scene's output folder (``RUN_RECORD`` last)."""
+
+RUN_RECORD = "run.json"
+"""How a scene's estimate was made, written after it: {"config": the solver's ``Config`` fields,
+"heatmaps", "seg_weights", "trace", "scene_files": SHA-256 of the scene folder's files, "device", "result":
+the batch's per-scene report}. A batch's ``--resume`` keeps a scene whose record matches this run's."""
+
+FAILURES_FILE = "failures.txt"
+"""What a batch writes into OUT when scenes failed: each failure and its traceback."""
 
 
 def clear_outputs(out: Path) -> None:
@@ -123,12 +134,17 @@ def clear_outputs(out: Path) -> None:
     Raises:
         SceneError: ``out`` exists and is no folder (checked here, before the scene is read and solved).
     """
-    if out.exists() and not out.is_dir():
-        raise SceneError(f"--out {out}: is a file, not a folder to write into")
+    check_out_folder(out)
     for name in OUTPUTS:
         path = out / name
         if path.is_file() or path.is_symlink():
             path.unlink()
+
+
+def check_out_folder(out: Path) -> None:
+    """Raises SceneError when ``out`` exists and is no folder."""
+    if out.exists() and not out.is_dir():
+        raise SceneError(f"--out {out}: is a file, not a folder to write into")
 
 
 def rays_label(config: Config) -> str:
@@ -174,6 +190,8 @@ class LocalizeJob:
     """Segmentation weights for learned heatmaps; None: the shipped ones."""
     config: tuple[str, ...] = ()
     """``--config NAME=VALUE`` overrides of the solver settings."""
+    resume: bool = False
+    """Keep the scene's estimate when its ``RUN_RECORD`` says it was made as this job would make it."""
 
 
 def input_notes(scene, models, heatmaps: str) -> list[str]:
@@ -200,7 +218,19 @@ def localize_job(job: LocalizeJob, device: str) -> dict:
         SceneError: The scene folder is malformed, or it lacks heatmaps that the network cannot give.
     """
     config = _config(job, device)
-    clear_outputs(Path(job.out))
+    out = Path(job.out)
+    record = {
+        "config": dataclasses.asdict(config),
+        "heatmaps": job.heatmaps,
+        "seg_weights": job.seg_weights,
+        "trace": job.trace,
+    }
+    if job.resume:
+        kept = _kept_result(job, out, record)
+        if kept is not None:
+            return kept
+    clear_outputs(out)
+    record["scene_files"] = scene_file_hashes(job.scene)  # before the solve: the files it read
     scene = read_scene(job.scene)
     models = load_scene_models(scene)
     validate_scene(scene, models, job.scene)
@@ -210,7 +240,6 @@ def localize_job(job: LocalizeJob, device: str) -> dict:
     if learned:
         notes.append(f"heatmaps of {', '.join(learned)} from the segmentation network")
     notes += filled_notes(scene, models, config, job.scene, learned, job.seg_weights)
-    out = Path(job.out)
     out.mkdir(parents=True, exist_ok=True)
     trace = out / "trace.rrd" if job.trace else None
     kw = {
@@ -221,7 +250,7 @@ def localize_job(job: LocalizeJob, device: str) -> dict:
     result = localize(scene, models, config, device, trace=trace, warn=False, **kw)
     write_estimate(out / "estimate.json", result.estimates)
     notes += joint_notes(result.estimates)
-    return {
+    value = {
         "objects": len(scene.objects),
         "seconds": result.seconds,
         "iterations": result.iterations,
@@ -231,6 +260,42 @@ def localize_job(job: LocalizeJob, device: str) -> dict:
         "rows": error_rows(scene, models, result.estimates),
         "notes": notes,
     }
+    write_run_record(out, {**record, "device": device, "result": value})
+    return value
+
+
+def write_run_record(out: Path, record: dict) -> None:
+    """Write ``RUN_RECORD`` into ``out`` (atomically: a resume never reads half of one)."""
+    tmp = out / f".{RUN_RECORD}.{os.getpid()}.tmp"
+    tmp.write_text(json.dumps(record, indent=1, default=_json_scalar))
+    os.replace(tmp, out / RUN_RECORD)
+
+
+def _json_scalar(value):
+    """NumPy scalars in the error rows as plain numbers."""
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"{type(value).__name__} is not JSON serialisable")
+
+
+def _kept_result(job: LocalizeJob, out: Path, record: dict) -> dict | None:
+    """The report of the scene's earlier run when its ``RUN_RECORD`` matches ``record`` (the settings) and
+    the scene's files are those it read, and its outputs are there; else None (the scene runs again)."""
+    try:
+        earlier = json.loads((out / RUN_RECORD).read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(earlier, dict) or any(earlier.get(k) != v for k, v in record.items()):
+        return None
+    needed = ["estimate.json"] + (["trace.rrd"] if job.trace else [])
+    if not all((out / f).is_file() for f in needed) or not isinstance(earlier.get("result"), dict):
+        return None
+    try:
+        if earlier.get("scene_files") != scene_file_hashes(job.scene):
+            return None
+    except OSError:
+        return None
+    return {**earlier["result"], "kept": True}
 
 
 def _needs_network(scene, heatmaps: str) -> list[str]:
@@ -393,16 +458,18 @@ def run_localize_batch(args: argparse.Namespace) -> int:
         available_device(d)  # an absent device fails here, not in every worker's item
     if args.profile:
         raise SceneError("--profile times one scene: give a scene folder, not a folder of scenes")
-    for d in devices or ["cpu"]:
-        _config(args, d)  # a bad --config fails here, before any scene loads
+    _same_settings_everywhere(args, devices or ["cpu"])  # and a bad --config fails here, before any scene
     skipped = [p.name for p in sorted(folder.iterdir()) if p.is_dir() and not (p / "camera.json").exists()]
     if skipped:
         print(f"note: {folder}: skipped {len(skipped)} folder(s) without camera.json: {', '.join(skipped)}")
     out = Path(args.out)
+    check_out_folder(out)
+    # Absolute paths: a Ray task runs in the cluster's working folder, where a relative one names another.
+    weights = str(Path(args.seg_weights).resolve()) if args.seg_weights else None
     jobs = [
         LocalizeJob(
-            scene=str(s),
-            out=str(out / s.name),
+            scene=str(s.resolve()),
+            out=str((out / s.name).resolve()),
             method=args.method,
             seed=args.seed,
             particles=args.particles,
@@ -410,16 +477,17 @@ def run_localize_batch(args: argparse.Namespace) -> int:
             trace=args.trace,
             **trace_options(args, args.trace),
             heatmaps=args.heatmaps,
-            seg_weights=args.seg_weights,
+            seg_weights=weights,
             config=tuple(args.config),
+            resume=args.resume,
         )
         for s in _batch_scenes(folder)
     ]
     start = time.perf_counter()
-    finished = 0
+    finished, kept = 0, 0
 
     def report(r) -> None:  # each scene's line as it finishes (a long batch under a job scheduler shows it)
-        nonlocal finished
+        nonlocal finished, kept
         finished += 1
         head = f"[{finished}/{len(jobs)}] {Path(r.item.scene).name}"
         if not r.ok:
@@ -432,24 +500,74 @@ def run_localize_batch(args: argparse.Namespace) -> int:
                 rate = sum(bool(x["pass"]) for x in v["rows"]) / len(v["rows"])
                 add = f", mean ADD {100 * mean:.2f} cm, pass {rate:.2f}"
             run = f"{v['particles']} particles, {v['iterations']} iterations, {v['rays']}, seed {v['seed']}"
-            lines = [f"{head}: ok, {v['objects']} objects on {r.device} ({run}), {r.seconds:.2f} s{add}"]
-            lines += [f"  note: {line}" for line in v["notes"]]
+            if v.get("kept"):
+                kept += 1
+                lines = [f"{head}: kept from the run resumed ({run}; {v['seconds']:.2f} s then){add}"]
+            else:
+                lines = [f"{head}: ok, {v['objects']} objects on {r.device} ({run}), {r.seconds:.2f} s{add}"]
+                lines += [f"  note: {line}" for line in v["notes"]]
         for line in lines:
             tqdm.write(line)  # above the progress bar, when there is one
         sys.stdout.flush()
 
-    results = map_scenes(
-        localize_job, jobs, devices, ray_address, progress=sys.stderr.isatty(), on_result=report
-    )
+    try:
+        results = map_scenes(
+            localize_job, jobs, devices, ray_address, progress=sys.stderr.isatty(), on_result=report
+        )
+    except KeyboardInterrupt:
+        print(
+            f"wbp localize: {finished} of {len(jobs)} scenes finished in {out} before the stop; the same "
+            "command with --resume keeps them and runs the others",
+            file=sys.stderr,
+        )
+        raise
     seconds = time.perf_counter() - start
     where = f"ray {ray_address}" if ray_address else ", ".join(devices or [])
     print(f"wbp localize: {len(results)} scenes on {where}: " + summarize(results, seconds, _scene_name))
     ok = sum(r.ok for r in results)
+    failures = out / FAILURES_FILE
+    failed = [r for r in results if not r.ok]
+    if failed:
+        out.mkdir(parents=True, exist_ok=True)
+        failures.write_text(
+            "".join(
+                f"{_scene_name(r.item)} on {r.device}: {r.one_line()}\n{r.traceback or ''}\n" for r in failed
+            )
+        )
+    else:
+        failures.unlink(missing_ok=True)
     print(
         f"wrote {out}/<scene>/estimate.json of {ok} scene(s)"
-        + (f"; {len(results) - ok} failed" if ok < len(results) else "")
+        + (f" ({kept} kept from the run resumed)" if kept else "")
+        + (f"; {len(failed)} failed (tracebacks in {failures})" if failed else "")
     )
-    return 0 if all(r.ok for r in results) else 2
+    names = {Path(j.scene).name for j in jobs}
+    others = sorted(p.parent.name for p in out.glob("*/estimate.json") if p.parent.name not in names)
+    if others:
+        shown = ", ".join(others[:5]) + (f" and {len(others) - 5} more" if len(others) > 5 else "")
+        print(f"note: {out} also holds the estimates of {len(others)} scene(s) not in {folder}: {shown}")
+    return 0 if not failed else 2
+
+
+def _same_settings_everywhere(args: argparse.Namespace, devices: list[str]) -> None:
+    """Refuse devices of two kinds whose default solver settings differ for this run (``CPU_DEFAULTS``): a
+    scene's settings would depend on which worker took it.
+
+    Raises:
+        SceneError: With the settings that differ and what makes them one.
+    """
+    configs = {d: dataclasses.asdict(_config(args, d)) for d in devices}
+    first, *rest = configs.items()
+    for device, config in rest:
+        diff = [k for k in config if config[k] != first[1][k]]
+        if diff:
+            shown = ", ".join(f"{k} {first[1][k]} on {first[0]}, {config[k]} on {device}" for k in diff)
+            flags = {"n_particles": "--particles", "n_iterations": "--iterations"}
+            fix = ", ".join(flags.get(k, f"--config {k}=...") for k in diff)
+            raise SceneError(
+                f"--devices: the scenes would run with other settings on {device} than on {first[0]} "
+                f"({shown}): give {fix}, or devices of one kind"
+            )
 
 
 def _scene_name(job: LocalizeJob) -> str:
@@ -466,6 +584,8 @@ def run_localize(args: argparse.Namespace) -> int:
     devices = _devices(args)
     if getattr(args, "ray", None):
         raise SceneError("--ray runs a folder of scenes; one scene runs here (give --device)")
+    if getattr(args, "resume", False):
+        raise SceneError("--resume continues a batch (a folder of scene folders); one scene runs whole")
     if devices:
         if len(devices) > 1:
             raise SceneError(f"--devices {','.join(devices)}: one scene runs on one device (give --device)")
@@ -481,6 +601,7 @@ def run_localize(args: argparse.Namespace) -> int:
         )
     clear_outputs(Path(args.out))
     start = time.perf_counter()
+    files = scene_file_hashes(args.scene)
     scene = read_scene(args.scene)
     models = load_scene_models(scene)
     loaded = time.perf_counter() - start
@@ -506,6 +627,12 @@ def run_localize(args: argparse.Namespace) -> int:
     traced["trace_name"] = Path(args.scene).resolve().name
     result = _solve_and_report(scene, models, config, device, trace, args.profile, **traced)
     write_estimate(out / "estimate.json", result.estimates)
+    record = {
+        "config": dataclasses.asdict(config),
+        "heatmaps": args.heatmaps,
+        "seg_weights": args.seg_weights,
+    }
+    write_run_record(out, {**record, "trace": bool(args.trace), "scene_files": files, "device": device})
     for line in joint_notes(result.estimates):
         print(f"note: {line}", file=sys.stderr)
     print(f"wrote {out / 'estimate.json'}" + (f" and {trace} (open it with: rerun {trace})" if trace else ""))

@@ -277,3 +277,164 @@ def test_batch_ray_identical(scenes, single, tmp_path):
     finally:
         ray.shutdown()
     assert _estimates(out) == single
+
+
+_ORPHAN_SCRIPT = """
+import os, sys, time
+from pathlib import Path
+from wbp.distributed import map_scenes
+
+def item(i, device):
+    Path(sys.argv[1], f"pid_{os.getpid()}").write_text("")
+    time.sleep(120)
+
+if __name__ == "__main__":
+    map_scenes(item, list(range(4)), ["cpu", "cpu"], progress=False)
+"""
+
+
+def _alive(pid: int) -> bool:
+    """Whether a process runs (a zombie no container init reaps counts as gone)."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            return not any(line.startswith("State:") and "Z" in line.split()[1] for line in f)
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc"), reason="reads /proc for the workers' state")
+def test_workers_die_with_their_parent(tmp_path):
+    """A parent killed outright (SIGKILL: nothing of it runs) takes its worker processes with it; they were
+    left running under init, to finish their items, write after the run was given up and wait for good."""
+    script = tmp_path / "batch.py"
+    script.write_text(_ORPHAN_SCRIPT)
+    parent = subprocess.Popen([sys.executable, str(script), str(tmp_path)])
+    try:
+        deadline = time.monotonic() + 90.0
+        while len(list(tmp_path.glob("pid_*"))) < 2 and time.monotonic() < deadline:
+            time.sleep(0.2)
+        workers = [int(p.name[4:]) for p in tmp_path.glob("pid_*")]
+        assert len(workers) == 2 and all(_alive(w) for w in workers)
+    finally:
+        parent.kill()
+        parent.wait()
+    deadline = time.monotonic() + 10.0
+    while any(_alive(w) for w in workers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    left = [w for w in workers if _alive(w)]
+    for w in left:
+        os.kill(w, signal.SIGKILL)
+    assert not left
+
+
+def test_sigterm_stops_the_run_as_ctrl_c_does(monkeypatch, capsys):
+    """SIGTERM (a scheduler's stop) is raised in the CLI's main thread: the run stops through the same
+    paths as Ctrl-C (workers stopped, rows kept), exit code 143, and the handler is put back."""
+    import wbp.apps.localize_cmd
+
+    def terminated(args):
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(5.0)  # the handler raises here
+        raise AssertionError("SIGTERM did not stop the run")
+
+    before = signal.getsignal(signal.SIGTERM)
+    monkeypatch.setattr(wbp.apps.localize_cmd, "run_localize", terminated)
+    assert main(["localize", "x", "--out", "y"]) == 143
+    assert "wbp localize: terminated (SIGTERM)" in capsys.readouterr().err
+    assert signal.getsignal(signal.SIGTERM) == before
+
+
+def test_batch_resume_keeps_what_matches(scenes, single, tmp_path, capsys):
+    """--resume keeps a scene whose run.json records these settings and these scene files (its estimate.json
+    untouched), and runs again one that was cut short (no run.json), one whose files changed, and every one
+    under other settings; without --resume every scene runs."""
+    batch = tmp_path / "batch"
+    shutil.copytree(scenes, batch)
+    out = tmp_path / "out"
+    args = ["localize", str(batch), "--out", str(out), "--device", "cpu", *ARGS]
+    assert main(args) == 0
+    assert _estimates(out) == single
+    record = json.loads((out / "scene_0000" / "run.json").read_text())
+    assert record["config"]["n_particles"] == 30 and record["heatmaps"] == "auto"
+    assert set(record["scene_files"]) >= {"camera.json", "rgb.png", "depth.png", "objects.json"}
+    stamp = {p.parent.name: p.stat().st_mtime_ns for p in out.glob("*/estimate.json")}
+    (out / "scene_0002" / "run.json").unlink()  # cut short after its estimate, before its record
+    rgb = batch / "scene_0001" / "rgb.png"
+    rgb.write_bytes(rgb.read_bytes() + b"\0")  # a changed scene (trailing bytes: the image reads the same)
+    capsys.readouterr()
+    assert main([*args, "--resume"]) == 0
+    printed = capsys.readouterr().out
+    kept = [line for line in printed.splitlines() if line.startswith("[") and "kept from the run" in line]
+    assert len(kept) == 1 and "] scene_0000: kept from the run resumed (30 particles" in kept[0], printed
+    assert "of 3 scene(s) (1 kept from the run resumed)" in printed
+    now = {p.parent.name: p.stat().st_mtime_ns for p in out.glob("*/estimate.json")}
+    assert now["scene_0000"] == stamp["scene_0000"]
+    assert now["scene_0001"] != stamp["scene_0001"] and now["scene_0002"] != stamp["scene_0002"]
+    assert _estimates(out) == single  # the same solves
+    assert main([*args, "--resume", "--seed", "1"]) == 0  # other settings: nothing kept
+    assert "kept" not in capsys.readouterr().out
+    assert main([*args, "--resume", "--seed", "1"]) == 0
+    assert "(3 kept from the run resumed)" in capsys.readouterr().out
+
+
+def test_batch_checks_and_notes(scenes, tmp_path, capsys, monkeypatch):
+    """A batch refuses an --out that is a file and devices whose default settings differ before any scene,
+    hands the workers absolute paths (a Ray task runs in the cluster's own folder), writes failures.txt with
+    each failure's traceback, and notes estimates in OUT of scenes not in this batch."""
+    import argparse
+
+    from wbp.apps.localize_cmd import LocalizeJob, _same_settings_everywhere
+    from wbp.types import SceneError
+
+    (tmp_path / "file").write_text("")
+    assert main(["localize", str(scenes), "--out", str(tmp_path / "file"), "--device", "cpu", *ARGS]) == 2
+    assert "is a file, not a folder" in capsys.readouterr().err
+    run = dict(method="MP+RGB-D", seed=0, particles=None, iterations=None, config=[])
+    with pytest.raises(SceneError, match="n_particles 150 on cpu, 300 on cuda:0.*give --particles, --iter"):
+        _same_settings_everywhere(argparse.Namespace(**run), ["cpu", "cuda:0"])
+    run.update(particles=40, iterations=5, config=["max_rays=16"])
+    _same_settings_everywhere(argparse.Namespace(**run), ["cpu", "cuda:0"])  # made alike: accepted
+
+    seen: list[LocalizeJob] = []
+
+    def record_jobs(fn, jobs, *args, **kwargs):
+        seen.extend(jobs)
+        return map_scenes(fn, jobs, *args, **kwargs)
+
+    monkeypatch.setattr("wbp.distributed.map_scenes", record_jobs)
+    bad = tmp_path / "bad"
+    shutil.copytree(scenes, bad)
+    (bad / "scene_0001" / "depth.png").write_bytes(b"not a png")
+    out = tmp_path / "out"
+    (out / "elsewhere").mkdir(parents=True)
+    (out / "elsewhere" / "estimate.json").write_text("{}")
+    monkeypatch.chdir(tmp_path)
+    assert main(["localize", "bad", "--out", "out", "--device", "cpu", *ARGS]) == 2
+    printed = capsys.readouterr().out
+    assert all(os.path.isabs(j.scene) and os.path.isabs(j.out) for j in seen) and len(seen) == 3
+    failures = (out / "failures.txt").read_text()
+    assert failures.startswith("scene_0001 on cpu: SceneError") and "Traceback" in failures
+    assert "1 failed (tracebacks in out/failures.txt)" in printed
+    assert "note: out also holds the estimates of 1 scene(s) not in bad: elsewhere" in printed
+    shutil.copy(scenes / "scene_0001" / "depth.png", bad / "scene_0001" / "depth.png")
+    assert main(["localize", "bad", "--out", "out", "--device", "cpu", "--resume", *ARGS]) == 0
+    assert not (out / "failures.txt").exists()  # none failed this time: the old list goes
+
+
+def test_bad_cpu_threads_and_no_ray_cluster_are_one_line_errors(scenes, tmp_path, capsys, monkeypatch):
+    import types
+
+    monkeypatch.setenv("WBP_CPU_THREADS", "two")
+    assert main(["localize", str(scenes), "--out", str(tmp_path / "o"), "--devices", "cpu,cpu", *ARGS]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.endswith("WBP_CPU_THREADS must be a positive integer, got 'two'") and "\n" not in err
+    monkeypatch.delenv("WBP_CPU_THREADS")
+
+    def no_cluster(**kwargs):
+        raise ConnectionError("Could not find any running Ray instance")
+
+    fake = types.SimpleNamespace(is_initialized=lambda: False, init=no_cluster)
+    monkeypatch.setitem(sys.modules, "ray", fake)
+    assert main(["localize", str(scenes), "--out", str(tmp_path / "o"), "--ray", "auto", *ARGS]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--ray auto: cannot connect to a Ray cluster (Could not find any running Ray instance)" in err

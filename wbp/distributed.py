@@ -26,7 +26,9 @@ traceback); it is logged on the ``wbp.distributed`` logger and the other items c
 that dies (a crash in native code, an out-of-memory kill) fails only the item it ran (``WorkerDied``: the
 items that had started run again one at a time to tell which), and the rest go on in a new pool. A worker
 that fails to start (Warp cannot open its device) hands its items to the workers that did start. Ctrl-C
-(or any exception in the parent, ``on_result``'s included) stops the worker processes and propagates.
+(or any exception in the parent, ``on_result``'s included) stops the worker processes and propagates; a
+parent killed outright (SIGKILL, or a SIGTERM that the CLI does not turn into an exception) takes its worker
+processes with it (``_die_with_parent``), so none is left running, or holding a GPU, under init.
 """
 
 from __future__ import annotations
@@ -36,10 +38,14 @@ import dataclasses
 import logging
 import os
 import signal
+import sys
+import threading
 import time
 import traceback
 from collections.abc import Callable, Sequence
 from typing import Any
+
+from .types import WbpError
 
 __all__ = ["Result", "add_scaleout_options", "map_scenes", "parse_devices", "summarize"]
 
@@ -168,8 +174,35 @@ def _pin_cuda(device: str) -> str:
 _WORKER: dict[str, Any] = {}
 
 
-def _pool_init(device_queue, cpu_threads: int | None = None, started=None) -> None:
+PARENT_POLL_S = 0.5
+"""How often a pool worker looks whether its parent is still alive [s] (where the kernel cannot tell it)."""
+
+
+def _die_with_parent(parent: int) -> None:
+    """End this worker process when ``parent`` (the process that started it) is gone: at once on Linux
+    (``PR_SET_PDEATHSIG``), else within ``PARENT_POLL_S`` by a watching thread (on Linux too, in case the
+    kernel's signal could not be asked for). A worker left behind would finish its item, write its output
+    after the run was given up, and then wait for work for good, holding its device."""
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG = 1
+        except (OSError, AttributeError):
+            pass
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(PARENT_POLL_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="wbp-parent-watch", daemon=True).start()
+
+
+def _pool_init(device_queue, cpu_threads: int | None = None, started=None, parent: int | None = None) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's: it stops the workers itself
+    if parent is not None:
+        _die_with_parent(parent)
     device = device_queue.get()
     _WORKER["label"] = device
     _WORKER["started"] = started
@@ -313,7 +346,10 @@ def _pool_round(fn, items, indices, devices, finish) -> tuple[set[int], str | No
     n_cpu = sum(d == "cpu" for d in devices)
     threads = max(1, cpu_threads() // n_cpu) if n_cpu else None
     pool = ProcessPoolExecutor(
-        len(devices), mp_context=ctx, initializer=_pool_init, initargs=(queue, threads, started_flags)
+        len(devices),
+        mp_context=ctx,
+        initializer=_pool_init,
+        initargs=(queue, threads, started_flags, os.getpid()),
     )
     broken, dead = None, {}
     try:
@@ -349,7 +385,10 @@ def _ray(fn, items, devices, ray_address, progress, on_result) -> list[Result]:
         raise RuntimeError("--ray needs Ray: pip install 'wbp[ray]'") from None
     started = False
     if not ray.is_initialized():
-        ray.init(address=None if ray_address == "local" else ray_address, log_to_driver=False)
+        try:
+            ray.init(address=None if ray_address == "local" else ray_address, log_to_driver=False)
+        except ConnectionError as e:  # no cluster there: a one-line error, not Ray's traceback
+            raise WbpError(f"--ray {ray_address}: cannot connect to a Ray cluster ({e})") from None
         started = True
     try:
         gpus = ray.cluster_resources().get("GPU", 0)

@@ -23,7 +23,6 @@
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import math
 import os
@@ -39,7 +38,7 @@ from tqdm import tqdm
 from . import benchutil
 from .geometry import back_project, quat_to_matrix
 from .icp import icp
-from .io import load_scene_models, read_scene, write_scene
+from .io import load_scene_models, read_scene, scene_file_hashes, write_scene
 from .localize import METHODS, PASS_THRESHOLD, localize, method_config
 from .metrics import add, add_s, object_errors, pass_rate, pass_rate_curve
 from .model import ObjectModel
@@ -244,15 +243,6 @@ def _write_manifest(file: Path, manifest: dict) -> None:
     os.replace(tmp, file)
 
 
-def _scene_files(folder: Path) -> dict[str, str]:
-    """SHA-256 of every file of a scene folder, by path relative to it (what the manifest records)."""
-    return {
-        f.relative_to(folder).as_posix(): hashlib.sha256(f.read_bytes()).hexdigest()
-        for f in sorted(folder.rglob("*"))
-        if f.is_file()
-    }
-
-
 def _scene_damage(folder: Path, entry: dict, seed: int, made_with: dict) -> str | None:
     """Why a cached scene cannot stand for the benchmark scene of ``seed`` made with ``made_with`` (the
     ``SynthConfig`` as JSON stores it), or None when it can: other settings, or a file of the folder
@@ -264,7 +254,7 @@ def _scene_damage(folder: Path, entry: dict, seed: int, made_with: dict) -> str 
     if not isinstance(files, dict) or not files:
         return "has no record of its files"
     try:
-        now = _scene_files(folder) if folder.is_dir() else {}
+        now = scene_file_hashes(folder) if folder.is_dir() else {}
     except OSError as e:
         return f"does not read ({e})"
     missing = sorted(set(files) - set(now))
@@ -367,7 +357,7 @@ def benchmark_scenes(
                 "tools": [o.name for o in result.scene.objects],
                 "excluded": _invisible(folder),
                 "synth_config": made_with,
-                "files": _scene_files(folder),
+                "files": scene_file_hashes(folder),
             }
             manifest["scenes"][name] = entry
             # After each scene: a generation cut short keeps the scenes it made.

@@ -20,6 +20,8 @@ from collections.abc import Callable
 
 import warp as wp
 
+from .types import ConfigError
+
 __all__ = ["cpu_ranges", "cpu_threads", "run_parallel", "slices"]
 
 _pool: concurrent.futures.ThreadPoolExecutor | None = None
@@ -31,12 +33,13 @@ def cpu_threads() -> int:
     """Threads for CPU launches: ``WBP_CPU_THREADS`` if set, else the cores this process may use.
 
     Raises:
-        ValueError: ``WBP_CPU_THREADS`` is not a positive integer.
+        ConfigError: ``WBP_CPU_THREADS`` is not a positive integer (a ValueError, and a WbpError: the CLI
+            prints it on one line).
     """
     env = os.environ.get("WBP_CPU_THREADS", "").strip()
     if env:
         if not env.isdigit() or int(env) < 1:
-            raise ValueError(f"WBP_CPU_THREADS must be a positive integer, got {env!r}")
+            raise ConfigError(f"WBP_CPU_THREADS must be a positive integer, got {env!r}")
         return int(env)
     if hasattr(os, "sched_getaffinity"):
         return max(1, len(os.sched_getaffinity(0)))

@@ -15,6 +15,7 @@ from .scene import (
     quantize_depth,
     quantize_heatmap,
     read_scene,
+    scene_file_hashes,
     validate_scene,
     write_scene,
 )
@@ -29,6 +30,7 @@ __all__ = [
     "quantize_heatmap",
     "read_estimate",
     "read_scene",
+    "scene_file_hashes",
     "validate_scene",
     "write_estimate",
     "write_scene",

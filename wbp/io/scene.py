@@ -4,6 +4,7 @@ and a ``Scene``. A round trip is loss-free up to the storage quantisation, which
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import numbers
@@ -69,6 +70,17 @@ def _heat_to_uint8(heatmap: np.ndarray) -> np.ndarray:
 
 def _heat_from_uint8(raw: np.ndarray) -> np.ndarray:
     return (raw.astype(np.float64) / 255.0).astype(np.float32)
+
+
+def scene_file_hashes(folder: str | os.PathLike) -> dict[str, str]:
+    """SHA-256 of every file under a scene folder, by path relative to it (what a benchmark cache and a
+    ``wbp localize`` run record hold, to tell whether a scene is still the one they were made from)."""
+    root = Path(folder)
+    return {
+        f.relative_to(root).as_posix(): hashlib.sha256(f.read_bytes()).hexdigest()
+        for f in sorted(root.rglob("*"))
+        if f.is_file()
+    }
 
 
 def read_scene(path: str | os.PathLike) -> Scene:
