@@ -104,6 +104,11 @@ def _report(result, scene, models, config: Config, device: str, n_parts: int) ->
         f"{result.seconds:.2f} s{per_it}; set-up {result.init_seconds:.2f} s"
         + (f", graph capture {result.capture_seconds * 1e3:.1f} ms" if result.capture_seconds else "")
     )
+    if result.compiled_modules:
+        print(
+            f"of which compiling {result.compiled_modules} Warp kernel module(s) on their first use (on this "
+            "install or with these settings): a second run loads them from the cache and is faster"
+        )
     if result.trace_seconds is not None and result.trace_iterations:
         n = result.trace_iterations
         per, render = (1e3 * t / n for t in (result.trace_seconds, result.trace_render_seconds))

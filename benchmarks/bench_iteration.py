@@ -29,9 +29,10 @@ skipped over --budget keeps an earlier measured row. Row fields: {"device" ("cpu
 "object", "n_parts", "n_particles", "message_particles" (M), "message_cap" (--message-particles), "seed",
 "stage" (augment | unary | messages | resample | total | unary_peer), "median_ms", "p10_ms", "p90_ms",
 "iterations", "graph", ...}. Stage rows: ``step_profiled``
-medians; "total": the full step (graph replay on CUDA), with "stage_sum_ms", "profiled_total_ms" and
-"mean_ms" (the mean step, the object flips amortised in it: they follow one step in object_flip_every,
-which the median leaves out) and "object_flip_ms" (median of one call, eager, from the profiled steps). wbp
+medians; "total": the full step (graph replay on CUDA), its median over the steps no object flips follow
+(they follow one in object_flip_every), with "stage_sum_ms", "profiled_total_ms", "object_flip_ms" (median
+of one call, eager, from the profiled steps), "amortised_ms" (the median plus object_flip_ms /
+object_flip_every: an iteration's cost over a run) and "mean_ms" (the mean of every full step). wbp
 rows also hold setup_s, compile_s, first_step_s, capture_s, flip_capture_s (the object flips' own graph,
 captured at their first call in the warm-up), mem_mb (CUDA: the delta of the mempool in use,
 or of used device memory, over the measured solver's life; CPU: the process RSS after the timing),
@@ -610,21 +611,32 @@ def bench_wbp(
         return shared, {}, None
     # Alternate full and profiled steps so both sample the same iterations: steps get cheaper as the
     # particles converge (clamp, N = 1000, CPU: unary 400 ms at iteration 8, 265 ms from iteration 40).
-    steps, prof = [], []
+    steps, flipped, prof = [], [], []
     for _ in range(iterations):
+        flipped.append(solver._flip_due(solver.iteration + 1))  # the flips follow this step, in its time
         steps += time_steps(solver, device, 1)
         prof.append(solver.step_profiled())
     wp.synchronize_device(device)
     mem1, mem_kind = memory_in_use(device)
     shared.update(mem_mb=round((mem1 - mem0) / 2**20, 3), mem_kind=mem_kind, iterations=iterations)
     values = {st: quantiles([p[st] for p in prof]) for st in STAGES}
-    values["total"] = quantiles(steps)
+    # The object flips follow one step in object_flip_every: the total is the median of the steps without
+    # them (of all steps, a third with flips, it was the 75th percentile of those), amortised_ms adds the
+    # flips' median call over object_flip_every, mean_ms is the mean of every step.
+    plain = [ms for ms, f in zip(steps, flipped, strict=True) if not f] or steps
+    values["total"] = quantiles(plain)
     values["total"]["stage_sum_ms"] = round(sum(values[st]["median_ms"] for st in STAGES), 4)
     values["total"]["profiled_total_ms"] = round(float(np.median([p["total"] for p in prof])), 4)
-    # The object flips follow one step in object_flip_every: the median leaves them out, the mean has them.
     values["total"]["mean_ms"] = round(float(np.mean(steps)), 4)
     flips = [p["object_flip"] for p in prof if "object_flip" in p]
-    values["total"]["object_flip_ms"] = round(float(np.median(flips)), 4) if flips else None
+    if not flips:  # an even object_flip_every puts every flip after a full step: their excess over the median
+        flips = [ms - values["total"]["median_ms"] for ms, f in zip(steps, flipped, strict=True) if f]
+    flip_ms = float(np.median(flips)) if flips else None
+    values["total"]["object_flip_ms"] = None if flip_ms is None else round(flip_ms, 4)
+    every = solver.config.object_flip_every if solver.flip_buffers is not None else 0
+    values["total"]["amortised_ms"] = round(
+        values["total"]["median_ms"] + (flip_ms / every if every and flip_ms is not None else 0.0), 4
+    )
     return shared, values, solver
 
 

@@ -233,7 +233,8 @@ def format_table(rows: list[dict]) -> str:
         The table as text ("skip" marks a skipped measurement, "-" a missing one).
     """
     head = (
-        f"{'device':<22.22} {'object':<7} {'N':>6} {'M':>5} {'total':>9} {'augment':>8} {'unary':>9} "
+        f"{'device':<22.22} {'object':<7} {'N':>6} {'M':>5} {'total':>9} {'+flips':>9} {'augment':>8} "
+        f"{'unary':>9} "
         f"{'messages':>9} {'resample':>9} {'peer':>9} {'ratio':>6} {'setup s':>8} {'compile s':>9} "
         f"{'mem MB':>7} {'buf MB':>7}"
     )
@@ -254,6 +255,10 @@ def format_table(rows: list[dict]) -> str:
                 return "-"
             return "skip" if r.get("median_ms") is None else f"{r['median_ms']:.2f}"
 
+        def amortised(g: dict = g) -> str:
+            value = (g.get("total") or {}).get("amortised_ms")
+            return "-" if value is None else f"{value:.2f}"
+
         first = g.get("total", next(iter(g.values())))
         ratio = g.get("unary_peer", {}).get("ratio")
         mem, buf = first.get("mem_mb"), first.get("buffers_mb")
@@ -261,7 +266,7 @@ def format_table(rows: list[dict]) -> str:
         mark = "*" if first.get("mem_kind") == "process rss" else ""
         lines.append(
             f"{dev:<22.22} {obj:<7} {n:>6} {first.get('message_particles', 0):>5} {ms('total'):>9} "
-            f"{ms('augment'):>8} {ms('unary'):>9} {ms('messages'):>9} {ms('resample'):>9} "
+            f"{amortised(g):>9} {ms('augment'):>8} {ms('unary'):>9} {ms('messages'):>9} {ms('resample'):>9} "
             f"{ms('unary_peer'):>9} {'-' if not ratio else f'{ratio:.1f}':>6} "
             f"{first.get('setup_s') or 0:>8.2f} {first.get('compile_s') or 0:>9.2f} "
             f"{'-' if mem is None else f'{mem:.0f}{mark}':>7} {'-' if buf is None else f'{buf:.1f}':>7}"
@@ -273,6 +278,10 @@ def format_table(rows: list[dict]) -> str:
                 f"{obj} N={n}: total p10-p90 {total.get('p10_ms', 0):.2f}-{total.get('p90_ms', 0):.2f} ms "
                 f"over {total.get('iterations', '?')} steps"
             )
+    lines.append(
+        "total: the median step without the object flips; +flips: with them amortised (their median call "
+        "over object_flip_every)"
+    )
     if rss:
         lines.append(
             "* mem MB on the CPU: the whole process's RSS after the timing (imports included), not the "

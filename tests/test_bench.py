@@ -82,6 +82,28 @@ def test_benchmark_rows_schema_and_stage_sum(tmp_path):
     assert out.with_suffix(".png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_total_leaves_the_object_flips_out_and_amortises_them(tmp_path, monkeypatch):
+    """The total is the median of the full steps no object flips follow (of all of them, one in three with
+    flips, it was their 75th percentile), amortised_ms adds the flips' median call over object_flip_every;
+    here with step times made up: 10 ms a plain step, 100 ms one the flips follow."""
+    from wbp.benchutil import time_calls
+
+    def made_up(solver, device, n):
+        time_calls(solver.step, device, n)
+        return [100.0 if solver.flip_iteration == solver.iteration else 10.0]
+
+    monkeypatch.setattr(bench, "time_steps", made_up)
+    out = tmp_path / "rows.json"
+    argv = ["--device", "cpu", "--objects", "clamp", "--particles", "16", "--iterations", "9", "--warmup", "1"]
+    argv += ["--width", "96", "--height", "72", "--no-peer", "--warm-cache", "--no-plot", "--out", str(out)]
+    assert bench.main(argv) == 0
+    (total,) = [r for r in json.loads(out.read_text()) if r["stage"] == "total"]
+    assert total["median_ms"] == 10.0 and total["p90_ms"] == 10.0
+    assert total["object_flip_ms"] > 0.0
+    assert total["amortised_ms"] == pytest.approx(10.0 + total["object_flip_ms"] / 3, abs=1e-3)
+    assert total["mean_ms"] == pytest.approx((6 * 10.0 + 3 * 100.0) / 9)  # 9 full steps, 3 with flips
+
+
 def test_write_rows_merge(tmp_path):
     """--merge replaces only rows of the same (device, object, N); the default replaces the device's rows."""
     plot = _load("plot_iteration")

@@ -899,3 +899,28 @@ def test_model_notes_a_locked_joint_and_gt_notes_read_the_geometry():
     assert gt_notes(gt, {"p": far}) == []
     (note,) = gt_notes(gt)  # without the models: the origin, 7x nearer than the depth
     assert note.startswith("gt.json: its parts lie at median z ")
+
+
+def test_localize_says_when_kernels_compiled_during_the_run(scene_dir, tmp_path, capsys, monkeypatch):
+    """Modules that appear in Warp's kernel cache during the iterations (a fresh install's first run, 8 s of
+    the demo on the CPU) are reported beside the per-iteration time they inflate; none, no line."""
+    import warp as wp
+
+    import wbp.localize
+
+    cache = tmp_path / "kernels"
+    (cache / "1.20.1" / "wp_wbp.kernels.unary_0123abc").mkdir(parents=True)
+    (cache / "wp_old_layout_fff").mkdir()
+    (cache / "1.20.1" / "not_a_module").mkdir()
+    monkeypatch.setattr(wp.config, "kernel_cache_dir", str(cache))
+    assert wbp.localize._cached_modules() == {"wp_wbp.kernels.unary_0123abc", "wp_old_layout_fff"}
+    monkeypatch.undo()
+
+    args = ["localize", str(scene_dir), "--out", str(tmp_path / "o"), "--device", "cpu", "--particles", "20"]
+    args += ["--iterations", "3"]
+    states = iter([{"a"}, {"a", "b", "c"}, {"a"}, {"a"}])
+    monkeypatch.setattr(wbp.localize, "_cached_modules", lambda: next(states))
+    assert main(args) == 0
+    assert "of which compiling 2 Warp kernel module(s) on their first use" in capsys.readouterr().out
+    assert main(args) == 0
+    assert "compiling" not in capsys.readouterr().out

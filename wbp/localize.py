@@ -89,8 +89,20 @@ class LocalizeResult:
     """The part of ``trace_seconds`` spent rendering the estimate's mask."""
     trace_iterations: int = 0
     """Iterations recorded in the trace (the initial draw, recorded besides, not counted)."""
+    compiled_modules: int = 0
+    """Warp modules compiled into the kernel cache during the iterations (first use of these kernels on this
+    install, or of these settings): their compile time is in ``seconds`` (on the CPU, where no graph capture
+    loads them before; 8 s of a fresh install's first demo)."""
     notes: list[str] = dataclasses.field(default_factory=list)
     """``wbp.checks``' notes on the scene (before the solve) and on the estimates (after it)."""
+
+
+def _cached_modules() -> set[str]:
+    """The compiled modules in Warp's kernel cache (``<cache>/<version>/wp_<module>_<hash>``)."""
+    root = wp.config.kernel_cache_dir
+    if not root or not Path(root).is_dir():
+        return set()
+    return {p.name for p in Path(root).glob("*/wp_*")} | {p.name for p in Path(root).glob("wp_*")}
 
 
 def _warn(notes: list[str], warn: bool) -> None:
@@ -167,9 +179,11 @@ def localize(
             trace, solver, every=every, max_points=trace_points, gt=scene.gt, name=trace_name
         )
     try:
+        cached = _cached_modules()
         t0 = time.perf_counter()
         estimates = solver.run(config.n_iterations, callback=observer, progress=progress)
         seconds = time.perf_counter() - t0
+        compiled = len(_cached_modules() - cached)
         if observer is not None:
             observer.finish(solver)
     finally:
@@ -198,6 +212,7 @@ def localize(
         capture_seconds=(
             None if solver.capture_s is None else solver.capture_s + (solver.flip_capture_s or 0.0)
         ),
+        compiled_modules=compiled,
         trace_seconds=None if observer is None else observer.seconds,
         trace_render_seconds=None if observer is None else observer.render_seconds,
         trace_iterations=0 if observer is None else sum(i >= 0 for i in observer.recorded),
