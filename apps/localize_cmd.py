@@ -117,7 +117,16 @@ def _report(result, scene, models, config: Config, device: str, n_parts: int) ->
             f"{per:.1f} ms each ({render:.1f} ms rendering the estimate's mask)"
         )
     if result.profile:
-        print(format_profile(result.profile, n_parts, config.n_particles, config.object_flip_every))
+        print(
+            format_profile(
+                result.profile,
+                n_parts,
+                config.n_particles,
+                config.object_flip_every,
+                result.profile_iterations,
+                result.profile_seconds,
+            )
+        )
 
 
 OUTPUTS = ("estimate.json", "trace.rrd", "run.json")

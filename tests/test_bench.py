@@ -94,7 +94,18 @@ def test_total_leaves_the_object_flips_out_and_amortises_them(tmp_path, monkeypa
 
     monkeypatch.setattr(bench, "time_steps", made_up)
     out = tmp_path / "rows.json"
-    argv = ["--device", "cpu", "--objects", "clamp", "--particles", "16", "--iterations", "9", "--warmup", "1"]
+    argv = [
+        "--device",
+        "cpu",
+        "--objects",
+        "clamp",
+        "--particles",
+        "16",
+        "--iterations",
+        "9",
+        "--warmup",
+        "1",
+    ]
     argv += ["--width", "96", "--height", "72", "--no-peer", "--warm-cache", "--no-plot", "--out", str(out)]
     assert bench.main(argv) == 0
     (total,) = [r for r in json.loads(out.read_text()) if r["stage"] == "total"]

@@ -1012,6 +1012,12 @@ def test_profile_text_amortises_the_flips():
     assert "object flips" not in format_profile(
         {k: v for k, v in prof.items() if k != "object_flip"}, 4, 300, 3
     )
+    # What it was timed on: extra iterations after the solve, not the solve's own (converged particles).
+    head = format_profile(prof, 4, 300, 3, iterations=20, seconds=4.25).splitlines()[0]
+    assert head == (
+        "per-iteration profile (4 parts x 300 particles, over 20 extra iterations after the solve (4.25 s, "
+        "each stage synchronised)), median ms:"
+    )
 
 
 def test_bundled_tools_leave_out_their_long_axis_where_round(device):

@@ -78,7 +78,13 @@ class LocalizeResult:
     iterations: int
     """Iterations run."""
     profile: dict[str, float] | None = None
-    """Median milliseconds per stage over the profiled iterations (``profile=True``)."""
+    """Median milliseconds per stage over the profiled iterations (``profile=True``): extra iterations run
+    after the solve, so on particles that have converged (on the CPU some 10 % cheaper than the solve's
+    first iterations)."""
+    profile_iterations: int = 0
+    """The extra iterations profiled after the solve."""
+    profile_seconds: float = 0.0
+    """Their wall time (not in ``seconds``)."""
     graph: bool = False
     """Whether the iterations replayed a captured CUDA graph."""
     capture_seconds: float | None = None
@@ -192,12 +198,14 @@ def localize(
     estimate_notes = joint_notes(estimates)
     _warn(estimate_notes, warn)
     notes += estimate_notes
-    stages = None
+    stages, n, profile_s = None, 0, 0.0
     if profile:
         n = min(20, max(1, config.n_iterations))
         if solver.flip_buffers is not None:  # at least one call of the flips
             n = max(n, config.object_flip_every)
+        t0 = time.perf_counter()
         rows = [solver.step_profiled() for _ in range(n)]
+        profile_s = time.perf_counter() - t0
         stages = {k: float(np.median([r[k] for r in rows])) for k in (*STAGES, "total")}
         flips = [r["object_flip"] for r in rows if "object_flip" in r]
         if flips:
@@ -213,6 +221,8 @@ def localize(
             None if solver.capture_s is None else solver.capture_s + (solver.flip_capture_s or 0.0)
         ),
         compiled_modules=compiled,
+        profile_iterations=n,
+        profile_seconds=profile_s,
         trace_seconds=None if observer is None else observer.seconds,
         trace_render_seconds=None if observer is None else observer.render_seconds,
         trace_iterations=0 if observer is None else sum(i >= 0 for i in observer.recorded),
@@ -256,11 +266,24 @@ def format_error_table(rows: list[dict], seconds: float | None = None) -> str:
     return "\n".join(lines)
 
 
-def format_profile(profile: dict[str, float], n_parts: int, n_particles: int, flip_every: int = 0) -> str:
+def format_profile(
+    profile: dict[str, float],
+    n_parts: int,
+    n_particles: int,
+    flip_every: int = 0,
+    iterations: int = 0,
+    seconds: float = 0.0,
+) -> str:
     """The per-stage breakdown (median ms per iteration) as text; ``object_flip`` (ms per call, every
-    ``flip_every`` iterations) on a line of its own, amortised."""
+    ``flip_every`` iterations) on a line of its own, amortised; ``iterations`` (when given) the extra
+    iterations after the solve it was timed on, and their ``seconds``."""
     total = profile.get("total", sum(v for k, v in profile.items() if k in STAGES))
-    lines = [f"per-iteration profile ({n_parts} parts x {n_particles} particles), median ms:"]
+    over = (
+        f", over {iterations} extra iterations after the solve ({seconds:.2f} s, each stage synchronised)"
+        if iterations
+        else ""
+    )
+    lines = [f"per-iteration profile ({n_parts} parts x {n_particles} particles{over}), median ms:"]
     for k, v in profile.items():
         if k in ("total", "object_flip"):
             continue
