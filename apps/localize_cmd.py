@@ -95,9 +95,14 @@ def _solve_and_report(scene, models, config: Config, device: str, trace: Path | 
 def _report(result, scene, models, config: Config, device: str, n_parts: int) -> None:
     rows = error_rows(scene, models, result.estimates)
     if rows:
-        print(format_error_table(rows, result.seconds))
+        print(format_error_table(rows))
     per_it = f", {1e3 * result.seconds / result.iterations:.2f} ms/iteration" if result.iterations else ""
     graph = "CUDA graph" if result.graph else "eager launches"
+    if device.startswith("cpu"):  # timings of two CPUs differ by 2x: name the one measured
+        from wbp.benchutil import device_name
+        from wbp.parallel import cpu_threads
+
+        graph = f"{device_name(device)}, {cpu_threads()} threads, {graph}"
     print(
         f"{len(scene.objects)} objects, {n_parts} parts x {config.n_particles} particles, "
         f"{result.iterations} iterations, {rays_label(config)} on {device} ({graph}), seed {config.seed}: "

@@ -480,7 +480,10 @@ def test_localize_trace_records_real_solver(scene_dir, tmp_path, capsys):
     args = ["localize", str(scene_dir), "--out", str(out), "--device", "cpu", "--trace"]
     assert main([*args, "--particles", "30", "--iterations", "4", "--seed", "5"]) == 0
     text = capsys.readouterr().out
-    run_s = float(re.search(r"rays per part on cpu \(eager launches\), seed 5: ([0-9.]+) s", text).group(1))
+    from wbp.benchutil import device_name
+
+    on = re.escape(f"on cpu ({device_name('cpu')}, ") + r"\d+ threads, eager launches\), seed 5: ([0-9.]+) s"
+    run_s = float(re.search(on, text).group(1))  # the CPU named: its timings are its own
     trace = re.search(
         r"of which the trace ([0-9.]+) s: 4 iterations recorded, ([0-9.]+) ms each \(([0-9.]+) ms", text
     )

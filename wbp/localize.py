@@ -251,13 +251,13 @@ def error_rows(
     return rows
 
 
-def format_error_table(rows: list[dict], seconds: float | None = None) -> str:
-    """A plain-text table of ``error_rows`` (cm), with the mean and the pass rate as the last line."""
-    lines = [f"{'object':<18} {'ADD cm':>7} {'ADD-S cm':>9} {'<4 cm':>6}" + ("  time s" if seconds else "")]
+def format_error_table(rows: list[dict]) -> str:
+    """A plain-text table of ``error_rows`` (cm), with the mean and the pass rate as the last line (no time
+    column: every object is solved in the one batched solve, whose time the run's summary line gives)."""
+    lines = [f"{'object':<18} {'ADD cm':>7} {'ADD-S cm':>9} {'<4 cm':>6}"]
     for r in rows:
-        t = f"  {seconds:6.2f}" if seconds else ""
         ok = "yes" if r["pass"] else "no"
-        lines.append(f"{r['object']:<18} {100 * r['add']:7.2f} {100 * r['add_s']:9.2f} {ok:>6}{t}")
+        lines.append(f"{r['object']:<18} {100 * r['add']:7.2f} {100 * r['add_s']:9.2f} {ok:>6}")
     if rows:
         add = np.mean([r["add"] for r in rows])
         adds = np.mean([r["add_s"] for r in rows])
