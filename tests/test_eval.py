@@ -307,7 +307,8 @@ def test_eval_keeps_earlier_rows(tmp_path, capsys, monkeypatch):
     rows is refused, a resume with fewer scenes is refused, and a resumed run keeps its rows in the partial
     file alone until it ends (a stale results.jsonl cannot stand for it)."""
     common = ["--methods", "Parts-PF", "--particles", "10", "--iterations", "2", "--width", "96"]
-    common += ["--height", "72", "--cache", str(tmp_path / "c"), "--device", "cpu", "--quiet"]
+    common += ["--height", "72", "--cache", "c", "--device", "cpu", "--quiet"]
+    monkeypatch.chdir(tmp_path)
     out = tmp_path / "run"
     assert main(["eval", "--out", str(out), "--scenes", "2", *common]) == 0
     rows = (out / "results.jsonl").read_bytes()
@@ -337,7 +338,10 @@ def test_eval_keeps_earlier_rows(tmp_path, capsys, monkeypatch):
     assert "with fewer scenes: it holds rows of 1 scene(s) not asked for now" in err, err
     assert (out / "results.jsonl").read_bytes() == rows  # both refusals left the run as it was
 
-    def cut_short(*args, **kwargs):
+    def cut_short(fn, jobs, *args, **kwargs):
+        # The workers get absolute scene folders (a Ray task runs in the cluster's own folder); here the
+        # cache was given relative to the working folder.
+        assert jobs and all(job.scene.folder.is_absolute() for job in jobs)
         raise KeyboardInterrupt
 
     with monkeypatch.context() as m:
@@ -853,3 +857,25 @@ def test_part_clouds_back_project_heat_pixel_centres(rng):
         local = (pts - gt[:3, 3]) @ gt[:3, :3]
         _, dist, _ = trimesh.proximity.closest_point(part.mesh, local)
         assert np.median(dist) < 1e-3, np.median(dist)
+
+
+def test_workers_get_absolute_weights_and_the_record_keeps_them_as_given(tmp_path, monkeypatch):
+    """--seg-weights given relative reaches the workers absolute (a Ray task resolves a relative path in the
+    cluster's folder, another file or none); run.json records it as given, so resume and merge compare it."""
+    from wbp.eval import EvalSettings, benchmark_scenes, run_eval
+
+    scenes = benchmark_scenes(tmp_path / "cache", 1, 0, width=64, height=48, progress=False)
+    monkeypatch.chdir(tmp_path)
+    seen = []
+
+    def capture(fn, jobs, *args, **kwargs):
+        seen.extend(jobs)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr("wbp.distributed.map_scenes", capture)
+    settings = EvalSettings(particles=4, iterations=1, heatmaps="learned", seg_weights="w.pt")
+    with pytest.raises(KeyboardInterrupt):
+        run_eval(["MP+RGB-D"], scenes, "cpu", settings, tmp_path / "out", progress=False)
+    (job,) = seen
+    assert job.settings.seg_weights == str(tmp_path / "w.pt")
+    assert json.loads((tmp_path / "out" / "run.json").read_text())["settings"]["seg_weights"] == "w.pt"

@@ -904,8 +904,18 @@ def run_eval(
     partial.write_text("".join(json.dumps(row) + "\n" for row in kept))
     # Until this run ends, its rows (the kept ones too) are in the partial file alone.
     complete.unlink(missing_ok=True)
+    # The workers get absolute paths (a Ray task runs in the cluster's working folder); the record keeps the
+    # weights as given.
+    weights = settings.seg_weights and str(Path(settings.seg_weights).resolve())
+    on_worker = dataclasses.replace(settings, seg_weights=weights or settings.seg_weights)
     jobs = [
-        SceneJob(scene=bs, methods=list(methods), settings=settings) for bs in scenes if bs.name not in done
+        SceneJob(
+            scene=dataclasses.replace(bs, folder=Path(bs.folder).resolve()),
+            methods=list(methods),
+            settings=on_worker,
+        )
+        for bs in scenes
+        if bs.name not in done
     ]
 
     def save(result) -> None:  # rows as scenes finish: a run cut short keeps what it measured
