@@ -225,12 +225,18 @@ def _saturate_depth(d):
     cv2.imwrite(str(d / "depth.png"), raw)
 
 
-def _scale_K(d):
-    camera = json.loads((d / "camera.json").read_text())
-    K = np.array(camera["K"])
-    K[:2] = (K[:2] + [[0, 0, 0.5], [0, 0, 0.5]]) * 4 - [[0, 0, 0.5], [0, 0, 0.5]]  # a K of 4x the size
-    camera["K"] = K.tolist()
-    (d / "camera.json").write_text(json.dumps(camera))
+def _scale_K(factor):
+    def edit(d):
+        camera = json.loads((d / "camera.json").read_text())
+        K = np.array(camera["K"])
+        K[:2] = (K[:2] + [[0, 0, 0.5], [0, 0, 0.5]]) * factor - [
+            [0, 0, 0.5],
+            [0, 0, 0.5],
+        ]  # for factor x size
+        camera["K"] = K.tolist()
+        (d / "camera.json").write_text(json.dumps(camera))
+
+    return edit
 
 
 def _millimetre_mesh(d):
@@ -280,7 +286,13 @@ HEAT = r"heat, back-projected at the observed depth, is (?P<r>[0-9.e+-]+) times 
             r"depth.png: 972 pixel\(s\) \(5.1 %\) at 65535, the uint16 maximum, read as 65.535 m",
             None,
         ),
-        (_scale_K, r"camera.json: principal point \(319.5, 239.5\) outside the 160x120 image", None),
+        (_scale_K(4), r"camera.json: principal point \(319.5, 239.5\) outside the 160x120 image", None),
+        # The sensor's full-size K on images of half its size: the principal point at the image's corner.
+        (
+            _scale_K(2),
+            r"camera.json: principal point \(159.5, 119.5\) is 50 % of the 160x120 image off",
+            None,
+        ),
         (_millimetre_mesh, rf"objects.json: (?P<name>\w+)'s {HEAT} its model", (1e-4, 1e-2)),
         (
             _saturate_heatmap,
@@ -303,6 +315,7 @@ HEAT = r"heat, back-projected at the observed depth, is (?P<r>[0-9.e+-]+) times 
         "depth x0.1",
         "depth 65535",
         "K of 640x480",
+        "K of 320x240",
         "mesh in mm",
         "heatmap all 255",
         "gt in mm",
@@ -732,6 +745,11 @@ def test_localize_from_python_checks_its_arguments_before_the_set_up(scene_dir, 
     afile = tmp_path / "afile"
     afile.write_text("")
     tiny = Config(n_particles=8, n_iterations=2, max_rays=4)
+    shape = scene.frame.depth.shape
+
+    def with_heat(heatmaps):
+        return dataclasses.replace(scene, frame=dataclasses.replace(scene.frame, heatmaps=heatmaps))
+
     for kwargs, error, message in [
         ({"models": {k: v for k, v in models.items() if k != first}}, SceneError, f"object {first!r}"),
         ({"device": "cuda:7"}, SceneError, "device 'cuda:7' is not available"),
@@ -739,6 +757,14 @@ def test_localize_from_python_checks_its_arguments_before_the_set_up(scene_dir, 
         ({"trace": tmp_path / "t.txt"}, ConfigError, "give a name ending in .rrd"),
         ({"trace": tmp_path / "t.rrd", "trace_every": 0}, ConfigError, "trace_every must be an integer >= 1"),
         ({"trace": tmp_path / "t.rrd", "trace_points": 2.5}, ConfigError, "trace_points must be an integer"),
+        # Heatmaps as one (P, H, W) array, or per object: the frame's own check says what they must be (they
+        # were an AttributeError and a ValueError of numpy).
+        (
+            {"scene": with_heat(np.zeros((2, *shape), np.float32))},
+            SceneError,
+            "Frame.heatmaps must be a dict",
+        ),
+        ({"scene": with_heat({first: np.zeros((2, *shape))})}, SceneError, "Frame.heatmaps must be a dict"),
     ]:
         args = {"scene": scene, "models": models, "config": tiny, "device": "cpu", **kwargs}
         with pytest.raises(error, match=re.escape(message)):

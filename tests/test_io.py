@@ -1027,3 +1027,18 @@ def test_write_scene_refuses_hidden_part_names(tmp_path, rng):
     scene.frame.heatmaps[obj] = {".right": scene.frame.heatmaps[obj][part]}
     with pytest.raises(SceneError, match=r"name '\.right' cannot be used as a file name"):
         write_scene(tmp_path / "s", scene)
+
+
+def test_frame_of_nested_lists_is_judged_as_arrays():
+    """rgb, depth and K given as nested lists are arrays from construction on (they passed Frame.check, which
+    reads them through np.asarray, and broke the solver's set-up on .shape); a list of integer millimetres is
+    refused as an integer array is; an ndarray stays the caller's own object, not a copy."""
+    depth = np.ones((4, 5), np.float32)
+    K = [[5.0, 0, 2], [0, 5, 1.5], [0, 0, 1]]
+    rgb = np.zeros((4, 5, 3), np.uint8)
+    frame = Frame(rgb=rgb, depth=depth.tolist(), K=K)
+    assert isinstance(frame.depth, np.ndarray) and isinstance(frame.K, np.ndarray)
+    assert (frame.height, frame.width) == (4, 5) and frame.rgb is rgb
+    frame.check()
+    with pytest.raises(SceneError, match=r"Frame.depth must be float metres, got int64"):
+        Frame(rgb=rgb, depth=[[1000] * 5] * 4, K=K).check()

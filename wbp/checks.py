@@ -218,20 +218,34 @@ DEPTH_RANGE_M = (0.05, 20.0)
 """Median depths outside this range [m] get a note: likely a wrong ``depth_scale`` (mm read as m or back)."""
 
 
+PRINCIPAL_OFFSET = 0.2
+"""A principal point farther than this fraction of the image's width (height) from its centre gets a note;
+a camera's lies within a few per cent of it."""
+
+
 def depth_notes(scene) -> list[str]:
     """Notes on the frame's depth and camera: no depth reading at all; a median reading outside
     ``DEPTH_RANGE_M`` (a tabletop RGB-D camera sees 0.2 to 5 m; depth in millimetres read with
     ``depth_scale`` 1 puts the table hundreds of metres away, and every estimate with it); readings at the
     uint16 maximum (65535, which some drivers write for no depth, and which reads as 65535 x depth_scale
-    metres); and a principal point outside the image (a K for another resolution, or a crop's)."""
+    metres); and a principal point outside the image, or off its centre by more than
+    ``PRINCIPAL_OFFSET`` of its size (a K for another resolution: the full-size sensor's K on images of half
+    its size puts it at the image's corner, and every estimate tens of centimetres off)."""
     notes = []
     f = scene.frame
     h, w = f.depth.shape
     cx, cy = float(f.K[0, 2]), float(f.K[1, 2])
+    off = max(abs(cx - (w - 1) / 2) / w, abs(cy - (h - 1) / 2) / h)
     if not (-0.5 <= cx <= w - 0.5 and -0.5 <= cy <= h - 0.5):
         notes.append(
             f"camera.json: principal point ({cx:.1f}, {cy:.1f}) outside the {w}x{h} image: is K for another "
             "resolution? (scale fx, fy, cx + 0.5 and cy + 0.5 with the image)"
+        )
+    elif off > PRINCIPAL_OFFSET:
+        notes.append(
+            f"camera.json: principal point ({cx:.1f}, {cy:.1f}) is {100 * off:.0f} % of the {w}x{h} image "
+            "off its centre: is K for another resolution? (scale fx, fy, cx + 0.5 and cy + 0.5 with the "
+            "image; an off-centre crop's K may be right)"
         )
     depth = f.depth
     valid = depth[np.isfinite(depth) & (depth > 0)]

@@ -160,8 +160,8 @@ def localize(
     """
     config = Config() if config is None else config
     device = available_device(device)
+    scene.frame.check()  # first: validate_scene and the notes read the heatmaps as the dicts it checks
     validate_scene(scene, models)
-    scene.frame.check()  # before the notes read it
     notes = scene_notes(scene, models, config)
     _warn(notes, warn)
     names = [o.name for o in scene.objects]

@@ -394,6 +394,14 @@ class Frame:
     heatmaps: dict[str, dict[str, np.ndarray]] = dataclasses.field(default_factory=dict)
     """Heatmap by object name and part name, each shape (H, W), float32 in [0, 1]."""
 
+    def __post_init__(self) -> None:
+        # Nested lists (or tuples) become arrays, which ``check`` then judges like any other; an ndarray is
+        # kept as it is (the caller's, not copied). A list passed the check and broke the solver's set-up.
+        for name in ("rgb", "depth", "K"):
+            value = getattr(self, name)
+            if isinstance(value, list | tuple):
+                setattr(self, name, np.asarray(value))
+
     @property
     def height(self) -> int:
         """Image height H in pixels."""
