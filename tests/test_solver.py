@@ -295,6 +295,7 @@ def test_snapshot_copies_the_state(device):
     solver = Solver([model], frame, dataclasses.replace(CONFIG, n_particles=40), device)
     first = solver.snapshot()
     assert first.iteration == 0 and np.all(first.log_w == 0.0) and np.all(first.ess == 40.0)
+    assert np.all(np.isnan(first.best_log_w))  # no weight yet, as Estimate.score: no 0 to outrank real ones
     for _ in range(2):
         solver.step()
     snap = solver.snapshot()

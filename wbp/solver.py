@@ -80,13 +80,15 @@ class Snapshot:
     """Current particles, camera-from-part, shape (n_parts, n, 4, 4): the n that ``snapshot(particles)``
     asked for, by default all N."""
     log_w: np.ndarray
-    """Log weight of each current particle's ancestor at the last reweight, shape (n_parts, N): all N."""
+    """Log weight of each current particle's ancestor at the last reweight, shape (n_parts, N): all N (0
+    before the first iteration: the initial draw is unweighted)."""
     best: np.ndarray
     """Current estimate (maximum-weight particle of the last reweight), shape (n_parts, 4, 4)."""
     best_log_w: np.ndarray
-    """Log weight of the estimate, shape (n_parts,)."""
+    """Log weight of the estimate, shape (n_parts,): NaN before the first iteration, as ``Estimate.score``
+    (no weight yet; a 0 would outrank every real, negative, one)."""
     ess: np.ndarray
-    """Effective sample size of the last reweight, shape (n_parts,)."""
+    """Effective sample size of the last reweight, shape (n_parts,) (N before the first iteration)."""
 
 
 def coarse_cap(rays: int, config: Config) -> int:
@@ -647,7 +649,7 @@ class Solver:
         else:
             log_w = np.zeros((self.n_parts, n), np.float32)
             ess = np.full(self.n_parts, float(n))
-            best_log_w = np.zeros(self.n_parts)
+            best_log_w = np.full(self.n_parts, np.nan)
         return Snapshot(
             iteration=self.iteration,
             poses=poses,
