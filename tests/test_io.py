@@ -3,6 +3,8 @@
 import json
 import re
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -1042,3 +1044,19 @@ def test_frame_of_nested_lists_is_judged_as_arrays():
     frame.check()
     with pytest.raises(SceneError, match=r"Frame.depth must be float metres, got int64"):
         Frame(rgb=rgb, depth=[[1000] * 5] * 4, K=K).check()
+
+
+def test_package_exports_the_entry_points_without_importing_warp():
+    """``wbp.Solver`` and the other entry points resolve from the package; ``import wbp`` alone imports
+    neither Warp nor trimesh (the CLI starts through it); submodules list what they export."""
+    code = (
+        "import sys, wbp; assert 'warp' not in sys.modules and 'trimesh' not in sys.modules; "
+        "from wbp.solver import Solver; from wbp.localize import LocalizeResult; "
+        "from wbp.model import ObjectModel; "
+        "assert (wbp.Solver, wbp.LocalizeResult, wbp.ObjectModel) == (Solver, LocalizeResult, ObjectModel); "
+        "import wbp.solver as s, wbp.localize as l, wbp.metrics as m; "
+        "assert 'np' not in s.__all__ and all(hasattr(x, n) for x in (s, l, m) for n in x.__all__); "
+        "print('ok')"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.stdout.strip() == "ok", out.stderr

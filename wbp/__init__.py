@@ -26,7 +26,28 @@ def quiet_warp() -> None:
         wp.config.quiet = True
 
 
+# The solver's entry points, imported on first use (``wbp.Solver``): ``import wbp`` (and the CLI's start-up,
+# through wbp.types) stays free of Warp and trimesh. The function ``localize`` is not among them: its name is
+# its module's, which importing binds on the package (``from wbp.localize import localize``).
+_LAZY = {
+    "Solver": "solver",
+    "Estimate": "solver",
+    "Snapshot": "solver",
+    "LocalizeResult": "localize",
+    "ObjectModel": "model",
+}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
 __all__ = [
+    *_LAZY,
     "quiet_warp",
     "Config",
     "ConfigError",

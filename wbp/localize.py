@@ -22,6 +22,18 @@ from .model import ObjectModel
 from .solver import STAGES, Estimate, Solver, available_device
 from .types import TRACE_POINTS, Config, Scene, SceneWarning, WbpError
 
+__all__ = [
+    "METHODS",
+    "PASS_THRESHOLD",
+    "LocalizeResult",
+    "default_device",
+    "error_rows",
+    "format_error_table",
+    "format_profile",
+    "localize",
+    "method_config",
+]
+
 METHODS = ("MP+RGB-D", "MP+RGB", "MP+RGB-D+Aug", "Parts-PF")
 """Solver variants by their names in the paper (DRN+ICP and MP+RGB+ICP add ICP; see ``wbp.eval``)."""
 

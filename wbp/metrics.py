@@ -13,6 +13,9 @@ def _transform(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
     return points @ pose[:3, :3].T + pose[:3, 3]
 
 
+__all__ = ["add", "add_s", "object_errors", "pass_rate", "pass_rate_curve"]
+
+
 def add(points: np.ndarray, pose_gt: np.ndarray, pose_est: np.ndarray) -> float:
     """ADD: mean distance between corresponding model points under the ground-truth and estimated poses.
 

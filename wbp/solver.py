@@ -48,6 +48,8 @@ from .resample import (
 from .types import Config, Frame, SceneError
 from .unary import launch_unary
 
+__all__ = ["STAGES", "Estimate", "Snapshot", "Solver", "available_device", "coarse_cap"]
+
 STAGES = ("augment", "unary", "messages", "resample")
 
 
