@@ -74,6 +74,10 @@ def test_localize_round_trip(scene_dir, tmp_path, capsys, monkeypatch):
     assert set(next(iter(raw.values()))) == {"parts", "joints", "score", "joint_residuals"}
     # the residuals written are those of the poses and joint values written
     models = load_scene_models(scene)
+    from wbp.localize import error_rows
+
+    for row in error_rows(scene, models, est):  # the file read back scores as the run printed it
+        assert f"{row['object']:<18} {100 * row['add']:7.2f} {100 * row['add_s']:9.2f}" in captured.out
     for name, e in est.items():
         again = models[name].joint_residuals(e["parts"], e["joints"])
         assert set(e["joint_residuals"]) == set(again) == set(models[name].joint_names)

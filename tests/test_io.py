@@ -992,6 +992,14 @@ def test_write_estimate_takes_back_what_read_estimate_gives(tmp_path):
     assert (tmp_path / "a.json").read_text() == (tmp_path / "b.json").read_text()
     with pytest.raises(TypeError, match=r"a localize result's are its .estimates"):
         write_estimate(tmp_path / "c.json", types.SimpleNamespace(estimates=est))
+    # What reads estimates takes an estimate.json's dicts as it takes Estimates (joint_notes and error_rows
+    # read attributes only: an AttributeError on a file read back).
+    from wbp.checks import JOINT_RESIDUAL_NOTE, joint_notes
+
+    far = {"pliers": Estimate(parts={"a": T}, joints={}, score=0.0, joint_residuals={"j": (0.05, 0.0)})}
+    assert JOINT_RESIDUAL_NOTE < 0.05
+    write_estimate(tmp_path / "far.json", far)
+    assert joint_notes(read_estimate(tmp_path / "far.json")) == joint_notes(far) != []
 
 
 def test_fixed_branches_through_a_link_without_geometry_keep_their_names(tmp_path):

@@ -199,13 +199,15 @@ rotation by any roll and looks the same)."""
 
 def joint_notes(estimates) -> list[str]:
     """One line per object whose part estimates break a joint by more than ``JOINT_RESIDUAL_NOTE``: at least
-    one of its parts is then likely wrong (the estimate of each part is its own particles' best)."""
+    one of its parts is then likely wrong (the estimate of each part is its own particles' best).
+    ``estimates``: ``wbp.solver.Estimate`` by object name, or ``wbp.io.read_estimate``'s dicts."""
     lines = []
     for name, e in estimates.items():
-        if not e.joint_residuals:
+        residuals = e["joint_residuals"] if isinstance(e, dict) else e.joint_residuals
+        if not residuals:
             continue
-        j = max(e.joint_residuals, key=lambda k: e.joint_residuals[k][0])
-        dt = e.joint_residuals[j][0]
+        j = max(residuals, key=lambda k: residuals[k][0])
+        dt = residuals[j][0]
         if dt > JOINT_RESIDUAL_NOTE:
             lines.append(
                 f"estimate of {name}: its parts lie {100 * dt:.1f} cm from where joint {j} puts them: at "

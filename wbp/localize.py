@@ -245,12 +245,15 @@ def localize(
 def error_rows(
     scene: Scene, models: dict[str, ObjectModel], estimates: dict[str, Estimate]
 ) -> list[dict[str, float | str | bool]]:
-    """One row per object with ground truth: ADD and ADD-S [m] over all of its parts, and pass at 4 cm."""
+    """One row per object with ground truth: ADD and ADD-S [m] over all of its parts, and pass at 4 cm.
+    ``estimates``: ``Estimate`` by object name, or ``wbp.io.read_estimate``'s dicts (an estimate.json)."""
     rows = []
     for obj in scene.objects:
         if scene.gt is None or obj.name not in scene.gt:
             continue
-        err = metrics.object_errors(models[obj.name], scene.gt[obj.name], estimates[obj.name].parts)
+        e = estimates[obj.name]
+        parts = e["parts"] if isinstance(e, dict) else e.parts
+        err = metrics.object_errors(models[obj.name], scene.gt[obj.name], parts)
         rows.append(
             {
                 "object": obj.name,
