@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -23,6 +22,7 @@ from wbp.io import (
     scene_file_hashes,
     validate_scene,
     write_estimate,
+    write_text_atomic,
 )
 from wbp.localize import (
     available_device,
@@ -285,9 +285,7 @@ def localize_job(job: LocalizeJob, device: str) -> dict:
 
 def write_run_record(out: Path, record: dict) -> None:
     """Write ``RUN_RECORD`` into ``out`` (atomically: a resume never reads half of one)."""
-    tmp = out / f".{RUN_RECORD}.{os.getpid()}.tmp"
-    tmp.write_text(json.dumps(record, indent=1, default=_json_scalar))
-    os.replace(tmp, out / RUN_RECORD)
+    write_text_atomic(out / RUN_RECORD, json.dumps(record, indent=1, default=_json_scalar))
 
 
 def _json_scalar(value):

@@ -38,7 +38,7 @@ from tqdm import tqdm
 from . import benchutil
 from .geometry import back_project, quat_to_matrix
 from .icp import icp
-from .io import load_scene_models, read_scene, scene_file_hashes, write_scene
+from .io import load_scene_models, read_scene, scene_file_hashes, write_scene, write_text_atomic
 from .localize import METHODS, PASS_THRESHOLD, localize, method_config
 from .metrics import add, add_s, object_errors, pass_rate, pass_rate_curve
 from .model import ObjectModel
@@ -238,9 +238,7 @@ def _read_manifest(file: Path) -> dict:
 
 def _write_manifest(file: Path, manifest: dict) -> None:
     """Write a cache's manifest atomically: runs sharing the cache read it while others write."""
-    tmp = file.with_name(f"{file.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(manifest, indent=1))
-    os.replace(tmp, file)
+    write_text_atomic(file, json.dumps(manifest, indent=1))
 
 
 def _scene_damage(folder: Path, entry: dict, seed: int, made_with: dict) -> str | None:

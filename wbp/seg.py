@@ -47,7 +47,7 @@ from torch import nn
 from tqdm import tqdm
 
 from .assets import TOOLS
-from .io import output_file
+from .io import output_file, write_text_atomic
 from .model import ObjectModel
 from .types import ConfigError, WbpError
 
@@ -909,13 +909,7 @@ def save_weights(model: DRNSeg, path: str | Path, record: dict) -> None:
         tmp.unlink(missing_ok=True)
         raise OSError(errno.EIO, f"cannot write the weights ({str(e).splitlines()[0]})", str(path)) from e
     os.replace(tmp, path)
-    record_tmp = path.with_name(f"{path.stem}.json.{os.getpid()}.tmp")
-    try:
-        record_tmp.write_text(json.dumps(record, indent=1))
-    except OSError:
-        record_tmp.unlink(missing_ok=True)
-        raise
-    os.replace(record_tmp, record_file)
+    write_text_atomic(record_file, json.dumps(record, indent=1))
 
 
 # ---------------------------------------------------------------------------------------------------------

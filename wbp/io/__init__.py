@@ -9,7 +9,7 @@ and a ``Scene``. A round trip is loss-free up to the storage quantisation, which
 ``quantize_heatmap`` reproduce in memory.
 """
 
-from .results import check_trace_options, output_file, read_estimate, write_estimate
+from .results import check_trace_options, output_file, read_estimate, write_estimate, write_text_atomic
 from .scene import (
     load_scene_models,
     quantize_depth,
@@ -34,4 +34,5 @@ __all__ = [
     "validate_scene",
     "write_estimate",
     "write_scene",
+    "write_text_atomic",
 ]

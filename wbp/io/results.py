@@ -55,6 +55,19 @@ def check_trace_options(every, max_points) -> None:
             raise ConfigError(f"{name} must be an integer >= 1, got {value!r}")
 
 
+def write_text_atomic(path: str | os.PathLike, text: str) -> None:
+    """Write ``text`` to ``path`` whole or not at all: into a hidden sibling of this process, then renamed
+    over it, so that a reader (another run, a resume) never sees half a file, and a failed write leaves the
+    old file and no temporary one."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
 def write_estimate(path: str | os.PathLike, estimates: dict) -> None:
     """Write ``{"<object>": {"parts": {"<part>": 4x4}, "joints": {"<joint>": value}, "score": float,
     "joint_residuals": {"<joint>": [metres, radians]}}}``.
@@ -82,13 +95,7 @@ def write_estimate(path: str | os.PathLike, estimates: dict) -> None:
                 j: _json_numbers(np.asarray(r, np.float64)) for j, r in get("joint_residuals", {}).items()
             },
         }
-    path = output_file(path, "the estimate")
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(data, indent=1, allow_nan=False))
-    try:
-        tmp.replace(path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    write_text_atomic(output_file(path, "the estimate"), json.dumps(data, indent=1, allow_nan=False))
 
 
 def _json_numbers(a: np.ndarray):
