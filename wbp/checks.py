@@ -11,6 +11,7 @@ import math
 
 import numpy as np
 
+from .io.results import estimate_field
 from .types import Config, JointType
 
 
@@ -203,7 +204,7 @@ def joint_notes(estimates) -> list[str]:
     ``estimates``: ``wbp.solver.Estimate`` by object name, or ``wbp.io.read_estimate``'s dicts."""
     lines = []
     for name, e in estimates.items():
-        residuals = e["joint_residuals"] if isinstance(e, dict) else e.joint_residuals
+        residuals = estimate_field(e, "joint_residuals")
         if not residuals:
             continue
         j = max(residuals, key=lambda k: residuals[k][0])

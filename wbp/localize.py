@@ -17,7 +17,7 @@ import warp as wp
 
 from . import metrics
 from .checks import joint_notes, scene_notes
-from .io import check_trace_options, output_file, validate_scene
+from .io import check_trace_options, estimate_field, output_file, validate_scene
 from .model import ObjectModel
 from .solver import STAGES, Estimate, Solver, available_device
 from .types import TRACE_POINTS, Config, Scene, SceneWarning, WbpError
@@ -251,8 +251,7 @@ def error_rows(
     for obj in scene.objects:
         if scene.gt is None or obj.name not in scene.gt:
             continue
-        e = estimates[obj.name]
-        parts = e["parts"] if isinstance(e, dict) else e.parts
+        parts = estimate_field(estimates[obj.name], "parts")
         err = metrics.object_errors(models[obj.name], scene.gt[obj.name], parts)
         rows.append(
             {

@@ -9,7 +9,14 @@ and a ``Scene``. A round trip is loss-free up to the storage quantisation, which
 ``quantize_heatmap`` reproduce in memory.
 """
 
-from .results import check_trace_options, output_file, read_estimate, write_estimate, write_text_atomic
+from .results import (
+    check_trace_options,
+    estimate_field,
+    output_file,
+    read_estimate,
+    write_estimate,
+    write_text_atomic,
+)
 from .scene import (
     load_scene_models,
     quantize_depth,
@@ -23,6 +30,7 @@ from .urdf import load_object
 
 __all__ = [
     "check_trace_options",
+    "estimate_field",
     "load_object",
     "load_scene_models",
     "output_file",

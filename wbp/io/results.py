@@ -3,6 +3,7 @@ checked before the work whose result they hold."""
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 from pathlib import Path
@@ -68,6 +69,14 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> None:
         tmp.unlink(missing_ok=True)
 
 
+def estimate_field(estimate, name: str, default=None):
+    """A field of an estimate, whichever form it has: a ``wbp.solver.Estimate`` or the dict of
+    ``read_estimate`` (an estimate.json read back)."""
+    if isinstance(estimate, dict):
+        return estimate.get(name, default)
+    return getattr(estimate, name, default)
+
+
 def write_estimate(path: str | os.PathLike, estimates: dict) -> None:
     """Write ``{"<object>": {"parts": {"<part>": 4x4}, "joints": {"<joint>": value}, "score": float,
     "joint_residuals": {"<joint>": [metres, radians]}}}``.
@@ -83,8 +92,7 @@ def write_estimate(path: str | os.PathLike, estimates: dict) -> None:
         )
     data = {}
     for name, e in estimates.items():
-        # an Estimate, or the dict read_estimate gives back
-        get = e.get if isinstance(e, dict) else lambda k, default=None, e=e: getattr(e, k, default)
+        get = functools.partial(estimate_field, e)
         data[name] = {
             "parts": {
                 part: _json_numbers(np.asarray(T, dtype=np.float64)) for part, T in get("parts").items()
