@@ -904,8 +904,9 @@ def run_eval(
     complete.unlink(missing_ok=True)
     # The workers get absolute paths (a Ray task runs in the cluster's working folder); the record keeps the
     # weights as given.
-    weights = settings.seg_weights and str(Path(settings.seg_weights).resolve())
-    on_worker = dataclasses.replace(settings, seg_weights=weights or settings.seg_weights)
+    on_worker = settings
+    if settings.seg_weights:
+        on_worker = dataclasses.replace(settings, seg_weights=str(Path(settings.seg_weights).resolve()))
     jobs = [
         SceneJob(
             scene=dataclasses.replace(bs, folder=Path(bs.folder).resolve()),
