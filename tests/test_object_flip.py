@@ -1015,8 +1015,8 @@ def test_profile_text_amortises_the_flips():
     # What it was timed on: extra iterations after the solve, not the solve's own (converged particles).
     head = format_profile(prof, 4, 300, 3, iterations=20, seconds=4.25).splitlines()[0]
     assert head == (
-        "per-iteration profile (4 parts x 300 particles, over 20 extra iterations after the solve (4.25 s, "
-        "each stage synchronised)), median ms:"
+        "per-iteration profile (4 parts x 300 particles), median ms of 20 extra iterations after the solve, "
+        "4.25 s, each stage synchronised:"
     )
 
 

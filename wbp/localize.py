@@ -293,11 +293,11 @@ def format_profile(
     iterations after the solve it was timed on, and their ``seconds``."""
     total = profile.get("total", sum(v for k, v in profile.items() if k in STAGES))
     over = (
-        f", over {iterations} extra iterations after the solve ({seconds:.2f} s, each stage synchronised)"
+        f" of {iterations} extra iterations after the solve, {seconds:.2f} s, each stage synchronised"
         if iterations
         else ""
     )
-    lines = [f"per-iteration profile ({n_parts} parts x {n_particles} particles{over}), median ms:"]
+    lines = [f"per-iteration profile ({n_parts} parts x {n_particles} particles), median ms{over}:"]
     for k, v in profile.items():
         if k in ("total", "object_flip"):
             continue
