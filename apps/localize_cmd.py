@@ -507,6 +507,8 @@ def run_localize_batch(args: argparse.Namespace) -> int:
         nonlocal finished, kept
         finished += 1
         head = f"[{finished}/{len(jobs)}] {Path(r.item.scene).name}"
+        if r.rerun:
+            head += " (run again alone: a worker process died beside it)"
         if not r.ok:
             lines = [f"{head}: FAILED on {r.device}: {r.one_line()}"]
         else:

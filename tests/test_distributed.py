@@ -121,6 +121,13 @@ def test_dead_worker_fails_its_item_alone():
     assert [r.ok for r in results] == [True, True, False, True, True, True]
     assert results[2].error_type == "WorkerDied" and "died while running it" in results[2].error
     assert [r.value for r in results if r.ok] == [0, 10, 30, 40, 50]
+    # Those that ran again alone say so (they were reported as any other), and the summary counts them.
+    again = [r.index for r in results if r.rerun]
+    assert 2 in again and all(results[i].ok for i in again if i != 2)
+    assert not any(r.rerun for r in results if r.index not in again)
+    from wbp.distributed import summarize
+
+    assert f"1 failed ({len(again)} run again alone after a worker process died)" in summarize(results, 1.0)
 
 
 def test_worker_that_fails_to_start_hands_its_items_on(caplog):

@@ -72,6 +72,8 @@ class Result:
     """Formatted traceback on failure, else None."""
     seconds: float = 0.0
     """Wall time of ``fn`` [s]."""
+    rerun: bool = False
+    """Whether the item ran again, alone, after a worker process died while it (or its neighbour) ran."""
 
     @property
     def ok(self) -> bool:
@@ -307,13 +309,19 @@ def _process_pool(fn, items, devices, progress, on_result) -> list[Result]:
                 "a worker process died (%s); rerunning %d started item(s) alone", broken, len(suspects)
             )
             for i in suspects:
-                _, again, _ = _pool_round(fn, items, [i], devices[:1], finish)
+                alone = lambda j, r: finish(j, dataclasses.replace(r, rerun=True))  # noqa: E731
+                _, again, _ = _pool_round(fn, items, [i], devices[:1], alone)
                 if again and out[i] is None:
                     error = f"its worker process died while running it ({again})"
                     finish(
                         i,
                         Result(
-                            index=i, item=items[i], device=devices[0], error_type="WorkerDied", error=error
+                            index=i,
+                            item=items[i],
+                            device=devices[0],
+                            error_type="WorkerDied",
+                            error=error,
+                            rerun=True,
                         ),
                     )
             if not suspects:  # the workers died before they ran anything: no new pool would do better
@@ -482,6 +490,8 @@ def summarize(results: Sequence[Result], seconds: float, name: Callable[[Any], s
     ok = sum(r.ok for r in results)
     failed = [r for r in results if not r.ok]
     rate = len(results) / seconds if seconds > 0 else float("inf")
-    lines = [f"{ok} ok, {len(failed)} failed, {seconds:.1f} s, {rate:.2f} scenes/s"]
+    rerun = sum(r.rerun for r in results)
+    again = f" ({rerun} run again alone after a worker process died)" if rerun else ""
+    lines = [f"{ok} ok, {len(failed)} failed{again}, {seconds:.1f} s, {rate:.2f} scenes/s"]
     lines += [f"  failed: {name(r.item)}: {r.one_line()}" for r in failed]
     return "\n".join(lines)
