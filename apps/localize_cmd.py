@@ -508,7 +508,7 @@ def run_localize_batch(args: argparse.Namespace) -> int:
         finished += 1
         head = f"[{finished}/{len(jobs)}] {Path(r.item.scene).name}"
         if r.rerun:
-            head += " (run again alone: a worker process died beside it)"
+            head += " (run again alone after a worker process died)"
         if not r.ok:
             lines = [f"{head}: FAILED on {r.device}: {r.one_line()}"]
         else:
