@@ -483,16 +483,19 @@ def test_heat_scale_uses_the_geometric_mean_focal_length():
 
 def test_principal_point_in_the_last_half_pixel_is_inside_the_image():
     """Catches: bounds [0, W - 1]. In OpenCV's convention the image spans [-0.5, W - 0.5]: a principal
-    point at (-0.3, H - 0.7) gets no note, one at (-0.6, 10) or (10, H - 0.4) does."""
+    point at (-0.3, H - 0.7) gets no note of lying outside (only the one of lying far off the centre), one at
+    (-0.6, 10) or (10, H - 0.4) does; the image's centre gets none."""
     from wbp.checks import depth_notes
 
-    def notes(cx, cy):
+    def notes(cx, cy, kind="outside"):
         K = np.array([[100.0, 0, cx], [0, 100.0, cy], [0, 0, 1]])
         frame = SimpleNamespace(depth=np.full((40, 60), 0.8, np.float32), K=K)
-        return [n for n in depth_notes(SimpleNamespace(frame=frame, depth_scale=0.001)) if "principal" in n]
+        found = depth_notes(SimpleNamespace(frame=frame, depth_scale=0.001))
+        return [n for n in found if "principal" in n and kind in n]
 
-    assert notes(-0.3, 40 - 0.7) == []
+    assert notes(-0.3, 40 - 0.7) == [] and len(notes(-0.3, 40 - 0.7, "off its centre")) == 1
     assert len(notes(-0.6, 10)) == 1 and len(notes(10, 40 - 0.4)) == 1
+    assert notes(29.5, 19.5, "principal") == []
 
 
 def test_object_scale_notes_are_relative_to_the_scene_median(monkeypatch):
