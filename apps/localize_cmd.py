@@ -296,13 +296,14 @@ def _json_scalar(value):
 
 
 def _kept_result(job: LocalizeJob, out: Path, record: dict) -> dict | None:
-    """The report of the scene's earlier run when its ``RUN_RECORD`` matches ``record`` (the settings) and
-    the scene's files are those it read, and its outputs are there; else None (the scene runs again)."""
+    """The report of the scene's earlier run when its ``RUN_RECORD`` matches ``record`` (the settings; a trace
+    does not change the solve, so a traced run stands for an untraced one) and the scene's files are those it
+    read, and its outputs are there (a trace too, when this job writes one); else None (it runs again)."""
     try:
         earlier = json.loads((out / RUN_RECORD).read_text())
     except (OSError, ValueError):
         return None
-    if not isinstance(earlier, dict) or any(earlier.get(k) != v for k, v in record.items()):
+    if not isinstance(earlier, dict) or any(earlier.get(k) != v for k, v in record.items() if k != "trace"):
         return None
     needed = ["estimate.json"] + (["trace.rrd"] if job.trace else [])
     if not all((out / f).is_file() for f in needed) or not isinstance(earlier.get("result"), dict):

@@ -382,6 +382,11 @@ def test_batch_resume_keeps_what_matches(scenes, single, tmp_path, capsys):
     assert "kept" not in capsys.readouterr().out
     assert main([*args, "--resume", "--seed", "1"]) == 0
     assert "(3 kept from the run resumed)" in capsys.readouterr().out
+    # A trace asked for now that the earlier run did not write: solved again; kept after, with or without.
+    assert main([*args, "--resume", "--seed", "1", "--trace"]) == 0
+    assert "kept" not in capsys.readouterr().out and (out / "scene_0000" / "trace.rrd").is_file()
+    assert main([*args, "--resume", "--seed", "1"]) == 0
+    assert "(3 kept from the run resumed)" in capsys.readouterr().out
 
 
 def test_batch_checks_and_notes(scenes, tmp_path, capsys, monkeypatch):
