@@ -148,7 +148,7 @@ def test_estimate_of_the_second_object_reads_its_own_joints_and_scores():
     """Catches: object k's joints read from the first object's slots and the score leaves out the
     object's last part. Two pliers in one solver with estimates at forward kinematics of 0.1 and 0.4 rad:
     each reports its own joint value (zero residual), and its score is the sum of its parts' best log
-    weights (-1 - 2 and -3 - 4)."""
+    weights (-1 - 2 and -3 - 4) less their messages' norms (``Solver.message_norms``)."""
     from wbp.solver import Solver
 
     model, frame, _, _ = _frame()
@@ -161,7 +161,9 @@ def test_estimate_of_the_second_object_reads_its_own_joints_and_scores():
     assert est["b"].joints[jn] == pytest.approx(0.4, abs=1e-4)
     for e in est.values():
         assert e.joint_residuals[jn][0] < 1e-5 and e.joint_residuals[jn][1] < 1e-3
-    assert est["a"].score == pytest.approx(-3.0) and est["b"].score == pytest.approx(-7.0)
+    norms = solver.message_norms()
+    assert est["a"].score == pytest.approx(-3.0 - norms[0] - norms[1])
+    assert est["b"].score == pytest.approx(-7.0 - norms[2] - norms[3])
 
 
 def test_initial_draw_is_capped_at_init_max(monkeypatch):

@@ -365,3 +365,35 @@ def test_an_unavailable_device_is_one_scene_error():
     model, frame, _, _ = make_frame("longnose_pliers", seed=1, device="cpu")
     with pytest.raises(SceneError, match="device 'cuda:9' is not available"):
         Solver([model], frame, CONFIG, "cuda:9")
+
+
+@pytest.mark.parametrize("message_particles", [1000, 16])
+def test_score_takes_each_message_as_a_log_mean_over_its_senders(device, message_particles):
+    """Estimate.score: the best log weights less, per part, log sum_k phi_t over each incoming message's
+    senders (float64 reference) or log M for M senders drawn by weight. A message so normalised is the log
+    of a weighted mean of psi <= 1, so it is <= 0 at every receiver particle (the raw log sum was up to
+    log N above it: the score grew by log 2 a message per doubling of N); without messages, nothing."""
+    from scipy.special import logsumexp
+
+    model, frame, _, _ = make_frame("longnose_pliers", seed=2, device=device)
+    cfg = dataclasses.replace(CONFIG, n_particles=64, message_particles=message_particles)
+    solver = Solver([model], frame, cfg, device)
+    solver.run(3)
+    log_phi = solver.log_unary.numpy().astype(np.float64)
+    parent, child = solver.joints.joint_parent.numpy(), solver.joints.joint_child.numpy()
+    m = log_phi.shape[1] if message_particles >= 64 else message_particles
+    per_sender = logsumexp(log_phi, axis=1) if message_particles >= 64 else np.full(len(log_phi), np.log(m))
+    expected = np.zeros(solver.n_parts)
+    for j in range(len(parent)):
+        expected[child[j]] += per_sender[parent[j]]
+        expected[parent[j]] += per_sender[child[j]]
+    np.testing.assert_allclose(solver.message_norms(), expected, rtol=1e-9, atol=1e-9)
+    log_msg = solver.log_msg.numpy().astype(np.float64)
+    for j in range(len(parent)):  # message 2 j runs parent -> child, 2 j + 1 child -> parent
+        assert log_msg[2 * j].max() - per_sender[parent[j]] <= 1e-4
+        assert log_msg[2 * j + 1].max() - per_sender[child[j]] <= 1e-4
+    (est,) = solver.estimate().values()
+    assert est.score == pytest.approx(float(np.sum(solver.res.best_logw.numpy() - expected)), abs=1e-4)
+    alone = Solver([model], frame, dataclasses.replace(cfg, use_messages=False), device)
+    alone.run(1)
+    assert np.all(alone.message_norms() == 0.0)

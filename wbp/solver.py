@@ -63,9 +63,12 @@ class Estimate:
     joints: dict[str, float]
     """Joint value [rad or m] by joint name, implied by the part estimates (projected into the limits)."""
     score: float
-    """Sum over the object's parts of the best particle's log weight, as of the last reweight (NaN before any
-    iteration): where an object flip follows the last iteration (``n_iterations`` a multiple of
-    ``object_flip_every``) and moves the object, it is the score of the poses before the flip."""
+    """Sum over the object's parts of the best particle's log weight as of the last reweight, each message
+    into it taken as a log mean over its senders rather than a log sum (``Solver.message_norms``), so that
+    runs of other particle or message-particle counts compare (the log sum grew by log 2 a message for every
+    doubling of N); higher is better, NaN before any iteration. Where an object flip follows the last
+    iteration (``n_iterations`` a multiple of ``object_flip_every``) and moves the object, it is the score of
+    the poses before the flip."""
     joint_residuals: dict[str, tuple[float, float]] = dataclasses.field(default_factory=dict)
     """Per joint, how far the part estimates are from obeying it at ``joints``' value: translation [m] and
     rotation [rad] of the child's estimate from where the parent's puts it (``ObjectModel.joint_residuals``;
@@ -606,7 +609,9 @@ class Solver:
         best = self.best_poses()
         # Before any iteration there is no weight: NaN, not a 0 that outranks every real (negative) score.
         best_logw = (
-            self.res.best_logw.numpy() if self.iteration else np.full(self.n_parts, np.nan, np.float32)
+            self.res.best_logw.numpy() - self.message_norms()
+            if self.iteration
+            else np.full(self.n_parts, np.nan)
         )
         q = np.zeros(0)
         if self.joints.n_joints:
@@ -629,6 +634,30 @@ class Solver:
             score = float(np.sum(best_logw[p0 : p0 + len(model.parts)]))
             residuals = model.joint_residuals(parts, joints)
             out[name] = Estimate(parts=parts, joints=joints, score=score, joint_residuals=residuals)
+        return out
+
+    def message_norms(self) -> np.ndarray:
+        """Per part, what the messages into it owe to the number and weights of their senders, as of the last
+        reweight (host copy; synchronises), shape (n_parts,) float64: the sum over its incoming messages of
+        log sum_k phi_t(X_t^k) over the sender part's particles (all of them weighted by their unary), or of
+        log M where M senders were drawn by weight (``message_particles``). A message less this is the log
+        mean of psi under the sender's weights, which does not grow with the particle count. 0 for a part
+        whose senders are all empty (its message is 0 then) and without messages."""
+        out = np.zeros(self.n_parts)
+        if not (self.config.use_messages and self.joints.n_msgs):
+            return out
+        log_phi = self.log_unary.numpy().astype(np.float64)
+        valid = log_phi > -1.0e30  # LOG_ZERO: empty senders (and NaN) add nothing to a message
+        if self.sender_idx is not None:
+            per_sender = np.full(self.n_parts, np.log(self.sender_idx.shape[1]))
+        else:
+            top = np.max(np.where(valid, log_phi, -np.inf), axis=1, keepdims=True)
+            top = np.where(np.isfinite(top), top, 0.0)
+            per_sender = np.log(np.sum(np.where(valid, np.exp(log_phi - top), 0.0), axis=1)) + top[:, 0]
+        per_sender = np.where(valid.any(axis=1), per_sender, 0.0)
+        parent, child = self.joints.joint_parent.numpy(), self.joints.joint_child.numpy()
+        np.add.at(out, child, per_sender[parent])  # parent -> child
+        np.add.at(out, parent, per_sender[child])  # child -> parent
         return out
 
     def snapshot(self, particles: np.ndarray | None = None) -> Snapshot:
