@@ -941,12 +941,19 @@ def test_localize_says_when_kernels_compiled_during_the_run(scene_dir, tmp_path,
 
     import wbp.localize
 
-    cache = tmp_path / "kernels"
-    (cache / "1.20.1" / "wp_wbp.kernels.unary_0123abc").mkdir(parents=True)
-    (cache / "wp_old_layout_fff").mkdir()
-    (cache / "1.20.1" / "not_a_module").mkdir()
-    monkeypatch.setattr(wp.config, "kernel_cache_dir", str(cache))
-    assert wbp.localize._cached_modules() == {"wp_wbp.kernels.unary_0123abc", "wp_old_layout_fff"}
+    # One kernel of its own compiled into a fresh cache is one module (not its .cpp, .o and .meta files).
+    monkeypatch.setattr(wp.config, "kernel_cache_dir", str(tmp_path / "kernels"))
+    (tmp_path / "kernels").mkdir()
+    before = wbp.localize._cached_modules()
+
+    @wp.kernel(module="unique")
+    def fill(a: wp.array(dtype=float), value: float):
+        a[wp.tid()] = value
+
+    a = wp.zeros(4, dtype=float, device="cpu")
+    wp.launch(fill, dim=4, inputs=[a, 1.0], device="cpu")
+    new = wbp.localize._cached_modules() - before
+    assert len(new) == 1 and next(iter(new)).startswith("wp_"), new
     monkeypatch.undo()
 
     args = ["localize", str(scene_dir), "--out", str(tmp_path / "o"), "--device", "cpu", "--particles", "20"]

@@ -116,11 +116,12 @@ class LocalizeResult:
 
 
 def _cached_modules() -> set[str]:
-    """The compiled modules in Warp's kernel cache (``<cache>/<version>/wp_<module>_<hash>``)."""
+    """The compiled modules in Warp's kernel cache: its ``wp_<module>_<hash>`` folders (the files inside
+    them, the .cpp, .o and .meta of one module, are not modules)."""
     root = wp.config.kernel_cache_dir
     if not root or not Path(root).is_dir():
         return set()
-    return {p.name for p in Path(root).glob("*/wp_*")} | {p.name for p in Path(root).glob("wp_*")}
+    return {p.name for p in Path(root).glob("wp_*") if p.is_dir()}
 
 
 def _warn(notes: list[str], warn: bool) -> None:
