@@ -890,6 +890,7 @@ def run_eval(
         "excluded": {bs.name: len(bs.excluded) for bs in scenes},
         "solver_defaults": solver_defaults(),
         "solver_configs": solver_configs(settings),
+        "generator": _generator(),
     }
     partial, complete = out / "results.partial.jsonl", out / "results.jsonl"
     if resume:
@@ -991,6 +992,14 @@ def check_new_out(out_dir: str | os.PathLike, remedy: str) -> None:
             )
 
 
+def _generator() -> str:
+    """The scene generator's digest (``wbp.synth.generator_digest``), which a run records: rows of scenes
+    made by other generator code are other scenes, and a resume must not mix them."""
+    from .synth import generator_digest
+
+    return generator_digest()
+
+
 def _check_resumable(out: Path, run: dict, legacy_device: str = "") -> bool:
     """Raise ConfigError unless the run in ``out`` may be resumed as ``run`` (its ``RUN_FILE`` contents; the
     scene count aside): the same methods, the settings and solvers they use (``_run_diff``), and the same
@@ -1002,6 +1011,7 @@ def _check_resumable(out: Path, run: dict, legacy_device: str = "") -> bool:
             raise ConfigError(
                 f"cannot resume the run in {out}: it has rows but no {RUN_FILE} saying how they were made"
             )
+        check_new_out(out, "")  # no run to resume: a fresh one, which must not write over a user's tables
         return False
     try:
         prev = json.loads((out / RUN_FILE).read_text())
@@ -1015,6 +1025,14 @@ def _check_resumable(out: Path, run: dict, legacy_device: str = "") -> bool:
             f"cannot resume the run in {out}: its {RUN_FILE} predates the solver configurations on record, "
             "so its rows may have been made with other ones (wbp eval --merge can still put its tables "
             "beside a new run's)"
+        )
+    if prev.get("generator") != run["generator"]:
+        said = (
+            "predates the record of its scene generator" if "generator" not in prev else "names another one"
+        )
+        raise ConfigError(
+            f"cannot resume the run in {out}: its {RUN_FILE} {said} (wbp.synth.generator_digest): its rows "
+            "may be of other scenes than the ones generated now; start afresh in another --out"
         )
     diff = _run_diff(prev, run)
     if prev["methods"] != run["methods"]:
@@ -1060,6 +1078,7 @@ def check_resume(
         "settings": {**dataclasses.asdict(settings), "image": image},
         "methods": list(methods),
         "solver_configs": solver_configs(settings),
+        "generator": _generator(),
     }
     _check_resumable(Path(out_dir), run, _run_devices(device, devices, ray_address, legacy=True)[0])
 

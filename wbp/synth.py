@@ -519,7 +519,6 @@ GENERATOR_MODULES = (
     "wbp.kernels.render",
     "wbp.io.scene",
     "wbp.io.urdf",
-    "wbp.types",
 )
 """The modules whose code makes a synthetic scene (with the tool assets: ``generator_digest``)."""
 
