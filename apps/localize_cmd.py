@@ -249,7 +249,7 @@ def localize_job(job: LocalizeJob, device: str) -> dict:
         if kept is not None:
             return kept
     clear_outputs(out)
-    record["scene_files"] = scene_file_hashes(job.scene)  # before the solve: the files it read
+    record["scene_files"] = _scene_hashes(job.scene)  # before the solve: the files it read
     scene = read_scene(job.scene)
     models = load_scene_models(scene)
     validate_scene(scene, models, job.scene)
@@ -258,6 +258,7 @@ def localize_job(job: LocalizeJob, device: str) -> dict:
     scene = fill_heatmaps(scene, models, job.scene, job.heatmaps, job.seg_weights, device, quiet=True)
     if learned:
         notes.append(f"heatmaps of {', '.join(learned)} from the segmentation network")
+        record["weights_sha256"] = _weights_hash(job.seg_weights)  # a retrained file keeps its name
     notes += filled_notes(scene, models, config, job.scene, learned, job.seg_weights)
     out.mkdir(parents=True, exist_ok=True)
     trace = out / "trace.rrd" if job.trace else None
@@ -309,11 +310,28 @@ def _kept_result(job: LocalizeJob, out: Path, record: dict) -> dict | None:
     if not all((out / f).is_file() for f in needed) or not isinstance(earlier.get("result"), dict):
         return None
     try:
-        if earlier.get("scene_files") != scene_file_hashes(job.scene):
+        if earlier.get("scene_files") != _scene_hashes(job.scene):
             return None
+        if "weights_sha256" in earlier and earlier["weights_sha256"] != _weights_hash(job.seg_weights):
+            return None  # the network that filled its heatmaps has been retrained since
     except OSError:
         return None
     return {**earlier["result"], "kept": True}
+
+
+def _scene_hashes(folder: str) -> dict[str, str]:
+    """``scene_file_hashes`` less this command's own outputs (an --out that is the scene folder itself)."""
+    mine = {*OUTPUTS, FAILURES_FILE}
+    return {k: v for k, v in scene_file_hashes(folder).items() if k not in mine}
+
+
+def _weights_hash(weights: str | None) -> str:
+    """SHA-256 of the segmentation weights a job uses (the shipped ones when None)."""
+    import hashlib
+
+    from wbp.seg import WEIGHTS_PATH
+
+    return hashlib.sha256(Path(weights or WEIGHTS_PATH).read_bytes()).hexdigest()
 
 
 def _needs_network(scene, heatmaps: str) -> list[str]:
@@ -502,11 +520,12 @@ def run_localize_batch(args: argparse.Namespace) -> int:
         for s in _batch_scenes(folder)
     ]
     start = time.perf_counter()
-    finished, kept = 0, 0
+    finished, kept, solved = 0, 0, 0
 
     def report(r) -> None:  # each scene's line as it finishes (a long batch under a job scheduler shows it)
-        nonlocal finished, kept
+        nonlocal finished, kept, solved
         finished += 1
+        solved += r.ok
         head = f"[{finished}/{len(jobs)}] {Path(r.item.scene).name}"
         if r.rerun:
             head += " (run again alone after a worker process died)"
@@ -536,7 +555,7 @@ def run_localize_batch(args: argparse.Namespace) -> int:
         )
     except KeyboardInterrupt:
         print(
-            f"wbp localize: {finished} of {len(jobs)} scenes finished in {out} before the stop; the same "
+            f"wbp localize: {solved} of {len(jobs)} scenes solved in {out} before the stop; the same "
             "command with --resume keeps them and runs the others",
             file=sys.stderr,
         )

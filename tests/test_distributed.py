@@ -450,3 +450,29 @@ def test_bad_cpu_threads_and_no_ray_cluster_are_one_line_errors(scenes, tmp_path
     assert main(["localize", str(scenes), "--out", str(tmp_path / "o"), "--ray", "auto", *ARGS]) == 2
     err = capsys.readouterr().err.strip()
     assert "--ray auto: cannot connect to a Ray cluster (Could not find any running Ray instance)" in err
+
+
+def test_batch_resume_into_the_scenes_and_after_a_retrained_network(scenes, tmp_path, capsys, monkeypatch):
+    """--out the batch folder itself (each estimate beside its scene) resumes (the scene's hash left out what
+    this command wrote there, which made every scene look changed); a scene whose heatmaps the network
+    filled runs again once the weights file holds another network (a retrain keeps the file's name)."""
+    import wbp.apps.localize_cmd as cmd
+
+    batch = tmp_path / "batch"
+    shutil.copytree(scenes, batch)
+    args = ["localize", str(batch), "--out", str(batch), "--device", "cpu", *ARGS]
+    assert main(args) == 0
+    capsys.readouterr()
+    assert main([*args, "--resume"]) == 0
+    assert "(3 kept from the run resumed)" in capsys.readouterr().out
+
+    out = tmp_path / "learned"
+    learned = ["localize", str(batch), "--out", str(out), "--device", "cpu", "--heatmaps", "learned", *ARGS]
+    assert main(learned) == 0
+    assert len(json.loads((out / "scene_0000" / "run.json").read_text())["weights_sha256"]) == 64
+    capsys.readouterr()
+    assert main([*learned, "--resume"]) == 0
+    assert "(3 kept from the run resumed)" in capsys.readouterr().out
+    monkeypatch.setattr(cmd, "_weights_hash", lambda weights: "f" * 64)  # the file retrained in place
+    assert main([*learned, "--resume"]) == 0
+    assert "kept" not in capsys.readouterr().out

@@ -330,9 +330,10 @@ def test_eval_keeps_earlier_rows(tmp_path, capsys, monkeypatch):
         assert main(["eval", "--out", str(mine), "--scenes", "2", *common]) == 2
         err = capsys.readouterr().err.strip()
         assert "holds table1.md of no wbp eval run (it has no run.json)" in err, err
-        assert main(["eval", "--out", str(mine), "--scenes", "2", "--resume", *common]) == 2  # nothing to resume
+        # Nothing to resume there: a fresh run, refused alike.
+        assert main(["eval", "--out", str(mine), "--scenes", "2", "--resume", *common]) == 2
         assert "holds table1.md of no wbp eval run" in capsys.readouterr().err
-        # A run whose scenes another generator made (an edit of wbp.synth since): its rows are of other scenes.
+        # A run whose scenes another generator made (an edit of wbp.synth since): its rows, other scenes'.
         record = json.loads((out / "run.json").read_text())
         (out / "run.json").write_text(json.dumps({**record, "generator": "0" * 64}))
         assert main(["eval", "--out", str(out), "--scenes", "2", "--resume", *common]) == 2
