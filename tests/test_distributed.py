@@ -334,9 +334,44 @@ def test_workers_die_with_their_parent(tmp_path):
     assert not left
 
 
+def _children(pid: int) -> list[int]:
+    """The child processes of ``pid`` (Linux /proc)."""
+    out = []
+    for task in os.listdir(f"/proc/{pid}/task"):
+        with open(f"/proc/{pid}/task/{task}/children") as f:
+            out += [int(c) for c in f.read().split()]
+    return out
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/task"), reason="reads /proc for the worker processes")
+def test_sigterm_to_a_batch_stops_its_workers(scenes, tmp_path):
+    """`wbp localize BATCH --devices cpu,cpu` sent SIGTERM (a scheduler's stop) exits 143 after stopping its
+    worker processes, says how many scenes it solved, and leaves no worker running."""
+    argv = [sys.executable, "-m", "wbp.apps.cli", "localize", str(scenes), "--out", str(tmp_path / "o")]
+    argv += ["--devices", "cpu,cpu", "--particles", "400", "--iterations", "400"]
+    parent = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60.0
+        while len(_children(parent.pid)) < 3 and time.monotonic() < deadline:  # two workers + a tracker
+            time.sleep(0.2)
+        workers = _children(parent.pid)
+        assert len(workers) >= 2
+        time.sleep(2.0)  # the workers have taken their scenes
+        parent.send_signal(signal.SIGTERM)
+        _, err = parent.communicate(timeout=60)
+    finally:
+        parent.kill()
+    assert parent.returncode == 143, err
+    assert "wbp localize: terminated (SIGTERM)" in err and "scenes solved in" in err, err
+    deadline = time.monotonic() + 10.0
+    while any(_alive(w) for w in workers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not [w for w in workers if _alive(w)]
+
+
 def test_sigterm_stops_the_run_as_ctrl_c_does(monkeypatch, capsys):
-    """SIGTERM (a scheduler's stop) is raised in the CLI's main thread: the run stops through the same
-    paths as Ctrl-C (workers stopped, rows kept), exit code 143, and the handler is put back."""
+    """SIGTERM is raised in the CLI's main thread as an exception (exit code 143), and the handler is put
+    back after the command (test_sigterm_to_a_batch_stops_its_workers: a real batch)."""
     import wbp.apps.localize_cmd
 
     def terminated(args):
