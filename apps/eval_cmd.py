@@ -180,7 +180,9 @@ def run_eval_cmd(args: argparse.Namespace) -> int:
         icp_points=args.icp_points,
         icp_iterations=args.icp_iterations,
         heatmaps=args.heatmaps,
-        seg_weights=args.seg_weights,
+        # Resolved: the record names the file (a resume from another folder with the same relative string
+        # is another file) and Ray tasks read it in the cluster's folder.
+        seg_weights=str(Path(args.seg_weights).resolve()) if args.seg_weights else None,
         config=tuple(args.config),
     )
     check_config_items(args.config)

@@ -178,6 +178,10 @@ def test_merge_of_runs_apart_equals_one_run(tmp_path, capsys):
     # the same settings, another solver (other code, or a --config): refused
     run_file = first / "run.json"
     made = json.loads(run_file.read_text())
+    # scenes of other generator code: other scenes, refused
+    run_file.write_text(json.dumps({**made, "generator": "0" * 64}))
+    assert main(["eval", "--merge", str(first), str(cut), "--out", str(tmp_path / "z")]) == 2
+    assert "ran on scenes of other generator code" in capsys.readouterr().err
     assert made["solver_defaults"] == json.loads(json.dumps(dataclasses.asdict(Config())))
     assert made["solver_configs"]["Parts-PF"]["use_messages"] is False
     assert made["solver_configs"]["MP+RGB-D"]["n_particles"] == 20
@@ -374,8 +378,9 @@ def timeless(rows: list[dict]) -> set[str]:
     return {json.dumps({k: v for k, v in r.items() if k != "seconds"}, sort_keys=True) for r in rows}
 
 
-def test_cli_eval_learned_heatmaps(tmp_path):
-    """`wbp eval --heatmaps learned` uses the network's heatmaps and says so; without weights it stops."""
+def test_cli_eval_learned_heatmaps(tmp_path, monkeypatch):
+    """`wbp eval --heatmaps learned` uses the network's heatmaps and says so, its weights recorded by their
+    absolute path (given relative: another folder's same string is another file); without weights it stops."""
     import torch
 
     from wbp.seg import DRNSeg, save_weights, seg_classes
@@ -389,7 +394,8 @@ def test_cli_eval_learned_heatmaps(tmp_path):
     args += ["--device", "cpu", "--quiet", "--heatmaps", "learned"]
     assert main([*args, "--seg-weights", str(tmp_path / "none.pt")]) == 2
     assert not (tmp_path / "c").exists()  # refused before any scene was generated
-    assert main([*args, "--seg-weights", str(weights)]) == 0
+    monkeypatch.chdir(tmp_path)
+    assert main([*args, "--seg-weights", "tiny.pt"]) == 0
     t1 = json.loads((out / "table1.json").read_text())
     assert t1["settings"]["heatmaps"] == "learned" and t1["settings"]["seg_weights"] == str(weights)
     assert f"Heatmaps: learned (wbp.seg, weights {weights})" in (out / "table1.md").read_text()

@@ -1351,6 +1351,11 @@ def merge_runs(folders: Sequence[str | Path], out_dir: str | Path) -> dict:
             diff = _run_diff(run_a, run)
             if diff:
                 raise ValueError(f"{first} and {folder} were run with other settings ({', '.join(diff)})")
+            if {"generator"} <= set(run_a) & set(run) and run_a["generator"] != run["generator"]:
+                raise ValueError(
+                    f"{first} and {folder} ran on scenes of other generator code "
+                    "(wbp.synth.generator_digest): their rows are of other scenes"
+                )
     # Each setting as the first run that uses it ran it (those no method uses: the first run's).
     base = {
         k: next((r["settings"].get(k, v) for _, r, _, _ in runs if k in _used_settings(r["methods"])), v)
