@@ -32,6 +32,7 @@ from wbp.localize import (
     format_profile,
     localize,
     method_config,
+    partial_trace,
 )
 from wbp.types import TRACE_POINTS, Config, SceneError
 
@@ -77,17 +78,22 @@ def trace_options(args, tracing: bool) -> dict:
 def _solve_and_report(scene, models, config: Config, device: str, trace: Path | None, profile: bool, **kw):
     """``localize`` the scene (a progress bar on a terminal), print the run's report, return the result
     (``kw``: ``localize``'s trace keywords)."""
-    result = localize(
-        scene,
-        models,
-        config,
-        device,
-        trace=trace,
-        progress=sys.stderr.isatty(),
-        profile=profile,
-        warn=False,
-        **kw,
-    )
+    try:
+        result = localize(
+            scene,
+            models,
+            config,
+            device,
+            trace=trace,
+            progress=sys.stderr.isatty(),
+            profile=profile,
+            warn=False,
+            **kw,
+        )
+    except BaseException:
+        if trace is not None and partial_trace(Path(trace)).is_file():
+            print(f"the trace up to the stop: {partial_trace(Path(trace))}", file=sys.stderr)
+        raise
     _report(result, scene, models, config, device, sum(len(m.parts) for m in models.values()))
     return result
 
@@ -134,7 +140,7 @@ def _report(result, scene, models, config: Config, device: str, n_parts: int) ->
         )
 
 
-OUTPUTS = ("estimate.json", "trace.rrd", "run.json")
+OUTPUTS = ("estimate.json", "trace.rrd", "trace.partial.rrd", "run.json")
 """What ``wbp localize`` writes into a scene's output folder (``RUN_RECORD`` last)."""
 
 RUN_RECORD = "run.json"

@@ -964,3 +964,36 @@ def test_localize_says_when_kernels_compiled_during_the_run(scene_dir, tmp_path,
     assert "of which compiling 2 Warp kernel module(s) on their first use" in capsys.readouterr().out
     assert main(args) == 0
     assert "compiling" not in capsys.readouterr().out
+
+
+def test_a_stopped_run_leaves_its_trace_as_partial(scene_dir, tmp_path, capsys, monkeypatch):
+    """Ctrl-C in the third iteration of a traced run: exit 130, no trace.rrd (a complete run's name) but
+    trace.partial.rrd with the iterations recorded, named on stderr; the next complete run removes it."""
+    rr = pytest.importorskip("rerun")
+    from wbp.solver import Solver
+
+    out = tmp_path / "out"
+    args = ["localize", str(scene_dir), "--out", str(out), "--device", "cpu", "--trace"]
+    args += ["--particles", "20", "--iterations", "5", "--trace-every", "1"]
+    step = Solver.step
+    calls = []
+
+    def stopping(self):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        step(self)
+
+    with monkeypatch.context() as m:
+        m.setattr(Solver, "step", stopping)
+        assert main(args) == 130
+    assert f"the trace up to the stop: {out / 'trace.partial.rrd'}" in capsys.readouterr().err
+    assert not (out / "trace.rrd").exists() and not (out / "estimate.json").exists()
+    recorded = set()  # the iterations the partial trace holds: the two run before the stop
+    for chunk in rr.chunk.RrdReader(out / "trace.partial.rrd").store().stream():
+        rb = chunk.to_record_batch()
+        if chunk.entity_path.lstrip("/") == "metrics/iteration_ms" and "iteration" in rb.schema.names:
+            recorded |= set(rb.column("iteration").to_pylist())
+    assert recorded == {0, 1}, recorded
+    assert main(args) == 0
+    assert (out / "trace.rrd").is_file() and not (out / "trace.partial.rrd").exists()

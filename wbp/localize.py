@@ -32,6 +32,7 @@ __all__ = [
     "format_profile",
     "localize",
     "method_config",
+    "partial_trace",
 ]
 
 METHODS = ("MP+RGB-D", "MP+RGB", "MP+RGB-D+Aug", "Parts-PF")
@@ -115,6 +116,13 @@ class LocalizeResult:
     """``wbp.checks``' notes on the scene (before the solve) and on the estimates (after it)."""
 
 
+def partial_trace(trace: Path) -> Path:
+    """Where ``localize`` leaves the trace of a run that stopped before its end (Ctrl-C, a failure):
+    ``<name>.partial.rrd`` beside ``trace``, which the viewer opens as any other; a complete run's replaces
+    nothing of it, and ``trace`` itself is never a partial one."""
+    return trace.with_name(f"{trace.stem}.partial.rrd")
+
+
 def _cached_modules() -> set[str]:
     """The compiled modules in Warp's kernel cache: its ``wp_<module>_<hash>`` folders (the files inside
     them, the .cpp, .o and .meta of one module, are not modules)."""
@@ -180,6 +188,7 @@ def localize(
     names = [o.name for o in scene.objects]
     if trace is not None:  # before the set-up, which a broken install or a bad path would otherwise waste
         trace = output_file(trace, "the trace", suffix=".rrd")
+        partial_trace(trace).unlink(missing_ok=True)  # an earlier stopped run's
         every = max(1, config.n_iterations // 50) if trace_every is None else trace_every
         check_trace_options(every, trace_points)
         try:
@@ -205,9 +214,13 @@ def localize(
         compiled = len(_cached_modules() - cached)
         if observer is not None:
             observer.finish(solver)
-    finally:
+    except BaseException:  # Ctrl-C or a failure: the trace up to it, named as partial
         if observer is not None:
             observer.close()
+            trace.replace(partial_trace(trace))
+        raise
+    if observer is not None:
+        observer.close()
     estimate_notes = joint_notes(estimates)
     _warn(estimate_notes, warn)
     notes += estimate_notes
