@@ -244,12 +244,7 @@ def localize_job(job: LocalizeJob, device: str) -> dict:
     """
     config = _config(job, device)
     out = Path(job.out)
-    record = {
-        "config": dataclasses.asdict(config),
-        "heatmaps": job.heatmaps,
-        "seg_weights": job.seg_weights,
-        "trace": job.trace,
-    }
+    record = run_settings(config, job.heatmaps, job.seg_weights, job.trace)
     if job.resume:
         kept = _kept_result(job, out, record)
         if kept is not None:
@@ -288,6 +283,17 @@ def localize_job(job: LocalizeJob, device: str) -> dict:
     }
     write_run_record(out, {**record, "device": device, "result": value})
     return value
+
+
+def run_settings(config: Config, heatmaps: str, seg_weights: str | None, trace: bool) -> dict:
+    """The settings part of a ``RUN_RECORD`` (what a resume compares; the scene's hashes, the weights' and
+    the device are added beside them)."""
+    return {
+        "config": dataclasses.asdict(config),
+        "heatmaps": heatmaps,
+        "seg_weights": seg_weights,
+        "trace": trace,
+    }
 
 
 def write_run_record(out: Path, record: dict) -> None:
@@ -646,7 +652,7 @@ def run_localize(args: argparse.Namespace) -> int:
         )
     clear_outputs(Path(args.out))
     start = time.perf_counter()
-    files = scene_file_hashes(args.scene)
+    files = _scene_hashes(args.scene)
     scene = read_scene(args.scene)
     models = load_scene_models(scene)
     loaded = time.perf_counter() - start
@@ -672,12 +678,10 @@ def run_localize(args: argparse.Namespace) -> int:
     traced["trace_name"] = Path(args.scene).resolve().name
     result = _solve_and_report(scene, models, config, device, trace, args.profile, **traced)
     write_estimate(out / "estimate.json", result.estimates)
-    record = {
-        "config": dataclasses.asdict(config),
-        "heatmaps": args.heatmaps,
-        "seg_weights": args.seg_weights,
-    }
-    write_run_record(out, {**record, "trace": bool(args.trace), "scene_files": files, "device": device})
+    record = run_settings(config, args.heatmaps, args.seg_weights, bool(args.trace))
+    if learned:
+        record["weights_sha256"] = _weights_hash(args.seg_weights)
+    write_run_record(out, {**record, "scene_files": files, "device": device})
     for line in joint_notes(result.estimates):
         print(f"note: {line}", file=sys.stderr)
     print(f"wrote {out / 'estimate.json'}" + (f" and {trace} (open it with: rerun {trace})" if trace else ""))

@@ -299,7 +299,7 @@ def benchmark_scenes(
     Returns:
         The scenes, uncluttered first.
     """
-    from .synth import SynthConfig, generate_scene, generator_digest, scene_seed, write_synth_extras
+    from .synth import SynthConfig, generate_scene, scene_seed, write_synth_extras
 
     root = Path(cache_dir) / f"bench_q{_quality_label(quality)}_{width}x{height}"
     root.mkdir(parents=True, exist_ok=True)
@@ -315,7 +315,7 @@ def benchmark_scenes(
         "quality": quality,
         "width": width,
         "height": height,
-        "generator": generator_digest(),
+        "generator": _generator(),
     }
     if any(manifest.get(k) != v for k, v in header.items()):
         # Written by an older wbp or for other settings: no scene of it is known to be one of these.

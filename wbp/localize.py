@@ -206,6 +206,7 @@ def localize(
         observer = RerunObserver(
             trace, solver, every=every, max_points=trace_points, gt=scene.gt, name=trace_name
         )
+    done = False
     try:
         cached = _cached_modules()
         t0 = time.perf_counter()
@@ -214,13 +215,12 @@ def localize(
         compiled = len(_cached_modules() - cached)
         if observer is not None:
             observer.finish(solver)
-    except BaseException:  # Ctrl-C or a failure: the trace up to it, named as partial
+        done = True
+    finally:
         if observer is not None:
             observer.close()
-            trace.replace(partial_trace(trace))
-        raise
-    if observer is not None:
-        observer.close()
+            if not done:  # Ctrl-C or a failure: the trace up to it, named as partial
+                trace.replace(partial_trace(trace))
     estimate_notes = joint_notes(estimates)
     _warn(estimate_notes, warn)
     notes += estimate_notes
